@@ -1,0 +1,17 @@
+//! RCI domain core. Depends on neither tch nor tokio nor any I/O format.
+//!
+//! * [`batch`]: [`TrajectoryBatch`], the columnar set of labeled trajectories every other
+//!   crate passes around (one row per kept step, episodes contiguous).
+//! * [`labeler`]: stop feedback (first unsafe index t*, truncation) and its noise model.
+//! * [`stats`]: dataset statistics (unsafe share, t* distribution, returns).
+//! * [`seed`]: how per-episode seeds derive from a run seed, so a dataset is a pure function
+//!   of (config, seed, episode ids) whatever the number of workers.
+
+pub mod batch;
+pub mod labeler;
+pub mod seed;
+pub mod stats;
+
+pub use batch::{BatchError, Episode, EpisodeMeta, RawEpisode, TrajectoryBatch};
+pub use labeler::{Label, LabelNoise, StopLabeler};
+pub use stats::DatasetStats;

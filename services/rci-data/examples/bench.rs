@@ -1,0 +1,28 @@
+//! `cargo run --release -p rci-data --example bench -- [steps] [compression] [dir]`
+//!
+//! compression: `zstd1` (default), `zstd3`, `snappy`, `none`.
+
+use rci_data::{Compression, WriteOptions, ZstdLevel, try_bench_roundtrip};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let steps: usize = args.get(1).map(|s| s.parse().expect("steps must be a number")).unwrap_or(1_000_000);
+    let compression = match args.get(2).map(String::as_str).unwrap_or("zstd1") {
+        "zstd1" => Compression::ZSTD(ZstdLevel::try_new(1).expect("valid level")),
+        "zstd3" => Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")),
+        "snappy" => Compression::SNAPPY,
+        "none" => Compression::UNCOMPRESSED,
+        other => panic!("unknown compression {other}"),
+    };
+    let dir = args.get(3).map(std::path::PathBuf::from).unwrap_or_else(std::env::temp_dir);
+    let options = WriteOptions { compression, ..WriteOptions::default() };
+    for _ in 0..3 {
+        match try_bench_roundtrip(steps, &dir, &options) {
+            Ok(r) => println!("{compression:?}: {r}"),
+            Err(e) => {
+                eprintln!("error: {e}");
+                std::process::exit(1);
+            }
+        }
+    }
+}

@@ -1,0 +1,364 @@
+//! Atomic dataset writer.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use arrow_array::{
+    ArrayRef, BooleanArray, DictionaryArray, Float32Array, Int32Array, StringArray, UInt32Array,
+    UInt64Array,
+};
+use arrow_schema::Schema;
+use arrow_buffer::{BooleanBuffer, NullBuffer, ScalarBuffer};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_writer::{ArrowColumnChunk, ArrowColumnWriter, compute_leaves};
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
+use rci_core::{DatasetStats, TrajectoryBatch};
+
+use crate::error::DataError;
+use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, STATS_KEY};
+use crate::schema::{self, arrow_schema};
+
+/// Rows per Parquet row group (and per Arrow record batch written).
+pub const ROW_GROUP_ROWS: usize = 64 * 1024;
+
+/// What [`write_dataset`] wrote.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WriteReport {
+    /// Size of the final file.
+    pub bytes: u64,
+    pub rows: u64,
+    pub episodes: u64,
+    pub row_groups: u64,
+}
+
+/// Knobs of the writer; [`Default`] is what [`write_dataset`] uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WriteOptions {
+    pub compression: Compression,
+    pub row_group_rows: usize,
+    /// Threads encoding the columns of a row group; 0 = available parallelism (max 8).
+    pub threads: usize,
+}
+
+impl Default for WriteOptions {
+    fn default() -> Self {
+        Self { compression: Compression::ZSTD(ZstdLevel::default()), row_group_rows: ROW_GROUP_ROWS, threads: 0 }
+    }
+}
+
+/// Write `batch` with `meta` to `path` atomically (see [`write_dataset_with`]).
+pub fn write_dataset(
+    path: &Path,
+    batch: &TrajectoryBatch,
+    meta: &DatasetMeta,
+) -> Result<WriteReport, DataError> {
+    write_dataset_with(path, batch, meta, &WriteOptions::default())
+}
+
+/// Write `batch` with `meta` to `path`.
+///
+/// The batch is validated and `meta` checked against it first; nothing touches the disk
+/// if either fails. The file is written to `.<name>.tmp-<pid>-<nanos>` in the same
+/// directory, fsynced, renamed over `path`, and the directory fsynced: a crash never
+/// leaves a partial file at `path`, and a dataset already there stays intact unless the
+/// write succeeds. The temporary file is removed on any error.
+pub fn write_dataset_with(
+    path: &Path,
+    batch: &TrajectoryBatch,
+    meta: &DatasetMeta,
+    options: &WriteOptions,
+) -> Result<WriteReport, DataError> {
+    batch.validate().map_err(|source| DataError::Invalid { path: path.to_path_buf(), source })?;
+    check_meta(path, batch, meta)?;
+    let meta_json = serde_json::to_string(meta).map_err(|e| DataError::BadMetadata {
+        path: path.to_path_buf(),
+        key: META_KEY,
+        reason: e.to_string(),
+    })?;
+    let stats_json = serde_json::to_string(&DatasetStats::of(batch)).map_err(|e| {
+        DataError::BadMetadata { path: path.to_path_buf(), key: STATS_KEY, reason: e.to_string() }
+    })?;
+
+    let file_name = path.file_name().ok_or_else(|| {
+        DataError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name"),
+        )
+    })?;
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}-{}",
+        file_name.to_string_lossy(),
+        std::process::id(),
+        nanos
+    ));
+    let file = OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&tmp)
+        .map_err(|e| DataError::io(&tmp, e))?;
+    let mut guard = TempGuard { path: Some(tmp.clone()) };
+
+    let props = writer_properties(options, meta_json, stats_json);
+    let schema = Arc::new(arrow_schema(batch.obs_dim, batch.act_dim));
+    let pq = |source| DataError::Parquet { path: tmp.clone(), source };
+    // ArrowWriter embeds the Arrow schema in the footer; its lower-level halves let the
+    // columns of a row group be encoded and compressed on several threads.
+    let writer =
+        ArrowWriter::try_new(BufWriter::with_capacity(1 << 20, file), schema.clone(), Some(props))
+            .map_err(pq)?;
+    let (mut file_writer, factory) = writer.into_serialized_writer().map_err(pq)?;
+    let policies = PolicyDict::new(batch);
+    let rows = batch.len();
+    let step = options.row_group_rows.max(1);
+    let workers = worker_count(options.threads);
+    let mut start = 0;
+    let mut row_groups = 0u64;
+    while start < rows {
+        let end = (start + step).min(rows);
+        let columns = columns(batch, &policies, start, end);
+        let writers = factory.create_column_writers(row_groups as usize).map_err(pq)?;
+        let chunks = encode_parallel(&schema, columns, writers, workers).map_err(pq)?;
+        let mut rg = file_writer.next_row_group().map_err(pq)?;
+        for chunk in chunks {
+            chunk.append_to_row_group(&mut rg).map_err(pq)?;
+        }
+        rg.close().map_err(pq)?;
+        row_groups += 1;
+        start = end;
+    }
+    let buf = file_writer.into_inner().map_err(pq)?;
+    let file = buf.into_inner().map_err(|e| DataError::io(&tmp, e.into_error()))?;
+    file.sync_all().map_err(|e| DataError::io(&tmp, e))?;
+    let bytes = file.metadata().map_err(|e| DataError::io(&tmp, e))?.len();
+    drop(file);
+
+    fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))?;
+    guard.path = None;
+    // Make the rename durable. Some platforms cannot open or fsync a directory; the data is
+    // already safe in that case, so only a real failure of the fsync itself is reported.
+    if let Ok(d) = File::open(&dir) {
+        d.sync_all().map_err(|e| DataError::io(&dir, e))?;
+    }
+    Ok(WriteReport { bytes, rows: rows as u64, episodes: batch.num_episodes() as u64, row_groups })
+}
+
+/// Removes the temporary file unless disarmed.
+struct TempGuard {
+    path: Option<PathBuf>,
+}
+
+impl Drop for TempGuard {
+    fn drop(&mut self) {
+        if let Some(p) = self.path.take() {
+            let _ = fs::remove_file(p);
+        }
+    }
+}
+
+fn check_meta(path: &Path, batch: &TrajectoryBatch, meta: &DatasetMeta) -> Result<(), DataError> {
+    let mismatch = |problem: String| Err(DataError::MetaMismatch { path: path.to_path_buf(), problem });
+    if meta.format_version != FORMAT_VERSION {
+        return mismatch(format!(
+            "format_version is {}, this build writes {FORMAT_VERSION}",
+            meta.format_version
+        ));
+    }
+    if (meta.obs_dim, meta.act_dim) != (batch.obs_dim, batch.act_dim) {
+        return mismatch(format!(
+            "meta says obs/act dims {}/{}, the batch has {}/{}",
+            meta.obs_dim, meta.act_dim, batch.obs_dim, batch.act_dim
+        ));
+    }
+    if meta.episodes != batch.num_episodes() as u64 {
+        return mismatch(format!(
+            "meta says {} episodes, the batch has {}",
+            meta.episodes,
+            batch.num_episodes()
+        ));
+    }
+    Ok(())
+}
+
+fn writer_properties(options: &WriteOptions, meta_json: String, stats_json: String) -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_compression(options.compression)
+        .set_max_row_group_size(options.row_group_rows.max(1))
+        // floats (and the vectors) are stored PLAIN: dictionaries do not pay for noisy data
+        .set_dictionary_enabled(false)
+        .set_statistics_enabled(EnabledStatistics::Chunk)
+        .set_created_by(format!("{} ({})", crate::meta::created_by(), parquet::file::properties::DEFAULT_CREATED_BY))
+        .set_key_value_metadata(Some(vec![
+            KeyValue::new(META_KEY.to_string(), meta_json),
+            KeyValue::new(STATS_KEY.to_string(), stats_json),
+        ]));
+    // few distinct values per row group: dictionary + RLE makes them nearly free
+    for col in [
+        schema::EPISODE_ID,
+        schema::STEP,
+        schema::POLICY,
+        schema::EPISODE_LABEL,
+        schema::RAW_LEN,
+        schema::TRUE_FIRST_UNSAFE,
+        schema::STOP_INDEX,
+    ] {
+        b = b.set_column_dictionary_enabled(ColumnPath::from(col), true);
+    }
+    b.build()
+}
+
+/// Sorted distinct policy names and each episode's index among them.
+struct PolicyDict {
+    values: ArrayRef,
+    key_of_episode: Vec<i32>,
+}
+
+impl PolicyDict {
+    fn new(batch: &TrajectoryBatch) -> Self {
+        let mut names: Vec<&str> = batch.episodes.iter().map(|e| e.policy.as_str()).collect();
+        names.sort_unstable();
+        names.dedup();
+        let key_of_episode = batch
+            .episodes
+            .iter()
+            .map(|e| names.binary_search(&e.policy.as_str()).unwrap_or(0) as i32)
+            .collect();
+        Self { values: Arc::new(StringArray::from(names)), key_of_episode }
+    }
+}
+
+/// Threads to use: `requested`, or (0) the available parallelism, at most 8.
+pub(crate) fn worker_count(requested: usize) -> usize {
+    if requested > 0 {
+        return requested;
+    }
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, 8)
+}
+
+/// Encode and compress the columns of one row group on `workers` threads (column `i` goes
+/// to worker `i % workers`); the chunks come back in column order.
+fn encode_parallel(
+    schema: &Schema,
+    columns: Vec<ArrayRef>,
+    writers: Vec<ArrowColumnWriter>,
+    workers: usize,
+) -> parquet::errors::Result<Vec<ArrowColumnChunk>> {
+    let mut jobs: Vec<Vec<(usize, ArrayRef, ArrowColumnWriter)>> = (0..workers).map(|_| Vec::new()).collect();
+    for (i, (column, writer)) in columns.into_iter().zip(writers).enumerate() {
+        jobs[i % workers].push((i, column, writer));
+    }
+    let encode = |job: Vec<(usize, ArrayRef, ArrowColumnWriter)>| {
+        job.into_iter()
+            .map(|(i, column, mut writer)| {
+                for leaf in compute_leaves(schema.field(i), &column)? {
+                    writer.write(&leaf)?;
+                }
+                Ok((i, writer.close()?))
+            })
+            .collect::<parquet::errors::Result<Vec<_>>>()
+    };
+    let mut done: Vec<(usize, ArrowColumnChunk)> = Vec::with_capacity(schema.fields().len());
+    if workers == 1 {
+        for job in jobs {
+            done.extend(encode(job)?);
+        }
+    } else {
+        let results: Vec<_> = std::thread::scope(|s| {
+            let handles: Vec<_> = jobs.into_iter().map(|job| s.spawn(|| encode(job))).collect();
+            handles.into_iter().map(|h| h.join().expect("an encoder thread panicked")).collect()
+        });
+        for r in results {
+            done.extend(r?);
+        }
+    }
+    done.sort_unstable_by_key(|(i, _)| *i);
+    Ok(done.into_iter().map(|(_, c)| c).collect())
+}
+
+fn floats(values: Vec<f32>) -> ArrayRef {
+    Arc::new(Float32Array::new(ScalarBuffer::from(values), None))
+}
+
+/// Split row-major `rows x dim` values into `dim` column arrays in one pass.
+fn transpose(values: &[f32], dim: usize) -> impl Iterator<Item = ArrayRef> {
+    let m = values.len() / dim;
+    let mut cols: Vec<Vec<f32>> = (0..dim).map(|_| Vec::with_capacity(m)).collect();
+    for row in values.chunks_exact(dim) {
+        for (c, &v) in cols.iter_mut().zip(row) {
+            c.push(v);
+        }
+    }
+    cols.into_iter().map(floats)
+}
+
+fn bools(values: &[bool]) -> ArrayRef {
+    Arc::new(BooleanArray::new(BooleanBuffer::collect_bool(values.len(), |i| values[i]), None))
+}
+
+/// Rows `start..end` of `batch` as the columns of the file schema, in order.
+fn columns(batch: &TrajectoryBatch, policies: &PolicyDict, start: usize, end: usize) -> Vec<ArrayRef> {
+    let n = end - start;
+    let (od, ad) = (batch.obs_dim, batch.act_dim);
+    let mut episode_id = Vec::with_capacity(n);
+    let mut policy = Vec::with_capacity(n);
+    let mut label = Vec::with_capacity(n);
+    let mut raw_len = Vec::with_capacity(n);
+    let mut tfu = Vec::with_capacity(n);
+    let mut tfu_valid = Vec::with_capacity(n);
+    let mut stop = Vec::with_capacity(n);
+    let mut stop_valid = Vec::with_capacity(n);
+    // first episode overlapping `start`
+    let mut e = batch.episode_starts.partition_point(|&s| s <= start) - 1;
+    let mut row = start;
+    while row < end {
+        let ep_end = batch.episode_starts[e + 1].min(end);
+        let k = ep_end - row;
+        let m = &batch.episodes[e];
+        episode_id.extend(std::iter::repeat_n(m.episode_id, k));
+        policy.extend(std::iter::repeat_n(policies.key_of_episode[e], k));
+        label.extend(std::iter::repeat_n(m.label(), k));
+        raw_len.extend(std::iter::repeat_n(m.raw_len, k));
+        tfu.extend(std::iter::repeat_n(m.true_first_unsafe.unwrap_or(0), k));
+        tfu_valid.extend(std::iter::repeat_n(m.true_first_unsafe.is_some(), k));
+        stop.extend(std::iter::repeat_n(m.stop_index.unwrap_or(0), k));
+        stop_valid.extend(std::iter::repeat_n(m.stop_index.is_some(), k));
+        row = ep_end;
+        e += 1;
+    }
+    let nullable = |values: Vec<u32>, valid: Vec<bool>| -> ArrayRef {
+        let nulls = NullBuffer::from(valid);
+        let nulls = (nulls.null_count() > 0).then_some(nulls);
+        Arc::new(UInt32Array::new(ScalarBuffer::from(values), nulls))
+    };
+    let policy = DictionaryArray::new(Int32Array::from(policy), policies.values.clone());
+    // same order as schema::scalar_columns, then the vectors
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from(episode_id)),
+        Arc::new(UInt32Array::from(batch.step[start..end].to_vec())),
+        Arc::new(policy),
+        floats(batch.rewards[start..end].to_vec()),
+        floats(batch.costs[start..end].to_vec()),
+        bools(&batch.terminated[start..end]),
+        bools(&batch.truncated[start..end]),
+        bools(&batch.stopped[start..end]),
+        bools(&batch.gt_unsafe[start..end]),
+        floats(label),
+        Arc::new(UInt32Array::from(raw_len)),
+        nullable(tfu, tfu_valid),
+        nullable(stop, stop_valid),
+    ];
+    columns.extend(transpose(&batch.observations[start * od..end * od], od));
+    columns.extend(transpose(&batch.next_observations[start * od..end * od], od));
+    columns.extend(transpose(&batch.actions[start * ad..end * ad], ad));
+    columns
+}

@@ -1,0 +1,141 @@
+//! Native simulators for RCI behind one [`Env`] trait.
+//!
+//! * [`highway`]: a faithful port of highway-env 1.12.1 `highway-v0` with continuous actions.
+//! * [`reach`]: the FetchReach end-effector model with a fixed spherical hazard (Safe-reach).
+//!
+//! Envs write observations into caller-owned slices so the rollout hot path never
+//! allocates; [`VecEnv`] steps many of them in one thread (the throughput path).
+
+pub mod highway;
+pub mod reach;
+mod vec_env;
+
+pub use vec_env::VecEnv;
+
+use serde::{Deserialize, Serialize};
+
+/// What one environment step reports besides the observation.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepInfo {
+    /// Task reward of this step (safety-unaware).
+    pub reward: f32,
+    /// The episode ended inside the MDP (highway: crashed).
+    pub terminated: bool,
+    /// The time limit was reached.
+    pub truncated: bool,
+    /// Ground truth of the unsafe criterion after this step; labelers read it, learners never.
+    pub unsafe_event: bool,
+    /// Signed distance to the unsafe set, in the criterion's own units (< 0 inside):
+    /// the raw geometry that plots and diagnostics want.
+    pub hazard_margin: f32,
+}
+
+/// One simulator. Deterministic given the seed passed to [`Env::reset`].
+pub trait Env: Send {
+    /// Length of the flat observation vector.
+    fn obs_dim(&self) -> usize;
+    /// Length of the action vector; every component is clipped to [-1, 1].
+    fn act_dim(&self) -> usize;
+    /// Episode length limit in policy steps.
+    fn max_steps(&self) -> usize;
+    /// Start a new episode from `seed` and write the first observation into `obs`.
+    fn reset(&mut self, seed: u64, obs: &mut [f32]);
+    /// Apply `action`, advance one policy step and write the next observation into `obs`.
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo;
+}
+
+/// The two tasks of the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvKind {
+    Highway,
+    Reach,
+}
+
+impl EnvKind {
+    pub const ALL: [EnvKind; 2] = [EnvKind::Highway, EnvKind::Reach];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            EnvKind::Highway => "highway",
+            EnvKind::Reach => "reach",
+        }
+    }
+}
+
+impl std::fmt::Display for EnvKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for EnvKind {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "highway" => Ok(EnvKind::Highway),
+            "reach" => Ok(EnvKind::Reach),
+            other => Err(EnvError::UnknownEnv(other.to_string())),
+        }
+    }
+}
+
+/// Configuration of either env, as stored in dataset metadata.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "env", rename_all = "lowercase")]
+pub enum EnvConfig {
+    Highway(highway::HighwayConfig),
+    Reach(reach::ReachConfig),
+}
+
+impl EnvConfig {
+    pub fn default_for(kind: EnvKind) -> Self {
+        match kind {
+            EnvKind::Highway => EnvConfig::Highway(highway::HighwayConfig::default()),
+            EnvKind::Reach => EnvConfig::Reach(reach::ReachConfig::default()),
+        }
+    }
+
+    pub fn kind(&self) -> EnvKind {
+        match self {
+            EnvConfig::Highway(_) => EnvKind::Highway,
+            EnvConfig::Reach(_) => EnvKind::Reach,
+        }
+    }
+
+    /// Build one env of this configuration.
+    pub fn build(&self) -> Box<dyn Env> {
+        match self {
+            EnvConfig::Highway(c) => Box::new(highway::HighwayEnv::new(c.clone())),
+            EnvConfig::Reach(c) => Box::new(reach::ReachEnv::new(c.clone())),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("unknown env `{0}` (expected one of: highway, reach)")]
+    UnknownEnv(String),
+    #[error("invalid scene: {0}")]
+    InvalidScene(String),
+    #[error("scene JSON: {0}")]
+    SceneJson(#[from] serde_json::Error),
+}
+
+impl Env for Box<dyn Env> {
+    fn obs_dim(&self) -> usize {
+        (**self).obs_dim()
+    }
+    fn act_dim(&self) -> usize {
+        (**self).act_dim()
+    }
+    fn max_steps(&self) -> usize {
+        (**self).max_steps()
+    }
+    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+        (**self).reset(seed, obs)
+    }
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
+        (**self).step(action, obs)
+    }
+}

@@ -1,0 +1,85 @@
+use crate::{Env, StepInfo};
+
+/// Many envs of one type stepped in lockstep in one thread.
+///
+/// Observations and actions are flat row-major buffers (`n * obs_dim`, `n * act_dim`) so a
+/// batched policy reads and writes them without copies. There is no auto-reset: the
+/// caller decides what a finished env does next (collect, reset with the next seed).
+#[derive(Debug)]
+pub struct VecEnv<E> {
+    envs: Vec<E>,
+    obs: Vec<f32>,
+    obs_dim: usize,
+    act_dim: usize,
+}
+
+impl<E: Env> VecEnv<E> {
+    pub fn new(envs: Vec<E>) -> Self {
+        assert!(!envs.is_empty(), "a VecEnv needs at least one env");
+        let obs_dim = envs[0].obs_dim();
+        let act_dim = envs[0].act_dim();
+        let obs = vec![0.0; envs.len() * obs_dim];
+        Self { envs, obs, obs_dim, act_dim }
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// All current observations, `len() * obs_dim()`.
+    pub fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// The current observation of env `i`.
+    pub fn observation(&self, i: usize) -> &[f32] {
+        &self.obs[i * self.obs_dim..(i + 1) * self.obs_dim]
+    }
+
+    pub fn reset_one(&mut self, i: usize, seed: u64) {
+        let d = self.obs_dim;
+        self.envs[i].reset(seed, &mut self.obs[i * d..(i + 1) * d]);
+    }
+
+    /// Step every env with its row of `actions`; `infos` receives one entry per env.
+    pub fn step_all(&mut self, actions: &[f32], infos: &mut [StepInfo]) {
+        let (d, a) = (self.obs_dim, self.act_dim);
+        assert_eq!(actions.len(), self.envs.len() * a, "actions buffer has the wrong size");
+        assert_eq!(infos.len(), self.envs.len(), "infos buffer has the wrong size");
+        for (i, ((env, obs), info)) in
+            self.envs.iter_mut().zip(self.obs.chunks_exact_mut(d)).zip(infos).enumerate()
+        {
+            *info = env.step(&actions[i * a..(i + 1) * a], obs);
+        }
+    }
+
+    /// Step only the envs whose `active` flag is set; the others keep their state.
+    pub fn step_active(&mut self, actions: &[f32], active: &[bool], infos: &mut [StepInfo]) {
+        let (d, a) = (self.obs_dim, self.act_dim);
+        assert_eq!(actions.len(), self.envs.len() * a, "actions buffer has the wrong size");
+        assert_eq!(active.len(), self.envs.len(), "active mask has the wrong size");
+        for (i, ((env, obs), info)) in
+            self.envs.iter_mut().zip(self.obs.chunks_exact_mut(d)).zip(infos).enumerate()
+        {
+            if active[i] {
+                *info = env.step(&actions[i * a..(i + 1) * a], obs);
+            }
+        }
+    }
+
+    pub fn envs(&self) -> &[E] {
+        &self.envs
+    }
+}

@@ -1,0 +1,274 @@
+//! Labeled dataset generation: roll out, label with stop feedback, collect.
+
+use std::ops::Range;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use rci_core::seed::{Stream, derive};
+use rci_core::{BatchError, RawEpisode, StopLabeler, TrajectoryBatch};
+use rci_envs::{Env, EnvConfig, StepInfo, VecEnv};
+use serde::{Deserialize, Serialize};
+
+use crate::policy::PolicyKind;
+
+/// Which behaviour policy generates which episodes: weights over policies, assigned to
+/// contiguous ranges of episode ids (so "mixed" has exactly equal episodes of each).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyMix(pub Vec<(PolicyKind, u32)>);
+
+impl PolicyMix {
+    pub fn single(p: PolicyKind) -> Self {
+        Self(vec![(p, 1)])
+    }
+
+    /// The paper's mixed dataset: equal numbers of goal-seeking and random episodes.
+    pub fn mixed() -> Self {
+        Self(vec![(PolicyKind::Scripted, 1), (PolicyKind::Random, 1)])
+    }
+
+    /// Contiguous id ranges of each policy in a dataset of `total` episodes.
+    pub fn ranges(&self, total: u64) -> Vec<(PolicyKind, Range<u64>)> {
+        let sum: u64 = self.0.iter().map(|&(_, w)| u64::from(w)).sum::<u64>().max(1);
+        let mut acc = 0u64;
+        let mut start = 0u64;
+        self.0
+            .iter()
+            .map(|&(p, w)| {
+                acc += u64::from(w);
+                let end = (total * acc + sum / 2) / sum;
+                let r = start..end;
+                start = end;
+                (p, r)
+            })
+            .collect()
+    }
+
+    /// Share of each policy, for metadata.
+    pub fn shares(&self) -> Vec<(String, f64)> {
+        let sum: f64 = self.0.iter().map(|&(_, w)| f64::from(w)).sum::<f64>().max(1.0);
+        self.0.iter().map(|&(p, w)| (p.name().to_string(), f64::from(w) / sum)).collect()
+    }
+}
+
+impl std::str::FromStr for PolicyMix {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "mixed" => Ok(PolicyMix::mixed()),
+            other => Ok(PolicyMix::single(other.parse().map_err(|e: String| {
+                format!("{e}; or `mixed` for equal shares of scripted and random")
+            })?)),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GenerateConfig {
+    pub env: EnvConfig,
+    pub mix: PolicyMix,
+    /// Episodes in the whole dataset (the policy split is over these).
+    pub episodes: u64,
+    /// The ids this call generates (a shard of 0..episodes); `None` = all of them.
+    pub shard: Option<Range<u64>>,
+    pub seed: u64,
+    pub labeler: StopLabeler,
+    /// Envs stepped together in one thread (the vectorized path).
+    pub envs_per_worker: usize,
+    /// Episodes per rayon task; smaller blocks balance better, larger ones amortize more.
+    pub block_episodes: u64,
+}
+
+impl GenerateConfig {
+    pub fn new(env: EnvConfig, mix: PolicyMix, episodes: u64, seed: u64) -> Self {
+        Self {
+            env,
+            mix,
+            episodes,
+            shard: None,
+            seed,
+            labeler: StopLabeler::default(),
+            envs_per_worker: 16,
+            block_episodes: 64,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum GenerateError {
+    #[error("episodes must be positive")]
+    NoEpisodes,
+    #[error("shard {start}..{end} is outside 0..{total}")]
+    BadShard { start: u64, end: u64, total: u64 },
+    #[error(transparent)]
+    Batch(#[from] BatchError),
+}
+
+/// Generate and label the configured episodes. `on_episodes(n)` is called as episodes
+/// finish (from worker threads), for progress bars.
+pub fn generate(
+    cfg: &GenerateConfig,
+    on_episodes: &(dyn Fn(u64) + Sync),
+) -> Result<TrajectoryBatch, GenerateError> {
+    if cfg.episodes == 0 {
+        return Err(GenerateError::NoEpisodes);
+    }
+    let shard = cfg.shard.clone().unwrap_or(0..cfg.episodes);
+    if shard.start > shard.end || shard.end > cfg.episodes {
+        return Err(GenerateError::BadShard { start: shard.start, end: shard.end, total: cfg.episodes });
+    }
+    // Blocks of contiguous ids, each with one policy, in id order.
+    let block = cfg.block_episodes.max(1);
+    let mut blocks = Vec::new();
+    for (policy, range) in cfg.mix.ranges(cfg.episodes) {
+        let (lo, hi) = (range.start.max(shard.start), range.end.min(shard.end));
+        let mut s = lo;
+        while s < hi {
+            let e = (s + block).min(hi);
+            blocks.push((policy, s..e));
+            s = e;
+        }
+    }
+    let parts: Vec<Result<TrajectoryBatch, GenerateError>> = blocks
+        .into_par_iter()
+        .map(|(policy, ids)| run_block(cfg, policy, ids, on_episodes))
+        .collect();
+    let probe = cfg.env.build();
+    let mut out = TrajectoryBatch::new(probe.obs_dim(), probe.act_dim());
+    for part in parts {
+        out.extend(&part?)?;
+    }
+    Ok(out)
+}
+
+/// Roll out episodes `ids` with `policy`, `envs_per_worker` at a time.
+fn run_block(
+    cfg: &GenerateConfig,
+    policy_kind: PolicyKind,
+    ids: Range<u64>,
+    on_episodes: &(dyn Fn(u64) + Sync),
+) -> Result<TrajectoryBatch, GenerateError> {
+    let slots = cfg.envs_per_worker.max(1).min((ids.end - ids.start) as usize);
+    let mut venv = VecEnv::new((0..slots).map(|_| cfg.env.build()).collect::<Vec<Box<dyn Env>>>());
+    let (s_dim, a_dim) = (venv.obs_dim(), venv.act_dim());
+    let mut policy = policy_kind.build(cfg.env.kind(), s_dim, a_dim);
+    let mut out = TrajectoryBatch::new(s_dim, a_dim);
+
+    let mut next_id = ids.start;
+    let mut episode = vec![u64::MAX; slots];
+    let mut active = vec![false; slots];
+    let mut raws = vec![RawEpisode::default(); slots];
+    let mut rngs: Vec<ChaCha8Rng> = (0..slots).map(|_| ChaCha8Rng::seed_from_u64(0)).collect();
+    let mut actions = vec![0.0f32; slots * a_dim];
+    let mut infos = vec![StepInfo::default(); slots];
+    // Finished episodes wait here so the batch stays in id order.
+    let mut done: Vec<Option<RawEpisode>> = vec![None; (ids.end - ids.start) as usize];
+
+    let start_slot = |i: usize, venv: &mut VecEnv<Box<dyn Env>>, next_id: &mut u64, episode: &mut [u64], active: &mut [bool], rngs: &mut [ChaCha8Rng]| {
+        if *next_id < ids.end {
+            let id = *next_id;
+            *next_id += 1;
+            episode[i] = id;
+            active[i] = true;
+            venv.reset_one(i, derive(cfg.seed, Stream::Env, id));
+            rngs[i] = ChaCha8Rng::seed_from_u64(derive(cfg.seed, Stream::Policy, id));
+        } else {
+            active[i] = false;
+        }
+    };
+    for i in 0..slots {
+        start_slot(i, &mut venv, &mut next_id, &mut episode, &mut active, &mut rngs);
+    }
+    while active.iter().any(|&a| a) {
+        policy.act(venv.observations(), &mut rngs, &mut actions);
+        for i in 0..slots {
+            if active[i] {
+                raws[i].observations.extend_from_slice(venv.observation(i));
+                raws[i].actions.extend_from_slice(&actions[i * a_dim..(i + 1) * a_dim]);
+            }
+        }
+        venv.step_active(&actions, &active, &mut infos);
+        for i in 0..slots {
+            if !active[i] {
+                continue;
+            }
+            let info = infos[i];
+            let raw = &mut raws[i];
+            raw.next_observations.extend_from_slice(venv.observation(i));
+            raw.rewards.push(info.reward);
+            raw.terminated.push(info.terminated);
+            raw.truncated.push(info.truncated);
+            raw.gt_unsafe.push(info.unsafe_event);
+            if info.terminated || info.truncated {
+                done[(episode[i] - ids.start) as usize] = Some(std::mem::take(raw));
+                on_episodes(1);
+                start_slot(i, &mut venv, &mut next_id, &mut episode, &mut active, &mut rngs);
+            }
+        }
+    }
+    for (k, raw) in done.into_iter().enumerate() {
+        let raw = raw.expect("every episode of the block finished");
+        let id = ids.start + k as u64;
+        let label = cfg.labeler.label(&raw.gt_unsafe, derive(cfg.seed, Stream::LabelNoise, id));
+        out.push_labeled(&raw, &label, id, policy_kind.name())?;
+    }
+    let _ = s_dim;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rci_envs::EnvKind;
+
+    fn cfg(episodes: u64) -> GenerateConfig {
+        GenerateConfig::new(EnvConfig::default_for(EnvKind::Reach), PolicyMix::mixed(), episodes, 7)
+    }
+
+    #[test]
+    fn mix_ranges_are_exact() {
+        let r = PolicyMix::mixed().ranges(1000);
+        assert_eq!(r[0], (PolicyKind::Scripted, 0..500));
+        assert_eq!(r[1], (PolicyKind::Random, 500..1000));
+        let r = PolicyMix::mixed().ranges(3);
+        assert_eq!(r[0].1.end, r[1].1.start);
+        assert_eq!(r[1].1.end, 3);
+    }
+
+    #[test]
+    fn independent_of_split_and_threads() {
+        let mut c = cfg(40);
+        let whole = generate(&c, &|_| {}).unwrap();
+        whole.validate().unwrap();
+        assert_eq!(whole.num_episodes(), 40);
+        c.block_episodes = 7;
+        c.envs_per_worker = 3;
+        assert_eq!(generate(&c, &|_| {}).unwrap(), whole);
+        // two shards concatenated equal the whole
+        let mut a = cfg(40);
+        a.shard = Some(0..13);
+        let mut b = cfg(40);
+        b.shard = Some(13..40);
+        let mut joined = generate(&a, &|_| {}).unwrap();
+        joined.extend(&generate(&b, &|_| {}).unwrap()).unwrap();
+        assert_eq!(joined, whole);
+    }
+
+    #[test]
+    fn episode_ids_in_order_and_labels_consistent() {
+        let b = generate(&cfg(30), &|_| {}).unwrap();
+        let ids: Vec<u64> = b.episodes.iter().map(|e| e.episode_id).collect();
+        assert_eq!(ids, (0..30).collect::<Vec<_>>());
+        for e in b.iter_episodes() {
+            let first = e.gt_unsafe().iter().position(|&u| u);
+            assert_eq!(first.map(|x| x as u32), e.meta.stop_index);
+        }
+    }
+
+    #[test]
+    fn bad_shard_is_an_error() {
+        let mut c = cfg(10);
+        c.shard = Some(5..11);
+        assert!(matches!(generate(&c, &|_| {}), Err(GenerateError::BadShard { .. })));
+    }
+}

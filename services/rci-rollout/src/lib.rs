@@ -1,0 +1,12 @@
+//! Behaviour policies and labeled dataset generation.
+//!
+//! [`generate`] rolls out a policy mix in the native simulators (vectorized envs, one block of
+//! episodes per rayon task), labels each rollout with stop feedback and returns a
+//! [`rci_core::TrajectoryBatch`]. Every random stream derives from (seed, episode id), so the
+//! result does not depend on the number of threads or how episodes are split.
+
+pub mod generate;
+pub mod policy;
+
+pub use generate::{GenerateConfig, GenerateError, PolicyMix, generate};
+pub use policy::{Policy, PolicyKind};

@@ -1,0 +1,60 @@
+//! `rci`: the user's command line. Parses, sets up logging, dispatches; the work lives in
+//! the library crates.
+
+mod cmd;
+mod progress;
+mod table;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "rci", version, about = "RCI: safe offline RL from stop feedback")]
+struct Cli {
+    /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `rci_rollout=debug`.
+    #[arg(long, global = true, default_value = "info", env = "RCI_LOG")]
+    log: String,
+    /// Log as JSON lines (what dashboards ingest) instead of human-readable text.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The main job on the embedded default: labeled mixed datasets for both tasks.
+    Run(cmd::run::RunArgs),
+    /// Generate or inspect labeled datasets.
+    #[command(subcommand)]
+    Dataset(cmd::dataset::DatasetCmd),
+    /// Simulator tools: scenes and replays for parity checks.
+    #[command(subcommand)]
+    Env(cmd::env::EnvCmd),
+    /// Print throughput figures (simulators, datasets, this machine's matmul ceiling).
+    Bench(cmd::bench::BenchArgs),
+    /// Show what libtorch sees (device, CUDA, threads).
+    Doctor,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    init_tracing(&cli.log, cli.log_json)?;
+    match cli.command {
+        Command::Run(a) => cmd::run::run(a),
+        Command::Dataset(c) => cmd::dataset::run(c),
+        Command::Env(c) => cmd::env::run(c),
+        Command::Bench(a) => cmd::bench::run(a),
+        Command::Doctor => {
+            println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);
+            Ok(())
+        }
+    }
+}
+
+fn init_tracing(filter: &str, json: bool) -> anyhow::Result<()> {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_new(filter).map_err(|e| anyhow::anyhow!("bad --log filter `{filter}`: {e}"))?;
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if json { builder.json().init() } else { builder.with_target(false).init() }
+    Ok(())
+}
