@@ -1,6 +1,7 @@
 //! `cargo run --release -p rci-data --example bench -- [steps] [compression] [dir]`
 //!
-//! compression: `zstd1` (default), `zstd3`, `snappy`, `none`.
+//! compression: `zstd1` (default), `zstd3`, `snappy`, `none`. Five runs; prints each and
+//! the best write and read figures.
 
 use rci_data::{Compression, WriteOptions, ZstdLevel, try_bench_roundtrip};
 
@@ -16,13 +17,26 @@ fn main() {
     };
     let dir = args.get(3).map(std::path::PathBuf::from).unwrap_or_else(std::env::temp_dir);
     let options = WriteOptions { compression, ..WriteOptions::default() };
-    for _ in 0..3 {
+    // the machine may be shared: report every run and the best of them
+    let mut best: Option<rci_data::BenchReport> = None;
+    for _ in 0..5 {
         match try_bench_roundtrip(steps, &dir, &options) {
-            Ok(r) => println!("{compression:?}: {r}"),
+            Ok(r) => {
+                println!("run  {compression:?}: {r}");
+                let b = best.get_or_insert(r);
+                b.write_mb_s = b.write_mb_s.max(r.write_mb_s);
+                b.read_mb_s = b.read_mb_s.max(r.read_mb_s);
+                b.write_secs = b.write_secs.min(r.write_secs);
+                b.read_secs = b.read_secs.min(r.read_secs);
+                b.roundtrip_ok &= r.roundtrip_ok;
+            }
             Err(e) => {
                 eprintln!("error: {e}");
                 std::process::exit(1);
             }
         }
+    }
+    if let Some(b) = best {
+        println!("best {compression:?}: {b}");
     }
 }

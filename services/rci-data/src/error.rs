@@ -38,6 +38,9 @@ pub enum DataError {
     #[error("{}: episode {episode_id} is not contiguous: its rows reappear at row {row}", path.display())]
     NonContiguousEpisode { path: PathBuf, episode_id: u64, row: usize },
 
+    #[error("{}: episode id {episode_id} is used by more than one episode", path.display())]
+    DuplicateEpisode { path: PathBuf, episode_id: u64 },
+
     #[error("{}: episode {episode_id}: per-episode column `{column}` changes within the episode at row {row}", path.display())]
     InconsistentEpisode { path: PathBuf, episode_id: u64, column: &'static str, row: usize },
 
@@ -80,6 +83,7 @@ impl DataError {
             | Self::ColumnType { path, .. }
             | Self::NullValue { path, .. }
             | Self::NonContiguousEpisode { path, .. }
+            | Self::DuplicateEpisode { path, .. }
             | Self::InconsistentEpisode { path, .. }
             | Self::MetaMismatch { path, .. }
             | Self::Invalid { path, .. }

@@ -63,7 +63,7 @@ pub fn write_dataset(
 
 /// Write `batch` with `meta` to `path`.
 ///
-/// The batch is validated and `meta` checked against it first; nothing touches the disk
+/// The batch is validated (plus: episode ids unique) and `meta` checked against it first; nothing touches the disk
 /// if either fails. The file is written to `.<name>.tmp-<pid>-<nanos>` in the same
 /// directory, fsynced, renamed over `path`, and the directory fsynced: a crash never
 /// leaves a partial file at `path`, and a dataset already there stays intact unless the
@@ -109,8 +109,12 @@ pub fn write_dataset_with(
         .map_err(|e| DataError::io(&tmp, e))?;
     let mut guard = TempGuard { path: Some(tmp.clone()) };
 
-    let props = writer_properties(options, meta_json, stats_json);
-    let schema = Arc::new(arrow_schema(batch.obs_dim, batch.act_dim));
+    // the JSON goes in the Parquet key-value metadata (what every reader sees) and in the
+    // Arrow schema's metadata (what pyarrow's `table.schema.metadata` shows)
+    let schema = Arc::new(arrow_schema(batch.obs_dim, batch.act_dim).with_metadata(
+        [(META_KEY.to_string(), meta_json.clone()), (STATS_KEY.to_string(), stats_json.clone())].into(),
+    ));
+    let props = writer_properties(options, (batch.obs_dim, batch.act_dim), meta_json, stats_json);
     let pq = |source| DataError::Parquet { path: tmp.clone(), source };
     // ArrowWriter embeds the Arrow schema in the footer; its lower-level halves let the
     // columns of a row group be encoded and compressed on several threads.
@@ -180,6 +184,10 @@ fn check_meta(path: &Path, batch: &TrajectoryBatch, meta: &DatasetMeta) -> Resul
             meta.obs_dim, meta.act_dim, batch.obs_dim, batch.act_dim
         ));
     }
+    let mut seen = std::collections::HashSet::with_capacity(batch.num_episodes());
+    if let Some(e) = batch.episodes.iter().find(|e| !seen.insert(e.episode_id)) {
+        return Err(DataError::DuplicateEpisode { path: path.to_path_buf(), episode_id: e.episode_id });
+    }
     if meta.episodes != batch.num_episodes() as u64 {
         return mismatch(format!(
             "meta says {} episodes, the batch has {}",
@@ -190,7 +198,12 @@ fn check_meta(path: &Path, batch: &TrajectoryBatch, meta: &DatasetMeta) -> Resul
     Ok(())
 }
 
-fn writer_properties(options: &WriteOptions, meta_json: String, stats_json: String) -> WriterProperties {
+fn writer_properties(
+    options: &WriteOptions,
+    (obs_dim, act_dim): (usize, usize),
+    meta_json: String,
+    stats_json: String,
+) -> WriterProperties {
     let mut b = WriterProperties::builder()
         .set_compression(options.compression)
         .set_max_row_group_size(options.row_group_rows.max(1))
@@ -213,6 +226,12 @@ fn writer_properties(options: &WriteOptions, meta_json: String, stats_json: Stri
         schema::STOP_INDEX,
     ] {
         b = b.set_column_dictionary_enabled(ColumnPath::from(col), true);
+    }
+    // min/max of each observation feature is of no use to a query; skip computing it
+    for (prefix, dim) in [(schema::OBS_PREFIX, obs_dim), (schema::NEXT_OBS_PREFIX, obs_dim), (schema::ACT_PREFIX, act_dim)] {
+        for name in schema::vector_columns(prefix, dim) {
+            b = b.set_column_statistics_enabled(ColumnPath::from(name), EnabledStatistics::None);
+        }
     }
     b.build()
 }
@@ -289,13 +308,20 @@ fn floats(values: Vec<f32>) -> ArrayRef {
     Arc::new(Float32Array::new(ScalarBuffer::from(values), None))
 }
 
-/// Split row-major `rows x dim` values into `dim` column arrays in one pass.
+/// Split row-major `rows x dim` values into `dim` column arrays, a cache-sized block of
+/// rows at a time.
 fn transpose(values: &[f32], dim: usize) -> impl Iterator<Item = ArrayRef> {
+    const BLOCK: usize = 1024;
     let m = values.len() / dim;
-    let mut cols: Vec<Vec<f32>> = (0..dim).map(|_| Vec::with_capacity(m)).collect();
-    for row in values.chunks_exact(dim) {
-        for (c, &v) in cols.iter_mut().zip(row) {
-            c.push(v);
+    let mut cols: Vec<Vec<f32>> = (0..dim).map(|_| vec![0.0; m]).collect();
+    for (b, block) in values.chunks(BLOCK * dim).enumerate() {
+        let base = b * BLOCK;
+        let rows = block.len() / dim;
+        for (j, col) in cols.iter_mut().enumerate() {
+            let dst = &mut col[base..base + rows];
+            for (i, v) in dst.iter_mut().enumerate() {
+                *v = block[i * dim + j];
+            }
         }
     }
     cols.into_iter().map(floats)

@@ -82,7 +82,7 @@ impl Policy for RandomPolicy {
 #[derive(Debug)]
 pub struct ScriptedHighway {
     rows: usize,
-    noise: Normal<f32>,
+    noise: [Normal<f32>; 2],
 }
 
 impl ScriptedHighway {
@@ -90,11 +90,13 @@ impl ScriptedHighway {
     const GAP: f32 = 8.0;
     /// Cruise speed it aims for, m/s.
     const CRUISE: f32 = 32.0;
-    /// Exploration noise on each action component.
-    const NOISE: f32 = 0.1;
+    /// Exploration noise on [acceleration, steering]. Steering is tiny on purpose: held for
+    /// the whole 1 s step at 25 m/s, 0.01 (0.45 degrees) already drifts the car ~0.5 m.
+    const NOISE: [f32; 2] = [0.1, 0.01];
 
     pub fn new(obs_dim: usize) -> Self {
-        Self { rows: obs_dim / 7, noise: Normal::new(0.0, Self::NOISE).expect("valid sigma") }
+        let n = |s| Normal::new(0.0, s).expect("valid sigma");
+        Self { rows: obs_dim / 7, noise: [n(Self::NOISE[0]), n(Self::NOISE[1])] }
     }
 
     fn decide(&self, o: &[f32]) -> [f32; 2] {
@@ -132,7 +134,7 @@ impl Policy for ScriptedHighway {
         for ((o, a), rng) in obs.chunks_exact(d).zip(actions.chunks_exact_mut(2)).zip(rngs) {
             let base = self.decide(o);
             for k in 0..2 {
-                a[k] = (base[k] + self.noise.sample(rng)).clamp(-1.0, 1.0);
+                a[k] = (base[k] + self.noise[k].sample(rng)).clamp(-1.0, 1.0);
             }
         }
     }

@@ -16,7 +16,6 @@
 //! seed does not give highway-env's scene; parity is checked from a given scene), and the
 //! [`HighwayConfig::initial_clear_headway_m`] rule applied at reset.
 
-mod exact_json;
 mod scene;
 mod sim;
 #[cfg(test)]
@@ -272,14 +271,13 @@ impl HighwayEnv {
             let (ego_x, ego_lane) = (vehicles[0].x, vehicles[0].lane);
             let blocked = |v: &Veh| v.lane == ego_lane && v.x - ego_x >= 0.0 && v.x - ego_x < headway;
             if n_lanes > 1 {
-                for i in 1..vehicles.len() {
-                    if blocked(&vehicles[i]) {
+                for v in vehicles.iter_mut().skip(1) {
+                    if blocked(v) {
                         let mut l = rng.random_range(0..n_lanes - 1);
                         if l >= ego_lane {
                             l += 1;
                         }
-                        let v = &vehicles[i];
-                        vehicles[i] = make(VehicleKind::Idm, l, v.x, v.speed, v.delta);
+                        *v = make(VehicleKind::Idm, l, v.x, v.speed, v.delta);
                     }
                 }
             } else if let Some(first) = vehicles[1..]
@@ -290,9 +288,8 @@ impl HighwayEnv {
                 && first - ego_x < headway
             {
                 let shift = headway - (first - ego_x);
-                for i in 1..vehicles.len() {
-                    let v = &vehicles[i];
-                    vehicles[i] = make(VehicleKind::Idm, v.lane, v.x + shift, v.speed, v.delta);
+                for v in vehicles.iter_mut().skip(1) {
+                    *v = make(VehicleKind::Idm, v.lane, v.x + shift, v.speed, v.delta);
                 }
             }
         }
@@ -388,8 +385,8 @@ impl HighwayEnv {
                 emit(k + 1, j);
             }
         } else {
-            for k in 0..kept {
-                emit(k + 1, best[k].1);
+            for (k, &(_, j)) in best[..kept].iter().enumerate() {
+                emit(k + 1, j);
             }
         }
     }
@@ -437,7 +434,7 @@ impl HighwayEnv {
         // AbstractEnv.step: time first, then _simulate.
         self.sim.time += 1.0 / self.config.policy_frequency as f64;
         for _ in 0..fps {
-            let forward = self.sim.frames % fps as u64 == 0;
+            let forward = self.sim.frames.is_multiple_of(fps as u64);
             self.sim.frame(dt, forward.then_some((acc, steer)));
         }
         self.steps += 1;
@@ -505,11 +502,15 @@ pub struct ReplayStep {
     pub vehicles: Vec<VehicleState>,
     /// The observation (V * 7 floats, row-major).
     pub obs: Vec<f32>,
-    /// Our (paper) reward of the step (0 at step 0; highway-env's own reward differs).
+    /// Our (paper) reward of the step (0 at step 0; highway-env's own reward differs, so the
+    /// Python harness leaves this and the two safety fields out of its dumps).
+    #[serde(default)]
     pub reward: f32,
     pub terminated: bool,
     pub truncated: bool,
+    #[serde(default)]
     pub unsafe_event: bool,
+    #[serde(default)]
     pub hazard_margin: f32,
 }
 
@@ -523,7 +524,7 @@ pub struct Replay {
 impl Replay {
     /// Parse a replay dump (numbers exactly rounded).
     pub fn from_json_str(s: &str) -> Result<Self, EnvError> {
-        Ok(serde_json::from_value(exact_json::parse(s)?)?)
+        Ok(serde_json::from_str(s)?)
     }
 }
 

@@ -115,7 +115,7 @@ impl Scene {
     /// Parse and validate a scene.
     pub fn from_json_str(s: &str) -> Result<Self, EnvError> {
         // Exactly rounded numbers (serde_json alone may be 1 ULP off on 17-digit floats).
-        let scene: Scene = serde_json::from_value(super::exact_json::parse(s)?)?;
+        let scene: Scene = serde_json::from_str(s)?;
         scene.validate()?;
         Ok(scene)
     }

@@ -233,7 +233,7 @@ impl Veh {
         // clip_actions (mutates the stored action).
         if self.crashed {
             self.steering = 0.0;
-            self.acceleration = -1.0 * self.speed;
+            self.acceleration = -self.speed; // -1.0 * speed
         }
         if self.speed > MAX_SPEED {
             self.acceleration = py_min(self.acceleration, 1.0 * (MAX_SPEED - self.speed));
@@ -476,12 +476,7 @@ impl Sim {
         acc
     }
 
-    /// `IDMVehicle.acceleration(ego_vehicle, front_vehicle)` (0 without an ego vehicle).
-    #[cfg(test)]
-    pub fn acceleration(&self, delta: f64, ego: Option<usize>, front: Option<usize>) -> f64 {
-        let Some(e) = ego else { return 0.0 };
-        self.acceleration_from(self.free_acceleration(delta, e), e, front)
-    }
+
 
     /// `ControlledVehicle.steering_control(target_lane_index)`.
     #[inline]
@@ -550,7 +545,8 @@ impl Sim {
             }
             return;
         }
-        // utils.do_every(LANE_CHANGE_DELAY, timer)
+        // utils.do_every(LANE_CHANGE_DELAY, timer) is `LANE_CHANGE_DELAY < timer`.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(LANE_CHANGE_DELAY < me.timer) {
             return;
         }
@@ -607,7 +603,9 @@ impl Sim {
         let jerk = self_pred_a - self_a
             + POLITENESS
                 * (new_following_pred_a - new_following_a + old_following_pred_a - old_following_a);
-        !(jerk < LANE_CHANGE_MIN_ACC_GAIN)
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
+        let accept = !(jerk < LANE_CHANGE_MIN_ACC_GAIN);
+        accept
     }
 
     /// The pairwise loop of `Road.step`: `vehicles[i].handle_collisions(vehicles[j], dt)` for

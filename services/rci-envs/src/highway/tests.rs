@@ -471,7 +471,7 @@ fn parity_gen_rust_scenes() {
     };
     let dir = std::path::PathBuf::from(dir);
     let mut rng = ChaCha8Rng::seed_from_u64(99);
-    let mut write = |name: String, s: &Scene, rng: &mut ChaCha8Rng| {
+    let write = |name: String, s: &Scene, rng: &mut ChaCha8Rng| {
         std::fs::write(dir.join(format!("{name}_random.scene.json")), s.to_json_string().unwrap()).unwrap();
         std::fs::write(dir.join(format!("{name}_const.scene.json")), s.to_json_string().unwrap()).unwrap();
         let acts = random_actions(rng.random(), 40);
