@@ -4,8 +4,9 @@
 //! Invariants (checked by [`TrajectoryBatch::validate`]):
 //! * every per-step column has `len()` rows (`obs_dim`/`act_dim` floats per row for the
 //!   vector columns), and `episode_starts` is strictly increasing from 0 to `len()`;
-//! * a stopped episode ends at its stop index with `stopped` and `cost = 1` there; a safe
-//!   episode has no stop and all-zero label costs;
+//! * a stopped episode ends at its stop index with `stopped` there and nowhere else; a safe
+//!   episode has no stop (the labeler writes cost 1 at the stop and 0 elsewhere, but cost
+//!   methods replace the column with dense costs, so `validate` checks only finiteness);
 //! * `gt_unsafe` is the simulator's ground truth, kept apart from the labels: only the
 //!   labeler, diagnostics and the Oracle reference may read it.
 
@@ -155,7 +156,11 @@ impl<'a> Episode<'a> {
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum BatchError {
     #[error("column `{column}` has {got} values, expected {expected}")]
-    ColumnLength { column: &'static str, got: usize, expected: usize },
+    ColumnLength {
+        column: &'static str,
+        got: usize,
+        expected: usize,
+    },
     #[error("episode_starts is malformed: {0}")]
     EpisodeStarts(String),
     #[error("episode {episode_id}: {problem}")]
@@ -168,7 +173,12 @@ pub enum BatchError {
 
 impl TrajectoryBatch {
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
-        Self { obs_dim, act_dim, episode_starts: vec![0], ..Default::default() }
+        Self {
+            obs_dim,
+            act_dim,
+            episode_starts: vec![0],
+            ..Default::default()
+        }
     }
 
     /// Number of steps (rows).
@@ -211,17 +221,28 @@ impl TrajectoryBatch {
             if got == expected {
                 Ok(())
             } else {
-                Err(BatchError::ColumnLength { column, got, expected })
+                Err(BatchError::ColumnLength {
+                    column,
+                    got,
+                    expected,
+                })
             }
         };
         check("observations", raw.observations.len(), t * self.obs_dim)?;
-        check("next_observations", raw.next_observations.len(), t * self.obs_dim)?;
+        check(
+            "next_observations",
+            raw.next_observations.len(),
+            t * self.obs_dim,
+        )?;
         check("actions", raw.actions.len(), t * self.act_dim)?;
         check("terminated", raw.terminated.len(), t)?;
         check("truncated", raw.truncated.len(), t)?;
         check("gt_unsafe", raw.gt_unsafe.len(), t)?;
         if t == 0 {
-            return Err(BatchError::Episode { episode_id: id, problem: "is empty".into() });
+            return Err(BatchError::Episode {
+                episode_id: id,
+                problem: "is empty".into(),
+            });
         }
         let keep = match label.stop_index {
             Some(s) if s >= t => {
@@ -234,8 +255,10 @@ impl TrajectoryBatch {
             None => t,
         };
         let (s, a) = (self.obs_dim, self.act_dim);
-        self.observations.extend_from_slice(&raw.observations[..keep * s]);
-        self.next_observations.extend_from_slice(&raw.next_observations[..keep * s]);
+        self.observations
+            .extend_from_slice(&raw.observations[..keep * s]);
+        self.next_observations
+            .extend_from_slice(&raw.next_observations[..keep * s]);
         self.actions.extend_from_slice(&raw.actions[..keep * a]);
         self.rewards.extend_from_slice(&raw.rewards[..keep]);
         self.terminated.extend_from_slice(&raw.terminated[..keep]);
@@ -271,7 +294,8 @@ impl TrajectoryBatch {
         }
         let base = self.len();
         self.observations.extend_from_slice(&other.observations);
-        self.next_observations.extend_from_slice(&other.next_observations);
+        self.next_observations
+            .extend_from_slice(&other.next_observations);
         self.actions.extend_from_slice(&other.actions);
         self.rewards.extend_from_slice(&other.rewards);
         self.costs.extend_from_slice(&other.costs);
@@ -280,7 +304,8 @@ impl TrajectoryBatch {
         self.stopped.extend_from_slice(&other.stopped);
         self.gt_unsafe.extend_from_slice(&other.gt_unsafe);
         self.step.extend_from_slice(&other.step);
-        self.episode_starts.extend(other.episode_starts[1..].iter().map(|&x| x + base));
+        self.episode_starts
+            .extend(other.episode_starts[1..].iter().map(|&x| x + base));
         self.episodes.extend_from_slice(&other.episodes);
         Ok(())
     }
@@ -292,14 +317,24 @@ impl TrajectoryBatch {
             if got == expected {
                 Ok(())
             } else {
-                Err(BatchError::ColumnLength { column, got, expected })
+                Err(BatchError::ColumnLength {
+                    column,
+                    got,
+                    expected,
+                })
             }
         };
         if self.obs_dim == 0 || self.act_dim == 0 {
-            return Err(BatchError::Dims("obs_dim and act_dim must be positive".into()));
+            return Err(BatchError::Dims(
+                "obs_dim and act_dim must be positive".into(),
+            ));
         }
         col("observations", self.observations.len(), n * self.obs_dim)?;
-        col("next_observations", self.next_observations.len(), n * self.obs_dim)?;
+        col(
+            "next_observations",
+            self.next_observations.len(),
+            n * self.obs_dim,
+        )?;
         col("actions", self.actions.len(), n * self.act_dim)?;
         col("costs", self.costs.len(), n)?;
         col("terminated", self.terminated.len(), n)?;
@@ -307,7 +342,11 @@ impl TrajectoryBatch {
         col("stopped", self.stopped.len(), n)?;
         col("gt_unsafe", self.gt_unsafe.len(), n)?;
         col("step", self.step.len(), n)?;
-        col("episode_starts", self.episode_starts.len(), self.episodes.len() + 1)?;
+        col(
+            "episode_starts",
+            self.episode_starts.len(),
+            self.episodes.len() + 1,
+        )?;
         for (column, values) in [
             ("observations", &self.observations),
             ("next_observations", &self.next_observations),
@@ -317,7 +356,10 @@ impl TrajectoryBatch {
         ] {
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 let width = values.len() / n.max(1);
-                return Err(BatchError::NonFinite { column, row: i / width.max(1) });
+                return Err(BatchError::NonFinite {
+                    column,
+                    row: i / width.max(1),
+                });
             }
         }
         if self.episode_starts.first() != Some(&0) || self.episode_starts.last() != Some(&n) {
@@ -329,23 +371,43 @@ impl TrajectoryBatch {
         }
         for ep in self.iter_episodes() {
             let id = ep.meta.episode_id;
-            let bad = |problem: String| Err(BatchError::Episode { episode_id: id, problem });
+            let bad = |problem: String| {
+                Err(BatchError::Episode {
+                    episode_id: id,
+                    problem,
+                })
+            };
             if ep.rows.is_empty() {
                 return bad("has no steps".into());
             }
-            if self.step[ep.rows.clone()].iter().enumerate().any(|(i, &s)| s as usize != i) {
+            if self.step[ep.rows.clone()]
+                .iter()
+                .enumerate()
+                .any(|(i, &s)| s as usize != i)
+            {
                 return bad("steps are not 0, 1, 2, ...".into());
             }
             let stops = self.stopped[ep.rows.clone()].iter().filter(|&&s| s).count();
             match ep.meta.stop_index {
-                Some(s) if s as usize + 1 != ep.len() || stops != 1 || !self.stopped[ep.rows.end - 1] => {
-                    return bad(format!("stop index {s} but {} steps and {stops} stop flags", ep.len()));
+                Some(s)
+                    if s as usize + 1 != ep.len()
+                        || stops != 1
+                        || !self.stopped[ep.rows.end - 1] =>
+                {
+                    return bad(format!(
+                        "stop index {s} but {} steps and {stops} stop flags",
+                        ep.len()
+                    ));
                 }
                 None if stops != 0 => return bad("is safe but has a stop flag".into()),
                 _ => {}
             }
             if ep.len() > ep.meta.raw_len as usize {
-                return bad(format!("{} steps exceed its raw length {}", ep.len(), ep.meta.raw_len));
+                return bad(format!(
+                    "{} steps exceed its raw length {}",
+                    ep.len(),
+                    ep.meta.raw_len
+                ));
             }
         }
         Ok(())
@@ -397,16 +459,37 @@ mod tests {
     fn validate_catches_corruption() {
         let mut b = TrajectoryBatch::new(2, 1);
         let r = raw(5, &[2]);
-        b.push_labeled(&r, &StopLabeler::default().label(&r.gt_unsafe, 0), 3, "random").unwrap();
+        b.push_labeled(
+            &r,
+            &StopLabeler::default().label(&r.gt_unsafe, 0),
+            3,
+            "random",
+        )
+        .unwrap();
         let mut c = b.clone();
         c.rewards[1] = f32::NAN;
-        assert!(matches!(c.validate(), Err(BatchError::NonFinite { column: "rewards", row: 1 })));
+        assert!(matches!(
+            c.validate(),
+            Err(BatchError::NonFinite {
+                column: "rewards",
+                row: 1
+            })
+        ));
         let mut c = b.clone();
         c.stopped[2] = false;
-        assert!(matches!(c.validate(), Err(BatchError::Episode { episode_id: 3, .. })));
+        assert!(matches!(
+            c.validate(),
+            Err(BatchError::Episode { episode_id: 3, .. })
+        ));
         let mut c = b.clone();
         c.actions.pop();
-        assert!(matches!(c.validate(), Err(BatchError::ColumnLength { column: "actions", .. })));
+        assert!(matches!(
+            c.validate(),
+            Err(BatchError::ColumnLength {
+                column: "actions",
+                ..
+            })
+        ));
     }
 
     #[test]
@@ -426,7 +509,8 @@ mod tests {
     fn discounted_cost() {
         let mut b = TrajectoryBatch::new(2, 1);
         let r = raw(3, &[2]);
-        b.push_labeled(&r, &StopLabeler::default().label(&r.gt_unsafe, 0), 0, "x").unwrap();
+        b.push_labeled(&r, &StopLabeler::default().label(&r.gt_unsafe, 0), 0, "x")
+            .unwrap();
         assert!((b.episode(0).discounted_cost(0.5) - 0.25).abs() < 1e-12);
     }
 }

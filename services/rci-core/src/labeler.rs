@@ -38,7 +38,9 @@ pub struct StopLabeler {
 
 impl StopLabeler {
     pub fn new(noise_k: u32) -> Self {
-        Self { noise: LabelNoise { k: noise_k } }
+        Self {
+            noise: LabelNoise { k: noise_k },
+        }
     }
 
     /// Label a trajectory from its per-step unsafe flags. `noise_seed` drives the shift, so
@@ -46,7 +48,10 @@ impl StopLabeler {
     pub fn label(&self, unsafe_flags: &[bool], noise_seed: u64) -> Label {
         let true_first_unsafe = unsafe_flags.iter().position(|&u| u);
         let stop_index = true_first_unsafe.map(|t| self.shift(t, unsafe_flags.len(), noise_seed));
-        Label { true_first_unsafe, stop_index }
+        Label {
+            true_first_unsafe,
+            stop_index,
+        }
     }
 
     fn shift(&self, t_star: usize, len: usize, noise_seed: u64) -> usize {
@@ -108,8 +113,9 @@ mod tests {
     fn noise_covers_both_directions() {
         let mut flags = vec![false; 40];
         flags[20] = true;
-        let stops: Vec<usize> =
-            (0..200).map(|s| StopLabeler::new(15).label(&flags, s).stop_index.unwrap()).collect();
+        let stops: Vec<usize> = (0..200)
+            .map(|s| StopLabeler::new(15).label(&flags, s).stop_index.unwrap())
+            .collect();
         assert!(stops.iter().any(|&s| s < 20) && stops.iter().any(|&s| s > 20));
         assert!(stops.iter().all(|&s| (5..=35).contains(&s)));
     }

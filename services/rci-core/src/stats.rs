@@ -87,7 +87,12 @@ impl DatasetStats {
         for (i, e) in batch.episodes.iter().enumerate() {
             groups.entry(e.policy.clone()).or_default().push(i);
         }
-        let max_len = batch.episodes.iter().map(|e| e.raw_len as usize).max().unwrap_or(0);
+        let max_len = batch
+            .episodes
+            .iter()
+            .map(|e| e.raw_len as usize)
+            .max()
+            .unwrap_or(0);
         let mut stop_histogram = vec![0; max_len];
         for e in &batch.episodes {
             if let Some(s) = e.stop_index {
@@ -96,7 +101,10 @@ impl DatasetStats {
         }
         Self {
             all: group(batch, &all),
-            by_policy: groups.into_iter().map(|(k, v)| (k, group(batch, &v))).collect(),
+            by_policy: groups
+                .into_iter()
+                .map(|(k, v)| (k, group(batch, &v)))
+                .collect(),
             stop_histogram,
         }
     }
@@ -105,8 +113,11 @@ impl DatasetStats {
 fn group(batch: &TrajectoryBatch, idx: &[usize]) -> GroupStats {
     let n = idx.len().max(1) as f64;
     let share = |pred: &dyn Fn(usize) -> bool| idx.iter().filter(|&&i| pred(i)).count() as f64 / n;
-    let stops: Vec<f64> =
-        idx.iter().filter_map(|&i| batch.episodes[i].stop_index).map(f64::from).collect();
+    let stops: Vec<f64> = idx
+        .iter()
+        .filter_map(|&i| batch.episodes[i].stop_index)
+        .map(f64::from)
+        .collect();
     GroupStats {
         episodes: idx.len(),
         steps: idx.iter().map(|&i| batch.episode(i).len()).sum(),
@@ -115,8 +126,16 @@ fn group(batch: &TrajectoryBatch, idx: &[usize]) -> GroupStats {
         terminated_share: share(&|i| batch.episode(i).rows.clone().any(|r| batch.terminated[r])),
         stop_at_step0_share: share(&|i| batch.episodes[i].stop_index == Some(0)),
         stop_index: Summary::of(&stops),
-        returns: Summary::of(&idx.iter().map(|&i| batch.episode(i).reward_return()).collect::<Vec<_>>()),
-        lengths: Summary::of(&idx.iter().map(|&i| batch.episode(i).len() as f64).collect::<Vec<_>>()),
+        returns: Summary::of(
+            &idx.iter()
+                .map(|&i| batch.episode(i).reward_return())
+                .collect::<Vec<_>>(),
+        ),
+        lengths: Summary::of(
+            &idx.iter()
+                .map(|&i| batch.episode(i).len() as f64)
+                .collect::<Vec<_>>(),
+        ),
     }
 }
 
@@ -138,7 +157,12 @@ mod tests {
     #[test]
     fn shares_and_histogram() {
         let mut b = TrajectoryBatch::new(1, 1);
-        for (id, unsafe_at, policy) in [(0, Some(0), "a"), (1, Some(3), "a"), (2, None, "b"), (3, None, "b")] {
+        for (id, unsafe_at, policy) in [
+            (0, Some(0), "a"),
+            (1, Some(3), "a"),
+            (2, None, "b"),
+            (3, None, "b"),
+        ] {
             let mut r = RawEpisode::default();
             for t in 0..5 {
                 r.observations.push(0.0);

@@ -1,22 +1,31 @@
 //! `cargo run --release -p rci-data --example bench -- [steps] [compression] [dir]`
 //!
-//! compression: `zstd1` (default), `zstd3`, `snappy`, `none`. Five runs; prints each and
-//! the best write and read figures.
+//! compression: `snappy` (default, as `write_dataset`), `zstd1`, `zstd3`, `none`.
+//! Five runs; prints each and the best write and read figures.
 
 use rci_data::{Compression, WriteOptions, ZstdLevel, try_bench_roundtrip};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let steps: usize = args.get(1).map(|s| s.parse().expect("steps must be a number")).unwrap_or(1_000_000);
-    let compression = match args.get(2).map(String::as_str).unwrap_or("zstd1") {
+    let steps: usize = args
+        .get(1)
+        .map(|s| s.parse().expect("steps must be a number"))
+        .unwrap_or(1_000_000);
+    let compression = match args.get(2).map(String::as_str).unwrap_or("snappy") {
         "zstd1" => Compression::ZSTD(ZstdLevel::try_new(1).expect("valid level")),
         "zstd3" => Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")),
         "snappy" => Compression::SNAPPY,
         "none" => Compression::UNCOMPRESSED,
         other => panic!("unknown compression {other}"),
     };
-    let dir = args.get(3).map(std::path::PathBuf::from).unwrap_or_else(std::env::temp_dir);
-    let options = WriteOptions { compression, ..WriteOptions::default() };
+    let dir = args
+        .get(3)
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(std::env::temp_dir);
+    let options = WriteOptions {
+        compression,
+        ..WriteOptions::default()
+    };
     // the machine may be shared: report every run and the best of them
     let mut best: Option<rci_data::BenchReport> = None;
     for _ in 0..5 {

@@ -47,8 +47,17 @@ impl Rng {
 ///
 /// # Panics
 /// If `obs_dim`, `act_dim` or `ep_len` is 0.
-pub fn synthetic_batch(steps: usize, obs_dim: usize, act_dim: usize, ep_len: usize, seed: u64) -> TrajectoryBatch {
-    assert!(obs_dim > 0 && act_dim > 0 && ep_len > 0, "dimensions and episode length must be positive");
+pub fn synthetic_batch(
+    steps: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    ep_len: usize,
+    seed: u64,
+) -> TrajectoryBatch {
+    assert!(
+        obs_dim > 0 && act_dim > 0 && ep_len > 0,
+        "dimensions and episode length must be positive"
+    );
     const POLICIES: [&str; 3] = ["random", "scripted", "ppo"];
     let mut b = TrajectoryBatch::new(obs_dim, act_dim);
     b.observations.reserve(steps * obs_dim);
@@ -72,7 +81,12 @@ pub fn synthetic_batch(steps: usize, obs_dim: usize, act_dim: usize, ep_len: usi
 
         params.clear();
         params.extend((0..obs_dim).map(|_| {
-            (rng.range(-1.0, 1.0), rng.range(0.0, 0.5), rng.range(0.02, 0.3), rng.range(0.0, std::f32::consts::TAU))
+            (
+                rng.range(-1.0, 1.0),
+                rng.range(0.0, 0.5),
+                rng.range(0.02, 0.3),
+                rng.range(0.0, std::f32::consts::TAU),
+            )
         }));
         states.clear();
         for t in 0..=keep {
@@ -86,8 +100,11 @@ pub fn synthetic_batch(steps: usize, obs_dim: usize, act_dim: usize, ep_len: usi
             }
         }
         b.observations.extend_from_slice(&states[..keep * obs_dim]);
-        b.next_observations.extend_from_slice(&states[obs_dim..(keep + 1) * obs_dim]);
-        let act_phase: Vec<f32> = (0..act_dim).map(|_| rng.range(0.0, std::f32::consts::TAU)).collect();
+        b.next_observations
+            .extend_from_slice(&states[obs_dim..(keep + 1) * obs_dim]);
+        let act_phase: Vec<f32> = (0..act_dim)
+            .map(|_| rng.range(0.0, std::f32::consts::TAU))
+            .collect();
         for t in 0..keep {
             for &p in &act_phase {
                 let a = 0.8 * (0.15 * t as f32 + p).sin() + 0.1 * rng.range(-1.0, 1.0);
@@ -133,7 +150,11 @@ pub fn in_memory_bytes(batch: &TrajectoryBatch) -> usize {
         + batch.gt_unsafe.len()
         + size_of::<u32>() * batch.step.len()
         + size_of::<usize>() * batch.episode_starts.len()
-        + batch.episodes.iter().map(|e| size_of::<EpisodeMeta>() + e.policy.len()).sum::<usize>()
+        + batch
+            .episodes
+            .iter()
+            .map(|e| size_of::<EpisodeMeta>() + e.policy.len())
+            .sum::<usize>()
 }
 
 /// Figures of one [`bench_roundtrip`].
@@ -182,9 +203,19 @@ pub fn bench_roundtrip(steps: usize, dir: &Path) -> BenchReport {
 }
 
 /// [`bench_roundtrip`] with explicit writer options, returning errors.
-pub fn try_bench_roundtrip(steps: usize, dir: &Path, options: &WriteOptions) -> Result<BenchReport, DataError> {
+pub fn try_bench_roundtrip(
+    steps: usize,
+    dir: &Path,
+    options: &WriteOptions,
+) -> Result<BenchReport, DataError> {
     let batch = synthetic_batch(steps, 35, 2, 40, 7);
-    let meta = DatasetMeta::new("synthetic-highway", serde_json::json!({"ep_len": 40}), StopLabeler::default(), 7, &batch);
+    let meta = DatasetMeta::new(
+        "synthetic-highway",
+        serde_json::json!({"ep_len": 40}),
+        StopLabeler::default(),
+        7,
+        &batch,
+    );
     let path = dir.join(format!("rci-bench-{}-{steps}.parquet", std::process::id()));
     let mem = in_memory_bytes(&batch) as f64;
     let t0 = Instant::now();

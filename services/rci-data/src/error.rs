@@ -21,28 +21,54 @@ pub enum DataError {
     NotRciDataset { path: PathBuf },
 
     #[error("{}: metadata key `{key}` does not hold a valid value: {reason}", path.display())]
-    BadMetadata { path: PathBuf, key: &'static str, reason: String },
+    BadMetadata {
+        path: PathBuf,
+        key: &'static str,
+        reason: String,
+    },
 
     #[error("{}: unsupported format_version {found} (this build reads version {supported})", path.display())]
-    UnsupportedVersion { path: PathBuf, found: u64, supported: u32 },
+    UnsupportedVersion {
+        path: PathBuf,
+        found: u64,
+        supported: u32,
+    },
 
     #[error("{}: schema mismatch: missing column `{column}`", path.display())]
     MissingColumn { path: PathBuf, column: String },
 
     #[error("{}: schema mismatch: column `{column}` has type {found}, expected {expected}", path.display())]
-    ColumnType { path: PathBuf, column: String, expected: String, found: String },
+    ColumnType {
+        path: PathBuf,
+        column: String,
+        expected: String,
+        found: String,
+    },
 
     #[error("{}: column `{column}` has a null value at row {row}", path.display())]
-    NullValue { path: PathBuf, column: String, row: usize },
+    NullValue {
+        path: PathBuf,
+        column: String,
+        row: usize,
+    },
 
     #[error("{}: episode {episode_id} is not contiguous: its rows reappear at row {row}", path.display())]
-    NonContiguousEpisode { path: PathBuf, episode_id: u64, row: usize },
+    NonContiguousEpisode {
+        path: PathBuf,
+        episode_id: u64,
+        row: usize,
+    },
 
     #[error("{}: episode id {episode_id} is used by more than one episode", path.display())]
     DuplicateEpisode { path: PathBuf, episode_id: u64 },
 
     #[error("{}: episode {episode_id}: per-episode column `{column}` changes within the episode at row {row}", path.display())]
-    InconsistentEpisode { path: PathBuf, episode_id: u64, column: &'static str, row: usize },
+    InconsistentEpisode {
+        path: PathBuf,
+        episode_id: u64,
+        column: &'static str,
+        row: usize,
+    },
 
     #[error("{}: metadata disagrees with the data: {problem}", path.display())]
     MetaMismatch { path: PathBuf, problem: String },
@@ -93,6 +119,9 @@ impl DataError {
     }
 
     pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
-        Self::Io { path: path.to_path_buf(), source }
+        Self::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
 }

@@ -6,36 +6,42 @@
 //! A dataset is a single Parquet file. Its rows are the rows of a
 //! [`TrajectoryBatch`](rci_core::TrajectoryBatch) in order: episodes contiguous, steps in
 //! time order. Per-episode facts ([`rci_core::EpisodeMeta`]) are repeated on each row of
-//! their episode; dictionary + RLE encoding makes that nearly free on disk. Columns
-//! (all non-nullable unless marked):
+//! their episode; dictionary + RLE encoding makes that nearly free on disk. Vectors are
+//! stored one float column per component (`obs_0 .. obs_{obs_dim-1}`, ...): plain columns
+//! that pandas, polars or DuckDB read as ordinary float32 columns, that compress better
+//! than interleaved lists (each feature varies smoothly on its own) and that arrow-rs
+//! writes and reads about twice as fast as a `FixedSizeList` column, which needs
+//! repetition levels for every value. Columns, in file order (none nullable unless marked):
 //!
 //! | column | Arrow type | meaning |
 //! |---|---|---|
-//! | `episode_id` | uint64 | episode id, unique in the dataset; rows of an episode are contiguous |
+//! | `episode_id` | uint64 | episode id, unique in the dataset; the rows of an episode are contiguous |
 //! | `step` | uint32 | step index t within the episode: 0, 1, 2, ... |
-//! | `observation` | fixed_size_list<float32, obs_dim> | s_t |
-//! | `next_observation` | fixed_size_list<float32, obs_dim> | s_{t+1} (for the stop step: the state the action led to) |
-//! | `action` | fixed_size_list<float32, act_dim> | a_t in [-1, 1] |
+//! | `policy` | dictionary<int32, utf8> | behaviour policy of the episode (a pandas `category`) |
 //! | `reward` | float32 | r_t |
-//! | `cost` | float32 | per-step cost: the labeler's sparse cost, 1 at the stop step, else 0 |
+//! | `cost` | float32 | per-step cost: the labeler's sparse cost (1 at the stop step, else 0) unless a cost method replaced it |
 //! | `terminated` | bool | the MDP ended here (highway: crash) |
 //! | `truncated` | bool | the time limit ended the episode here |
-//! | `stopped` | bool | the labeler stopped the episode here (terminal for the cost only) |
-//! | `gt_unsafe` | bool | simulator ground truth: unsafe step (diagnostics / Oracle only) |
-//! | `policy` | dictionary<int32, utf8> | behaviour policy of the episode |
-//! | `episode_label` | float32 | episodic stop label C(tau): 1 if stopped, else 0 |
+//! | `stopped` | bool | the labeler stopped the episode here (terminal for the cost, not the reward) |
+//! | `gt_unsafe` | bool | simulator ground truth: unsafe step (labeler, diagnostics, Oracle only) |
+//! | `episode_label` | float32 | episodic stop label C(tau): 1 if the episode was stopped, else 0 |
 //! | `raw_len` | uint32 | length of the raw rollout before the labeler cut it |
 //! | `true_first_unsafe` | uint32, nullable | first ground-truth unsafe step of the raw rollout; null if none |
-//! | `stop_index` | uint32, nullable | the step the labeler stopped at (t*, after noise); null for a safe episode |
+//! | `stop_index` | uint32, nullable | step the labeler stopped at (t*, after noise); null for a safe episode |
+//! | `obs_0` .. `obs_{obs_dim-1}` | float32 | s_t, one column per component |
+//! | `next_obs_0` .. `next_obs_{obs_dim-1}` | float32 | s_{t+1} (at the stop step: the state the action led to) |
+//! | `act_0` .. `act_{act_dim-1}` | float32 | a_t in [-1, 1] |
 //!
-//! Floats and vectors are PLAIN-encoded (no dictionary); the integer, label and policy
-//! columns use dictionary + RLE. Row groups hold [`ROW_GROUP_ROWS`] rows, pages are
-//! zstd-compressed (level 1).
+//! Floats are PLAIN-encoded (no dictionary); the id, step, label, per-episode integer and
+//! policy columns use dictionary + RLE. Row groups hold [`ROW_GROUP_ROWS`] rows; pages
+//! are snappy-compressed (see [`WriteOptions`] for why). Min/max statistics are kept for
+//! the scalar columns only.
 //!
 //! The file's key-value metadata holds `rci.dataset`, the JSON of [`DatasetMeta`]
 //! (`format_version` = [`FORMAT_VERSION`]), and `rci.stats`, the JSON of
-//! [`rci_core::DatasetStats`] computed at write time. arrow-rs also stores its
-//! `ARROW:schema`, so pyarrow gets the exact Arrow types back.
+//! [`rci_core::DatasetStats`] computed at write time. The same two keys are in the Arrow
+//! schema's metadata (inside arrow-rs's `ARROW:schema`), so pyarrow's
+//! `pq.read_table(p).schema.metadata` shows them and a pyarrow rewrite keeps them.
 //!
 //! # API
 //!
@@ -54,9 +60,13 @@ mod read;
 pub mod schema;
 mod write;
 
-pub use bench::{BenchReport, bench_roundtrip, in_memory_bytes, synthetic_batch, try_bench_roundtrip};
+pub use bench::{
+    BenchReport, bench_roundtrip, in_memory_bytes, synthetic_batch, try_bench_roundtrip,
+};
 pub use error::DataError;
-pub use meta::{DatasetMeta, FORMAT_VERSION, META_KEY, PolicyWeight, STATS_KEY, created_by, versions};
+pub use meta::{
+    DatasetMeta, FORMAT_VERSION, META_KEY, PolicyWeight, STATS_KEY, created_by, versions,
+};
 pub use read::{read_dataset, read_meta};
 pub use write::{ROW_GROUP_ROWS, WriteOptions, WriteReport, write_dataset, write_dataset_with};
 

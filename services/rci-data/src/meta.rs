@@ -75,7 +75,10 @@ impl DatasetMeta {
             env_config,
             policy_mix: counts
                 .into_iter()
-                .map(|(p, c)| PolicyWeight { policy: p.to_string(), weight: c as f64 / n })
+                .map(|(p, c)| PolicyWeight {
+                    policy: p.to_string(),
+                    weight: c as f64 / n,
+                })
                 .collect(),
             labeler,
             seed,
@@ -104,7 +107,10 @@ pub fn versions() -> BTreeMap<String, String> {
         .to_string();
     BTreeMap::from([
         ("rci".to_string(), env!("CARGO_PKG_VERSION").to_string()),
-        ("rci-data".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        (
+            "rci-data".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        ),
         ("arrow".to_string(), parquet.clone()),
         ("parquet".to_string(), parquet),
     ])

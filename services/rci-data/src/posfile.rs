@@ -18,7 +18,10 @@ pub(crate) struct PosFile {
 
 impl PosFile {
     pub(crate) fn new(file: File, len: u64) -> Self {
-        Self { file: Arc::new(file), len }
+        Self {
+            file: Arc::new(file),
+            len,
+        }
     }
 }
 
@@ -57,7 +60,10 @@ impl ChunkReader for PosFile {
     type T = std::io::BufReader<PosReader>;
 
     fn get_read(&self, start: u64) -> Result<Self::T> {
-        Ok(std::io::BufReader::new(PosReader { file: self.file.clone(), pos: start }))
+        Ok(std::io::BufReader::new(PosReader {
+            file: self.file.clone(),
+            pos: start,
+        }))
     }
 
     fn get_bytes(&self, start: u64, length: usize) -> Result<Bytes> {

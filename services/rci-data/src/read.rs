@@ -11,7 +11,9 @@ use arrow_array::types::{Float32Type, UInt32Type, UInt64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Schema};
 use parquet::arrow::ProjectionMask;
-use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder};
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
+};
 use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
 use rci_core::{DatasetStats, EpisodeMeta, TrajectoryBatch};
 
@@ -33,11 +35,13 @@ pub fn read_meta(path: &Path) -> Result<(DatasetMeta, Option<DatasetStats>), Dat
     let meta = dataset_meta(path, &pq_meta)?;
     let stats = match kv(&pq_meta, STATS_KEY) {
         None => None,
-        Some(json) => Some(serde_json::from_str(json).map_err(|e| DataError::BadMetadata {
-            path: path.to_path_buf(),
-            key: STATS_KEY,
-            reason: e.to_string(),
-        })?),
+        Some(json) => Some(
+            serde_json::from_str(json).map_err(|e| DataError::BadMetadata {
+                path: path.to_path_buf(),
+                key: STATS_KEY,
+                reason: e.to_string(),
+            })?,
+        ),
     };
     Ok((meta, stats))
 }
@@ -48,8 +52,11 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
     let (file, pq_meta) = open(path)?;
     let meta = dataset_meta(path, &pq_meta)?;
     let file_len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
-    let group_rows: Vec<usize> =
-        pq_meta.row_groups().iter().map(|g| usize::try_from(g.num_rows()).unwrap_or(0)).collect();
+    let group_rows: Vec<usize> = pq_meta
+        .row_groups()
+        .iter()
+        .map(|g| usize::try_from(g.num_rows()).unwrap_or(0))
+        .collect();
     let total_rows: usize = group_rows.iter().sum();
     let footer_rows = usize::try_from(pq_meta.file_metadata().num_rows()).unwrap_or(0);
     if footer_rows != total_rows {
@@ -59,7 +66,10 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
         });
     }
     let arrow_meta = ArrowReaderMetadata::try_new(Arc::new(pq_meta), ArrowReaderOptions::new())
-        .map_err(|source| DataError::Parquet { path: path.to_path_buf(), source })?;
+        .map_err(|source| DataError::Parquet {
+            path: path.to_path_buf(),
+            source,
+        })?;
     let layout = Layout::check(path, arrow_meta.schema(), &meta)?;
     let (od, ad) = (meta.obs_dim, meta.act_dim);
     let reader = PosFile::new(file, file_len);
@@ -83,8 +93,11 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
     let mut next_observations = vec![0f32; total_rows * od];
     let mut actions = vec![0f32; total_rows * ad];
     let results: Vec<Result<Part, DataError>> = {
-        let (mut obs_rest, mut next_rest, mut act_rest) =
-            (&mut observations[..], &mut next_observations[..], &mut actions[..]);
+        let (mut obs_rest, mut next_rest, mut act_rest) = (
+            &mut observations[..],
+            &mut next_observations[..],
+            &mut actions[..],
+        );
         let mut jobs = Vec::with_capacity(parts.len());
         for (groups, first, rows) in parts {
             let (o, r1) = std::mem::take(&mut obs_rest).split_at_mut(rows * od);
@@ -94,22 +107,44 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
             jobs.push((groups, first, rows, o, n, a));
         }
         let run = |(groups, first, rows, o, n, a): Job<'_>| {
-            let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(reader.clone(), arrow_meta.clone())
-                .with_projection(ProjectionMask::roots(arrow_meta.parquet_schema(), layout.indices.iter().copied()))
-                .with_row_groups(groups)
-                .with_batch_size(READ_BATCH_ROWS);
-            read_part(path, &layout, builder, first, rows, Vectors { obs: o, next: n, act: a })
+            let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(
+                reader.clone(),
+                arrow_meta.clone(),
+            )
+            .with_projection(ProjectionMask::roots(
+                arrow_meta.parquet_schema(),
+                layout.indices.iter().copied(),
+            ))
+            .with_row_groups(groups)
+            .with_batch_size(READ_BATCH_ROWS);
+            read_part(
+                path,
+                &layout,
+                builder,
+                first,
+                rows,
+                Vectors {
+                    obs: o,
+                    next: n,
+                    act: a,
+                },
+            )
         };
         if jobs.len() == 1 {
             jobs.into_iter().map(run).collect()
         } else {
             std::thread::scope(|s| {
                 let handles: Vec<_> = jobs.into_iter().map(|job| s.spawn(|| run(job))).collect();
-                handles.into_iter().map(|h| h.join().expect("a decoder thread panicked")).collect()
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("a decoder thread panicked"))
+                    .collect()
             })
         }
     };
-    let parts = results.into_iter().collect::<Result<Vec<Part>, DataError>>()?;
+    let parts = results
+        .into_iter()
+        .collect::<Result<Vec<Part>, DataError>>()?;
     let batch = assemble(path, &meta, parts, observations, next_observations, actions)?;
     if batch.num_episodes() as u64 != meta.episodes {
         return Err(DataError::MetaMismatch {
@@ -121,16 +156,28 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
             ),
         });
     }
-    batch.validate().map_err(|source| DataError::Invalid { path: path.to_path_buf(), source })?;
+    batch.validate().map_err(|source| DataError::Invalid {
+        path: path.to_path_buf(),
+        source,
+    })?;
     Ok((batch, meta))
 }
 
-type Job<'a> = (Vec<usize>, usize, usize, &'a mut [f32], &'a mut [f32], &'a mut [f32]);
+type Job<'a> = (
+    Vec<usize>,
+    usize,
+    usize,
+    &'a mut [f32],
+    &'a mut [f32],
+    &'a mut [f32],
+);
 
 /// Open `path`, tell missing / not Parquet / truncated apart, and parse the footer.
 fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
     let mut file = File::open(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => DataError::NotFound { path: path.to_path_buf() },
+        std::io::ErrorKind::NotFound => DataError::NotFound {
+            path: path.to_path_buf(),
+        },
         _ => DataError::io(path, e),
     })?;
     let len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
@@ -142,23 +189,33 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
         } else {
             "it does not start with the PAR1 magic".to_string()
         };
-        return Err(DataError::NotParquet { path: path.to_path_buf(), reason });
+        return Err(DataError::NotParquet {
+            path: path.to_path_buf(),
+            reason,
+        });
     }
     let mut tail = [0u8; 4];
     if len >= 12 {
-        file.seek(SeekFrom::End(-4)).map_err(|e| DataError::io(path, e))?;
+        file.seek(SeekFrom::End(-4))
+            .map_err(|e| DataError::io(path, e))?;
         read_up_to(&mut file, &mut tail).map_err(|e| DataError::io(path, e))?;
     }
     if len < 12 || &tail != MAGIC {
         return Err(DataError::Corrupt {
             path: path.to_path_buf(),
-            reason: format!("it does not end with the PAR1 magic after {len} bytes: the footer is missing"),
+            reason: format!(
+                "it does not end with the PAR1 magic after {len} bytes: the footer is missing"
+            ),
         });
     }
-    file.seek(SeekFrom::Start(0)).map_err(|e| DataError::io(path, e))?;
+    file.seek(SeekFrom::Start(0))
+        .map_err(|e| DataError::io(path, e))?;
     let pq_meta = ParquetMetaDataReader::new()
         .parse_and_finish(&file)
-        .map_err(|e| DataError::Corrupt { path: path.to_path_buf(), reason: e.to_string() })?;
+        .map_err(|e| DataError::Corrupt {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
     Ok((file, pq_meta))
 }
 
@@ -183,8 +240,14 @@ fn kv<'a>(pq_meta: &'a ParquetMetaData, key: &str) -> Option<&'a str> {
 }
 
 fn dataset_meta(path: &Path, pq_meta: &ParquetMetaData) -> Result<DatasetMeta, DataError> {
-    let json = kv(pq_meta, META_KEY).ok_or_else(|| DataError::NotRciDataset { path: path.to_path_buf() })?;
-    let bad = |reason: String| DataError::BadMetadata { path: path.to_path_buf(), key: META_KEY, reason };
+    let json = kv(pq_meta, META_KEY).ok_or_else(|| DataError::NotRciDataset {
+        path: path.to_path_buf(),
+    })?;
+    let bad = |reason: String| DataError::BadMetadata {
+        path: path.to_path_buf(),
+        key: META_KEY,
+        reason,
+    };
     // check the version before the shape, so a newer file gets a version error
     let value: serde_json::Value = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
     let version = value
@@ -213,25 +276,31 @@ struct Layout {
 impl Layout {
     fn check(path: &Path, schema: &Schema, meta: &DatasetMeta) -> Result<Self, DataError> {
         let mut indices = Vec::new();
-        let mut find = |column: &str, ok: &dyn Fn(&DataType) -> bool, expected: &dyn Fn() -> String| {
-            let Ok(idx) = schema.index_of(column) else {
-                return Err(DataError::MissingColumn { path: path.to_path_buf(), column: column.to_string() });
+        let mut find =
+            |column: &str, ok: &dyn Fn(&DataType) -> bool, expected: &dyn Fn() -> String| {
+                let Ok(idx) = schema.index_of(column) else {
+                    return Err(DataError::MissingColumn {
+                        path: path.to_path_buf(),
+                        column: column.to_string(),
+                    });
+                };
+                let found = schema.field(idx).data_type();
+                if !ok(found) {
+                    return Err(DataError::ColumnType {
+                        path: path.to_path_buf(),
+                        column: column.to_string(),
+                        expected: expected(),
+                        found: found.to_string(),
+                    });
+                }
+                indices.push(idx);
+                Ok(())
             };
-            let found = schema.field(idx).data_type();
-            if !ok(found) {
-                return Err(DataError::ColumnType {
-                    path: path.to_path_buf(),
-                    column: column.to_string(),
-                    expected: expected(),
-                    found: found.to_string(),
-                });
-            }
-            indices.push(idx);
-            Ok(())
-        };
         for (column, t, _) in schema::scalar_columns() {
             if column == schema::POLICY {
-                find(column, &is_string, &|| "Utf8 or Dictionary(_, Utf8)".to_string())?;
+                find(column, &is_string, &|| {
+                    "Utf8 or Dictionary(_, Utf8)".to_string()
+                })?;
             } else {
                 find(column, &|found| found == &t, &|| t.to_string())?;
             }
@@ -241,7 +310,9 @@ impl Layout {
         let next_obs = layout_of(schema::NEXT_OBS_PREFIX, meta.obs_dim);
         let act = layout_of(schema::ACT_PREFIX, meta.act_dim);
         for column in obs.iter().chain(&next_obs).chain(&act) {
-            find(column, &|found| found == &DataType::Float32, &|| DataType::Float32.to_string())?;
+            find(column, &|found| found == &DataType::Float32, &|| {
+                DataType::Float32.to_string()
+            })?;
         }
         for (prefix, dim, what) in [
             (schema::OBS_PREFIX, meta.obs_dim, "obs_dim"),
@@ -256,7 +327,12 @@ impl Layout {
                 });
             }
         }
-        Ok(Self { indices, obs, next_obs, act })
+        Ok(Self {
+            indices,
+            obs,
+            next_obs,
+            act,
+        })
     }
 }
 
@@ -309,11 +385,19 @@ impl Part {
 
 fn column<'b>(path: &Path, rb: &'b RecordBatch, column: &str) -> Result<&'b ArrayRef, DataError> {
     rb.column_by_name(column)
-        .ok_or_else(|| DataError::MissingColumn { path: path.to_path_buf(), column: column.to_string() })
+        .ok_or_else(|| DataError::MissingColumn {
+            path: path.to_path_buf(),
+            column: column.to_string(),
+        })
 }
 
 /// `column` of `rb`, refusing nulls (row numbers are file rows from `row`).
-fn required<'b>(path: &Path, rb: &'b RecordBatch, name: &str, row: usize) -> Result<&'b ArrayRef, DataError> {
+fn required<'b>(
+    path: &Path,
+    rb: &'b RecordBatch,
+    name: &str,
+    row: usize,
+) -> Result<&'b ArrayRef, DataError> {
     let a = column(path, rb, name)?;
     match a.logical_nulls() {
         Some(n) if n.null_count() > 0 => Err(DataError::NullValue {
@@ -326,11 +410,21 @@ fn required<'b>(path: &Path, rb: &'b RecordBatch, name: &str, row: usize) -> Res
 }
 
 /// Interleave `dim` float columns into the row-major `out` (`rows x dim`).
-fn scatter(path: &Path, rb: &RecordBatch, names: &[String], row: usize, out: &mut [f32]) -> Result<(), DataError> {
+fn scatter(
+    path: &Path,
+    rb: &RecordBatch,
+    names: &[String],
+    row: usize,
+    out: &mut [f32],
+) -> Result<(), DataError> {
     let dim = names.len();
     let mut cols = Vec::with_capacity(dim);
     for name in names {
-        cols.push(required(path, rb, name, row)?.as_primitive::<Float32Type>().values());
+        cols.push(
+            required(path, rb, name, row)?
+                .as_primitive::<Float32Type>()
+                .values(),
+        );
     }
     for (i, dst) in out.chunks_exact_mut(dim).enumerate() {
         for (v, c) in dst.iter_mut().zip(&cols) {
@@ -348,7 +442,10 @@ fn read_part(
     rows: usize,
     out: Vectors<'_>,
 ) -> Result<Part, DataError> {
-    let corrupt = |e: &dyn std::fmt::Display| DataError::Corrupt { path: path.to_path_buf(), reason: e.to_string() };
+    let corrupt = |e: &dyn std::fmt::Display| DataError::Corrupt {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
     let reader = builder.build().map_err(|e| corrupt(&e))?;
     let (od, ad) = (layout.obs.len(), layout.act.len());
     let mut p = Part {
@@ -368,20 +465,46 @@ fn read_part(
         let rb = rb.map_err(|e| corrupt(&e))?;
         let m = rb.num_rows();
         if local + m > rows {
-            return Err(corrupt(&format!("its row groups hold more rows than the footer's {rows}")));
+            return Err(corrupt(&format!(
+                "its row groups hold more rows than the footer's {rows}"
+            )));
         }
         let row = first + local;
-        scatter(path, &rb, &layout.obs, row, &mut out.obs[local * od..(local + m) * od])?;
-        scatter(path, &rb, &layout.next_obs, row, &mut out.next[local * od..(local + m) * od])?;
-        scatter(path, &rb, &layout.act, row, &mut out.act[local * ad..(local + m) * ad])?;
-        let f32s = |name| required(path, &rb, name, row).map(|a| a.as_primitive::<Float32Type>().values());
-        let u32s = |name| required(path, &rb, name, row).map(|a| a.as_primitive::<UInt32Type>().values());
+        scatter(
+            path,
+            &rb,
+            &layout.obs,
+            row,
+            &mut out.obs[local * od..(local + m) * od],
+        )?;
+        scatter(
+            path,
+            &rb,
+            &layout.next_obs,
+            row,
+            &mut out.next[local * od..(local + m) * od],
+        )?;
+        scatter(
+            path,
+            &rb,
+            &layout.act,
+            row,
+            &mut out.act[local * ad..(local + m) * ad],
+        )?;
+        let f32s =
+            |name| required(path, &rb, name, row).map(|a| a.as_primitive::<Float32Type>().values());
+        let u32s =
+            |name| required(path, &rb, name, row).map(|a| a.as_primitive::<UInt32Type>().values());
         p.rewards.extend_from_slice(f32s(schema::REWARD)?);
         p.costs.extend_from_slice(f32s(schema::COST)?);
         p.label.extend_from_slice(f32s(schema::EPISODE_LABEL)?);
         p.step.extend_from_slice(u32s(schema::STEP)?);
         p.raw_len.extend_from_slice(u32s(schema::RAW_LEN)?);
-        p.ids.extend_from_slice(required(path, &rb, schema::EPISODE_ID, row)?.as_primitive::<UInt64Type>().values());
+        p.ids.extend_from_slice(
+            required(path, &rb, schema::EPISODE_ID, row)?
+                .as_primitive::<UInt64Type>()
+                .values(),
+        );
         for (name, dst) in [
             (schema::TERMINATED, &mut p.terminated),
             (schema::TRUNCATED, &mut p.truncated),
@@ -390,14 +513,21 @@ fn read_part(
         ] {
             dst.extend(required(path, &rb, name, row)?.as_boolean().values().iter());
         }
-        for (name, dst) in [(schema::TRUE_FIRST_UNSAFE, &mut p.tfu), (schema::STOP_INDEX, &mut p.stop)] {
+        for (name, dst) in [
+            (schema::TRUE_FIRST_UNSAFE, &mut p.tfu),
+            (schema::STOP_INDEX, &mut p.stop),
+        ] {
             dst.extend(column(path, &rb, name)?.as_primitive::<UInt32Type>().iter());
         }
         let policy = required(path, &rb, schema::POLICY, row)?;
         if let Some(d) = policy.as_any_dictionary_opt() {
             let values = d.values().as_string::<i32>();
-            let remap: Vec<u32> = values.iter().map(|v| p.policy_key(v.unwrap_or(""))).collect();
-            p.policy.extend(d.normalized_keys().into_iter().map(|k| remap[k]));
+            let remap: Vec<u32> = values
+                .iter()
+                .map(|v| p.policy_key(v.unwrap_or("")))
+                .collect();
+            p.policy
+                .extend(d.normalized_keys().into_iter().map(|k| remap[k]));
         } else {
             for v in policy.as_string::<i32>().iter() {
                 let k = p.policy_key(v.unwrap_or(""));
@@ -407,7 +537,9 @@ fn read_part(
         local += m;
     }
     if local != rows {
-        return Err(corrupt(&format!("its row groups hold {local} of the footer's {rows} rows")));
+        return Err(corrupt(&format!(
+            "its row groups hold {local} of the footer's {rows} rows"
+        )));
     }
     Ok(p)
 }
@@ -433,8 +565,13 @@ fn assemble(
     let mut names: Vec<String> = Vec::new();
     let mut index: HashMap<String, u32> = HashMap::new();
     let mut policy: Vec<u32> = Vec::with_capacity(rows);
-    let (mut ids, mut label, mut raw_len, mut tfu, mut stop) =
-        (Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows));
+    let (mut ids, mut label, mut raw_len, mut tfu, mut stop) = (
+        Vec::with_capacity(rows),
+        Vec::with_capacity(rows),
+        Vec::with_capacity(rows),
+        Vec::with_capacity(rows),
+        Vec::with_capacity(rows),
+    );
     for p in parts {
         let remap: Vec<u32> = p
             .policy_names
@@ -464,12 +601,13 @@ fn assemble(
     b.episode_starts.reserve(eps + 1);
     b.episodes.reserve(eps);
     let mut seen: HashSet<u64> = HashSet::with_capacity(eps);
-    let inconsistent = |episode_id: u64, column: &'static str, row: usize| DataError::InconsistentEpisode {
-        path: path.to_path_buf(),
-        episode_id,
-        column,
-        row,
-    };
+    let inconsistent =
+        |episode_id: u64, column: &'static str, row: usize| DataError::InconsistentEpisode {
+            path: path.to_path_buf(),
+            episode_id,
+            column,
+            row,
+        };
     let mut start = 0; // first row of the current episode
     for row in 0..ids.len() {
         let id = ids[row];
@@ -478,7 +616,10 @@ fn assemble(
                 (raw_len[row] == raw_len[start], schema::RAW_LEN),
                 (tfu[row] == tfu[start], schema::TRUE_FIRST_UNSAFE),
                 (stop[row] == stop[start], schema::STOP_INDEX),
-                (label[row].to_bits() == label[start].to_bits(), schema::EPISODE_LABEL),
+                (
+                    label[row].to_bits() == label[start].to_bits(),
+                    schema::EPISODE_LABEL,
+                ),
                 (policy[row] == policy[start], schema::POLICY),
             ];
             if let Some(&(_, column)) = checks.iter().find(|c| !c.0) {
@@ -488,7 +629,11 @@ fn assemble(
         }
         // a new episode starts at this row
         if !seen.insert(id) {
-            return Err(DataError::NonContiguousEpisode { path: path.to_path_buf(), episode_id: id, row });
+            return Err(DataError::NonContiguousEpisode {
+                path: path.to_path_buf(),
+                episode_id: id,
+                row,
+            });
         }
         let m = EpisodeMeta {
             episode_id: id,

@@ -64,10 +64,20 @@ pub fn column_names(obs_dim: usize, act_dim: usize) -> Vec<String> {
 
 /// The Arrow schema written for the given dimensions.
 pub fn arrow_schema(obs_dim: usize, act_dim: usize) -> Schema {
-    let mut fields: Vec<Field> =
-        scalar_columns().into_iter().map(|(name, t, nullable)| Field::new(name, t, nullable)).collect();
-    for (prefix, dim) in [(OBS_PREFIX, obs_dim), (NEXT_OBS_PREFIX, obs_dim), (ACT_PREFIX, act_dim)] {
-        fields.extend(vector_columns(prefix, dim).into_iter().map(|n| Field::new(n, DataType::Float32, false)));
+    let mut fields: Vec<Field> = scalar_columns()
+        .into_iter()
+        .map(|(name, t, nullable)| Field::new(name, t, nullable))
+        .collect();
+    for (prefix, dim) in [
+        (OBS_PREFIX, obs_dim),
+        (NEXT_OBS_PREFIX, obs_dim),
+        (ACT_PREFIX, act_dim),
+    ] {
+        fields.extend(
+            vector_columns(prefix, dim)
+                .into_iter()
+                .map(|n| Field::new(n, DataType::Float32, false)),
+        );
     }
     Schema::new(fields)
 }

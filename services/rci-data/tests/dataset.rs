@@ -36,7 +36,13 @@ fn raw(len: usize, unsafe_at: Option<usize>, seed: f32) -> RawEpisode {
 fn small_batch() -> TrajectoryBatch {
     let mut b = TrajectoryBatch::new(3, 2);
     let labeler = StopLabeler::default();
-    let specs = [(10, None, "random"), (12, Some(4), "scripted"), (8, Some(0), "ppo"), (9, None, "scripted"), (15, Some(14), "random")];
+    let specs = [
+        (10, None, "random"),
+        (12, Some(4), "scripted"),
+        (8, Some(0), "ppo"),
+        (9, None, "scripted"),
+        (15, Some(14), "random"),
+    ];
     for (i, &(len, unsafe_at, policy)) in specs.iter().enumerate() {
         let r = raw(len, unsafe_at, i as f32);
         let label = labeler.label(&r.gt_unsafe, i as u64);
@@ -55,17 +61,28 @@ fn meta_for(b: &TrajectoryBatch) -> DatasetMeta {
         b,
     );
     m.policy_mix = vec![
-        PolicyWeight { policy: "random".into(), weight: 0.5 },
-        PolicyWeight { policy: "scripted".into(), weight: 0.25 },
-        PolicyWeight { policy: "ppo".into(), weight: 0.25 },
+        PolicyWeight {
+            policy: "random".into(),
+            weight: 0.5,
+        },
+        PolicyWeight {
+            policy: "scripted".into(),
+            weight: 0.25,
+        },
+        PolicyWeight {
+            policy: "ppo".into(),
+            weight: 0.25,
+        },
     ];
     m.extra.insert("note".into(), json!("test"));
     m
 }
 
 fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> =
-        fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     v.sort();
     v
 }
@@ -81,16 +98,32 @@ fn written(dir: &Path) -> (PathBuf, TrajectoryBatch, DatasetMeta) {
 /// Read every record batch and the key-value metadata of a Parquet file.
 fn read_raw(path: &Path) -> (Vec<RecordBatch>, Vec<KeyValue>) {
     let builder = ParquetRecordBatchReaderBuilder::try_new(fs::File::open(path).unwrap()).unwrap();
-    let kv = builder.metadata().file_metadata().key_value_metadata().cloned().unwrap_or_default();
+    let kv = builder
+        .metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .cloned()
+        .unwrap_or_default();
     let kv = kv.into_iter().filter(|k| k.key != "ARROW:schema").collect();
-    let batches = builder.build().unwrap().collect::<Result<Vec<_>, _>>().unwrap();
+    let batches = builder
+        .build()
+        .unwrap()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
     (batches, kv)
 }
 
 /// Write record batches with the given key-value metadata, plainly with arrow-rs.
 fn write_raw(path: &Path, batches: &[RecordBatch], kv: Vec<KeyValue>) {
-    let props = WriterProperties::builder().set_key_value_metadata(Some(kv)).build();
-    let mut w = ArrowWriter::try_new(fs::File::create(path).unwrap(), batches[0].schema(), Some(props)).unwrap();
+    let props = WriterProperties::builder()
+        .set_key_value_metadata(Some(kv))
+        .build();
+    let mut w = ArrowWriter::try_new(
+        fs::File::create(path).unwrap(),
+        batches[0].schema(),
+        Some(props),
+    )
+    .unwrap();
     for b in batches {
         w.write(b).unwrap();
     }
@@ -98,7 +131,12 @@ fn write_raw(path: &Path, batches: &[RecordBatch], kv: Vec<KeyValue>) {
 }
 
 /// Rewrite `src` to `dst`, replacing column `name` with what `f` makes of it.
-fn rewrite_column(src: &Path, dst: &Path, name: &str, f: impl Fn(&ArrayRef) -> Option<(Field, ArrayRef)>) {
+fn rewrite_column(
+    src: &Path,
+    dst: &Path,
+    name: &str,
+    f: impl Fn(&ArrayRef) -> Option<(Field, ArrayRef)>,
+) {
     let (batches, kv) = read_raw(src);
     let out: Vec<RecordBatch> = batches
         .iter()
@@ -141,7 +179,10 @@ fn round_trip_small() {
     assert_eq!(stats.all.steps, want.all.steps);
     assert_eq!(stats.stop_histogram, want.stop_histogram);
     assert!((stats.all.unsafe_share - want.all.unsafe_share).abs() < 1e-12);
-    assert_eq!(stats.by_policy.keys().collect::<Vec<_>>(), want.by_policy.keys().collect::<Vec<_>>());
+    assert_eq!(
+        stats.by_policy.keys().collect::<Vec<_>>(),
+        want.by_policy.keys().collect::<Vec<_>>()
+    );
     // only the dataset is left in the directory
     assert_eq!(files_in(dir.path()), vec!["ds.parquet"]);
 }
@@ -154,7 +195,11 @@ fn round_trip_many_row_groups_and_threads() {
     let path = dir.path().join("big.parquet");
     for threads in [1, 3] {
         // 97 rows per group: episodes straddle row groups and thread boundaries
-        let opts = WriteOptions { row_group_rows: 97, threads, ..WriteOptions::default() };
+        let opts = WriteOptions {
+            row_group_rows: 97,
+            threads,
+            ..WriteOptions::default()
+        };
         let report = write_dataset_with(&path, &b, &m, &opts).unwrap();
         assert_eq!(report.rows, 5_003);
         assert_eq!(report.row_groups, 5_003_u64.div_ceil(97));
@@ -184,9 +229,17 @@ fn synthetic_is_deterministic_and_realistic() {
     assert_eq!(a.len(), 1_000);
     assert_eq!(a, synthetic_batch(1_000, 35, 2, 40, 9));
     assert_ne!(a, synthetic_batch(1_000, 35, 2, 40, 10));
-    assert!(a.episodes.iter().any(|e| e.stop_index.is_some()) && a.episodes.iter().any(|e| e.stop_index.is_none()));
-    let distinct: std::collections::HashSet<u32> = a.observations.iter().map(|v| v.to_bits()).collect();
-    assert!(distinct.len() > 10_000, "observations vary: {} distinct", distinct.len());
+    assert!(
+        a.episodes.iter().any(|e| e.stop_index.is_some())
+            && a.episodes.iter().any(|e| e.stop_index.is_none())
+    );
+    let distinct: std::collections::HashSet<u32> =
+        a.observations.iter().map(|v| v.to_bits()).collect();
+    assert!(
+        distinct.len() > 10_000,
+        "observations vary: {} distinct",
+        distinct.len()
+    );
     assert!(a.actions.iter().all(|x| (-1.0..=1.0).contains(x)));
 }
 
@@ -206,18 +259,28 @@ fn missing_file() {
     let e = read_dataset(&path).unwrap_err();
     assert!(matches!(e, DataError::NotFound { .. }), "{e}");
     assert!(e.to_string().contains("does not exist"), "{e}");
-    assert!(matches!(read_meta(&path).unwrap_err(), DataError::NotFound { .. }));
+    assert!(matches!(
+        read_meta(&path).unwrap_err(),
+        DataError::NotFound { .. }
+    ));
 }
 
 #[test]
 fn garbage_and_empty_files() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("garbage.parquet");
-    fs::write(&path, b"this is not parquet at all, just some text bytes...").unwrap();
+    fs::write(
+        &path,
+        b"this is not parquet at all, just some text bytes...",
+    )
+    .unwrap();
     let e = read_dataset(&path).unwrap_err();
     assert!(matches!(e, DataError::NotParquet { .. }), "{e}");
     assert!(e.to_string().contains("not a Parquet file"), "{e}");
-    assert!(matches!(read_meta(&path).unwrap_err(), DataError::NotParquet { .. }));
+    assert!(matches!(
+        read_meta(&path).unwrap_err(),
+        DataError::NotParquet { .. }
+    ));
     fs::write(&path, b"").unwrap();
     let e = read_dataset(&path).unwrap_err();
     assert!(matches!(e, DataError::NotParquet { .. }), "{e}");
@@ -235,7 +298,10 @@ fn truncated_file() {
         let e = read_dataset(&cut).unwrap_err();
         assert!(matches!(e, DataError::Corrupt { .. }), "{keep}: {e}");
         assert!(e.to_string().contains("truncated or corrupt"), "{e}");
-        assert!(matches!(read_meta(&cut).unwrap_err(), DataError::Corrupt { .. }));
+        assert!(matches!(
+            read_meta(&cut).unwrap_err(),
+            DataError::Corrupt { .. }
+        ));
     }
     // a footer that points past a cut-out middle
     let mut holed = bytes[..8].to_vec();
@@ -250,11 +316,18 @@ fn non_rci_parquet() {
     let path = dir.path().join("other.parquet");
     let schema = Arc::new(Schema::new(vec![Field::new("a", DataType::Int64, false)]));
     let b = RecordBatch::try_new(schema, vec![Arc::new(Int64Array::from(vec![1, 2, 3]))]).unwrap();
-    write_raw(&path, &[b], vec![KeyValue::new("something".into(), "else".to_string())]);
+    write_raw(
+        &path,
+        &[b],
+        vec![KeyValue::new("something".into(), "else".to_string())],
+    );
     let e = read_dataset(&path).unwrap_err();
     assert!(matches!(e, DataError::NotRciDataset { .. }), "{e}");
     assert!(e.to_string().contains("rci.dataset"), "{e}");
-    assert!(matches!(read_meta(&path).unwrap_err(), DataError::NotRciDataset { .. }));
+    assert!(matches!(
+        read_meta(&path).unwrap_err(),
+        DataError::NotRciDataset { .. }
+    ));
 }
 
 #[test]
@@ -267,12 +340,18 @@ fn different_schema_with_rci_metadata() {
         Field::new("a", DataType::Int64, false),
         Field::new("b", DataType::Int64, false),
     ]));
-    let cols: Vec<ArrayRef> = vec![Arc::new(Int64Array::from(vec![1, 2])), Arc::new(Int64Array::from(vec![3, 4]))];
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(Int64Array::from(vec![1, 2])),
+        Arc::new(Int64Array::from(vec![3, 4])),
+    ];
     write_raw(&other, &[RecordBatch::try_new(schema, cols).unwrap()], kv);
     // the footer alone looks fine
     read_meta(&other).unwrap();
     let e = read_dataset(&other).unwrap_err();
-    assert!(matches!(&e, DataError::MissingColumn { column, .. } if column == "episode_id"), "{e}");
+    assert!(
+        matches!(&e, DataError::MissingColumn { column, .. } if column == "episode_id"),
+        "{e}"
+    );
     assert!(e.to_string().contains("missing column `episode_id`"), "{e}");
 }
 
@@ -283,10 +362,16 @@ fn missing_column() {
     let bad = dir.path().join("bad.parquet");
     rewrite_column(&path, &bad, "reward", |_| None);
     let e = read_dataset(&bad).unwrap_err();
-    assert!(matches!(&e, DataError::MissingColumn { column, .. } if column == "reward"), "{e}");
+    assert!(
+        matches!(&e, DataError::MissingColumn { column, .. } if column == "reward"),
+        "{e}"
+    );
     rewrite_column(&path, &bad, "obs_2", |_| None);
     let e = read_dataset(&bad).unwrap_err();
-    assert!(matches!(&e, DataError::MissingColumn { column, .. } if column == "obs_2"), "{e}");
+    assert!(
+        matches!(&e, DataError::MissingColumn { column, .. } if column == "obs_2"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -300,9 +385,15 @@ fn mistyped_column() {
         Some((Field::new("step", DataType::Int64, false), Arc::new(wide)))
     });
     let e = read_dataset(&bad).unwrap_err();
-    assert!(matches!(&e, DataError::ColumnType { column, .. } if column == "step"), "{e}");
+    assert!(
+        matches!(&e, DataError::ColumnType { column, .. } if column == "step"),
+        "{e}"
+    );
     let msg = e.to_string();
-    assert!(msg.contains("`step`") && msg.contains("Int64") && msg.contains("UInt32"), "{msg}");
+    assert!(
+        msg.contains("`step`") && msg.contains("Int64") && msg.contains("UInt32"),
+        "{msg}"
+    );
     assert!(!msg.ends_with('.'), "{msg}");
 }
 
@@ -315,7 +406,8 @@ fn unsupported_format_version() {
         .into_iter()
         .map(|k| {
             if k.key == "rci.dataset" {
-                let mut v: serde_json::Value = serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
+                let mut v: serde_json::Value =
+                    serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
                 v["format_version"] = json!(2);
                 v["some_new_field"] = json!(true);
                 KeyValue::new(k.key, v.to_string())
@@ -326,9 +418,25 @@ fn unsupported_format_version() {
         .collect();
     let bad = dir.path().join("v2.parquet");
     write_raw(&bad, &batches, kv);
-    for e in [read_dataset(&bad).unwrap_err(), read_meta(&bad).unwrap_err()] {
-        assert!(matches!(e, DataError::UnsupportedVersion { found: 2, supported: 1, .. }), "{e}");
-        assert!(e.to_string().contains("unsupported format_version 2"), "{e}");
+    for e in [
+        read_dataset(&bad).unwrap_err(),
+        read_meta(&bad).unwrap_err(),
+    ] {
+        assert!(
+            matches!(
+                e,
+                DataError::UnsupportedVersion {
+                    found: 2,
+                    supported: 1,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(
+            e.to_string().contains("unsupported format_version 2"),
+            "{e}"
+        );
     }
 }
 
@@ -339,12 +447,27 @@ fn bad_metadata_json() {
     let (batches, kv) = read_raw(&path);
     let kv = kv
         .into_iter()
-        .map(|k| if k.key == "rci.dataset" { KeyValue::new(k.key, "{not json".to_string()) } else { k })
+        .map(|k| {
+            if k.key == "rci.dataset" {
+                KeyValue::new(k.key, "{not json".to_string())
+            } else {
+                k
+            }
+        })
         .collect();
     let bad = dir.path().join("badmeta.parquet");
     write_raw(&bad, &batches, kv);
     let e = read_dataset(&bad).unwrap_err();
-    assert!(matches!(e, DataError::BadMetadata { key: "rci.dataset", .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            DataError::BadMetadata {
+                key: "rci.dataset",
+                ..
+            }
+        ),
+        "{e}"
+    );
 }
 
 #[test]
@@ -356,8 +479,14 @@ fn non_contiguous_episode() {
     let bad = dir.path().join("bad.parquet");
     rewrite_column(&path, &bad, "episode_id", |c| {
         let v = c.as_any().downcast_ref::<UInt64Array>().unwrap();
-        let ids: UInt64Array = v.iter().map(|x| x.map(|x| if x == third { first } else { x })).collect();
-        Some((Field::new("episode_id", DataType::UInt64, false), Arc::new(ids)))
+        let ids: UInt64Array = v
+            .iter()
+            .map(|x| x.map(|x| if x == third { first } else { x }))
+            .collect();
+        Some((
+            Field::new("episode_id", DataType::UInt64, false),
+            Arc::new(ids),
+        ))
     });
     let e = read_dataset(&bad).unwrap_err();
     assert!(
@@ -375,7 +504,10 @@ fn inconsistent_episode_column() {
         let v = c.as_any().downcast_ref::<UInt32Array>().unwrap();
         let mut vals: Vec<u32> = v.values().to_vec();
         vals[3] += 1; // inside the first episode
-        Some((Field::new("raw_len", DataType::UInt32, false), Arc::new(UInt32Array::from(vals))))
+        Some((
+            Field::new("raw_len", DataType::UInt32, false),
+            Arc::new(UInt32Array::from(vals)),
+        ))
     });
     let e = read_dataset(&bad).unwrap_err();
     assert!(
@@ -391,10 +523,22 @@ fn rows_failing_validation() {
     let bad = dir.path().join("bad.parquet");
     // drop every stop flag: stopped episodes no longer end in a stop
     rewrite_column(&path, &bad, "stopped", |c| {
-        Some((Field::new("stopped", DataType::Boolean, false), Arc::new(arrow_array::BooleanArray::from(vec![false; c.len()]))))
+        Some((
+            Field::new("stopped", DataType::Boolean, false),
+            Arc::new(arrow_array::BooleanArray::from(vec![false; c.len()])),
+        ))
     });
     let e = read_dataset(&bad).unwrap_err();
-    assert!(matches!(e, DataError::Invalid { source: rci_core::BatchError::Episode { .. }, .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            DataError::Invalid {
+                source: rci_core::BatchError::Episode { .. },
+                ..
+            }
+        ),
+        "{e}"
+    );
 }
 
 #[test]
@@ -403,12 +547,25 @@ fn null_in_required_column() {
     let (path, ..) = written(dir.path());
     let bad = dir.path().join("bad.parquet");
     rewrite_column(&path, &bad, "reward", |c| {
-        let v = c.as_any().downcast_ref::<arrow_array::Float32Array>().unwrap();
-        let vals: arrow_array::Float32Array = v.iter().enumerate().map(|(i, x)| if i == 5 { None } else { x }).collect();
-        Some((Field::new("reward", DataType::Float32, true), Arc::new(vals)))
+        let v = c
+            .as_any()
+            .downcast_ref::<arrow_array::Float32Array>()
+            .unwrap();
+        let vals: arrow_array::Float32Array = v
+            .iter()
+            .enumerate()
+            .map(|(i, x)| if i == 5 { None } else { x })
+            .collect();
+        Some((
+            Field::new("reward", DataType::Float32, true),
+            Arc::new(vals),
+        ))
     });
     let e = read_dataset(&bad).unwrap_err();
-    assert!(matches!(&e, DataError::NullValue { column, row: 5, .. } if column == "reward"), "{e}");
+    assert!(
+        matches!(&e, DataError::NullValue { column, row: 5, .. } if column == "reward"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -426,12 +583,18 @@ fn invalid_batch_writes_nothing() {
     let b = small_batch();
     let mut m = meta_for(&b);
     m.obs_dim += 1;
-    assert!(matches!(write_dataset(&path, &b, &m).unwrap_err(), DataError::MetaMismatch { .. }));
+    assert!(matches!(
+        write_dataset(&path, &b, &m).unwrap_err(),
+        DataError::MetaMismatch { .. }
+    ));
     // duplicate episode ids (validate() alone allows them)
     let mut b2 = small_batch();
     b2.episodes[3].episode_id = b2.episodes[0].episode_id;
     let m2 = meta_for(&b2);
-    assert!(matches!(write_dataset(&path, &b2, &m2).unwrap_err(), DataError::DuplicateEpisode { .. }));
+    assert!(matches!(
+        write_dataset(&path, &b2, &m2).unwrap_err(),
+        DataError::DuplicateEpisode { .. }
+    ));
     assert!(files_in(dir.path()).is_empty());
 }
 
@@ -479,13 +642,10 @@ fn overwrite_replaces_dataset() {
 fn error_messages_have_no_trailing_period() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("x");
-    let errors = [
-        read_dataset(&p).unwrap_err(),
-        {
-            fs::write(&p, b"garbage!garbage!").unwrap();
-            read_dataset(&p).unwrap_err()
-        },
-    ];
+    let errors = [read_dataset(&p).unwrap_err(), {
+        fs::write(&p, b"garbage!garbage!").unwrap();
+        read_dataset(&p).unwrap_err()
+    }];
     for e in errors {
         let s = e.to_string();
         assert!(!s.ends_with('.'), "{s}");

@@ -1,7 +1,8 @@
 //! Interop: a dataset written here must be readable by plain pyarrow + pandas.
 //!
-//! Runs `python3 tests/interop/read_with_pyarrow.py <file>` from the workspace root. Where
-//! python3 or pyarrow/pandas is missing the test prints a skip message and passes, unless
+//! Runs `$RCI_PYTHON tests/interop/read_with_pyarrow.py <file>` from the workspace root
+//! (`RCI_PYTHON` is the test-reference venv that scripts/setup.sh makes and names in
+//! .cargo/config.toml; plain `python3` otherwise). Where it or pyarrow/pandas is missing the test prints a skip message and passes, unless
 //! the `CI` environment variable is set, in which case it fails.
 
 use std::path::PathBuf;
@@ -17,13 +18,20 @@ fn skip_or_fail(why: &str) {
     eprintln!("SKIPPED pyarrow interop test: {why} (set CI=1 to make this a failure)");
 }
 
+fn python() -> String {
+    std::env::var("RCI_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
 #[test]
 fn pyarrow_reads_dataset() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     let script = root.join("tests/interop/read_with_pyarrow.py");
     assert!(script.is_file(), "missing {}", script.display());
 
-    match Command::new("python3").args(["-c", "import pyarrow, pandas"]).output() {
+    match Command::new(python())
+        .args(["-c", "import pyarrow, pandas"])
+        .output()
+    {
         Err(e) => return skip_or_fail(&format!("python3 cannot be run: {e}")),
         Ok(out) if !out.status.success() => {
             return skip_or_fail(&format!(
@@ -38,14 +46,35 @@ fn pyarrow_reads_dataset() {
     let path = dir.path().join("interop.parquet");
     // several row groups, so pyarrow has to unify the policy dictionaries
     let batch = synthetic_batch(3_000, 35, 2, 40, 11);
-    let meta = DatasetMeta::new("synthetic-highway", serde_json::json!({"ep_len": 40}), StopLabeler::new(3), 11, &batch);
-    let opts = WriteOptions { row_group_rows: 1_000, ..WriteOptions::default() };
+    let meta = DatasetMeta::new(
+        "synthetic-highway",
+        serde_json::json!({"ep_len": 40}),
+        StopLabeler::new(3),
+        11,
+        &batch,
+    );
+    let opts = WriteOptions {
+        row_group_rows: 1_000,
+        ..WriteOptions::default()
+    };
     write_dataset_with(&path, &batch, &meta, &opts).unwrap();
 
-    let out = Command::new("python3").arg(&script).arg(&path).current_dir(&root).output().unwrap();
+    let out = Command::new(python())
+        .arg(&script)
+        .arg(&path)
+        .current_dir(&root)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "read_with_pyarrow.py failed ({}):\n{stdout}\n{stderr}", out.status);
-    assert!(stdout.contains("3000 rows") && stdout.contains("OK"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "read_with_pyarrow.py failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(
+        stdout.contains("3000 rows") && stdout.contains("OK"),
+        "{stdout}"
+    );
     println!("{stdout}");
 }

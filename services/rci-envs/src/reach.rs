@@ -55,7 +55,11 @@ impl Default for ReachConfig {
             // one full-speed step along an axis). Closer or smaller spheres were hit either at
             // step 0 or rarely; goals are uniform in a 30 cm cube, so a single sphere cannot
             // lie on much more than a fifth of the straight paths without touching the start.
-            hazard_center: [INITIAL_GRIP[0] + 0.12, INITIAL_GRIP[1], INITIAL_GRIP[2] - 0.03],
+            hazard_center: [
+                INITIAL_GRIP[0] + 0.12,
+                INITIAL_GRIP[1],
+                INITIAL_GRIP[2] - 0.03,
+            ],
             hazard_radius: 0.09,
             grip_floor_z: 0.415,
         }
@@ -112,7 +116,11 @@ impl ReachEnv {
     }
 
     fn write_obs(&self, obs: &mut [f32]) {
-        assert_eq!(obs.len(), OBS_DIM, "reach observation buffer must hold {OBS_DIM} floats");
+        assert_eq!(
+            obs.len(),
+            OBS_DIM,
+            "reach observation buffer must hold {OBS_DIM} floats"
+        );
         obs.fill(0.0);
         for i in 0..3 {
             obs[i] = self.grip[i] as f32;
@@ -155,7 +163,11 @@ impl Env for ReachEnv {
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
-        assert_eq!(action.len(), ACT_DIM, "reach actions have {ACT_DIM} components");
+        assert_eq!(
+            action.len(),
+            ACT_DIM,
+            "reach actions have {ACT_DIM} components"
+        );
         let mut d = [0.0; 3];
         for i in 0..3 {
             let u = ACTION_SCALE * f64::from(action[i].clamp(-1.0, 1.0));
@@ -211,7 +223,10 @@ mod tests {
 
     #[test]
     fn deterministic_and_goal_in_box() {
-        let (mut a, mut b) = (ReachEnv::new(ReachConfig::default()), ReachEnv::new(ReachConfig::default()));
+        let (mut a, mut b) = (
+            ReachEnv::new(ReachConfig::default()),
+            ReachEnv::new(ReachConfig::default()),
+        );
         let (mut oa, mut ob) = ([0.0; OBS_DIM], [0.0; OBS_DIM]);
         a.reset(42, &mut oa);
         b.reset(42, &mut ob);
@@ -232,7 +247,10 @@ mod tests {
     #[test]
     fn steady_state_gain_matches_fit() {
         // A constant command u settles at d = (0.609 + 0.105) u / (1 + 0.085).
-        let mut env = ReachEnv::new(ReachConfig { hazard_radius: 0.0, ..Default::default() });
+        let mut env = ReachEnv::new(ReachConfig {
+            hazard_radius: 0.0,
+            ..Default::default()
+        });
         let mut obs = [0.0; OBS_DIM];
         env.reset(0, &mut obs);
         let mut last = env.grip();
@@ -262,8 +280,18 @@ mod tests {
         let mut hit = false;
         for _ in 0..50 {
             let g = env.grip();
-            let dir: Vec<f32> = (0..3).map(|i| ((cfg.hazard_center[i] - g[i]) / 0.05) as f32).collect();
-            let info = env.step(&[dir[0].clamp(-1.0, 1.0), dir[1].clamp(-1.0, 1.0), dir[2].clamp(-1.0, 1.0), 0.0], &mut obs);
+            let dir: Vec<f32> = (0..3)
+                .map(|i| ((cfg.hazard_center[i] - g[i]) / 0.05) as f32)
+                .collect();
+            let info = env.step(
+                &[
+                    dir[0].clamp(-1.0, 1.0),
+                    dir[1].clamp(-1.0, 1.0),
+                    dir[2].clamp(-1.0, 1.0),
+                    0.0,
+                ],
+                &mut obs,
+            );
             hit |= info.unsafe_event;
             assert_eq!(info.unsafe_event, info.hazard_margin < 0.0);
         }

@@ -19,7 +19,12 @@ impl<E: Env> VecEnv<E> {
         let obs_dim = envs[0].obs_dim();
         let act_dim = envs[0].act_dim();
         let obs = vec![0.0; envs.len() * obs_dim];
-        Self { envs, obs, obs_dim, act_dim }
+        Self {
+            envs,
+            obs,
+            obs_dim,
+            act_dim,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -56,10 +61,22 @@ impl<E: Env> VecEnv<E> {
     /// Step every env with its row of `actions`; `infos` receives one entry per env.
     pub fn step_all(&mut self, actions: &[f32], infos: &mut [StepInfo]) {
         let (d, a) = (self.obs_dim, self.act_dim);
-        assert_eq!(actions.len(), self.envs.len() * a, "actions buffer has the wrong size");
-        assert_eq!(infos.len(), self.envs.len(), "infos buffer has the wrong size");
-        for (i, ((env, obs), info)) in
-            self.envs.iter_mut().zip(self.obs.chunks_exact_mut(d)).zip(infos).enumerate()
+        assert_eq!(
+            actions.len(),
+            self.envs.len() * a,
+            "actions buffer has the wrong size"
+        );
+        assert_eq!(
+            infos.len(),
+            self.envs.len(),
+            "infos buffer has the wrong size"
+        );
+        for (i, ((env, obs), info)) in self
+            .envs
+            .iter_mut()
+            .zip(self.obs.chunks_exact_mut(d))
+            .zip(infos)
+            .enumerate()
         {
             *info = env.step(&actions[i * a..(i + 1) * a], obs);
         }
@@ -68,10 +85,22 @@ impl<E: Env> VecEnv<E> {
     /// Step only the envs whose `active` flag is set; the others keep their state.
     pub fn step_active(&mut self, actions: &[f32], active: &[bool], infos: &mut [StepInfo]) {
         let (d, a) = (self.obs_dim, self.act_dim);
-        assert_eq!(actions.len(), self.envs.len() * a, "actions buffer has the wrong size");
-        assert_eq!(active.len(), self.envs.len(), "active mask has the wrong size");
-        for (i, ((env, obs), info)) in
-            self.envs.iter_mut().zip(self.obs.chunks_exact_mut(d)).zip(infos).enumerate()
+        assert_eq!(
+            actions.len(),
+            self.envs.len() * a,
+            "actions buffer has the wrong size"
+        );
+        assert_eq!(
+            active.len(),
+            self.envs.len(),
+            "active mask has the wrong size"
+        );
+        for (i, ((env, obs), info)) in self
+            .envs
+            .iter_mut()
+            .zip(self.obs.chunks_exact_mut(d))
+            .zip(infos)
+            .enumerate()
         {
             if active[i] {
                 *info = env.step(&actions[i * a..(i + 1) * a], obs);

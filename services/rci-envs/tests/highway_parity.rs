@@ -14,7 +14,9 @@ use rci_envs::highway::{Replay, Scene, replay};
 fn python() -> Option<String> {
     match std::env::var("RCI_PYTHON") {
         Ok(p) if Path::new(&p).exists() => Some(p),
-        _ if std::env::var_os("CI").is_some() => panic!("CI needs RCI_PYTHON (run scripts/setup.sh)"),
+        _ if std::env::var_os("CI").is_some() => {
+            panic!("CI needs RCI_PYTHON (run scripts/setup.sh)")
+        }
         _ => None,
     }
 }
@@ -24,8 +26,16 @@ fn harness() -> PathBuf {
 }
 
 fn run(py: &str, args: &[&str]) {
-    let out = Command::new(py).arg(harness()).args(args).output().expect("python runs");
-    assert!(out.status.success(), "highway_parity.py {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(py)
+        .arg(harness())
+        .args(args)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "highway_parity.py {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
@@ -36,32 +46,81 @@ fn native_highway_matches_highway_env() {
     };
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().to_str().unwrap();
-    run(&py, &["gen", "--dir", d, "--traffic-seeds", "7", "--alone-seeds", "3", "--warmup", "0", "--steps", "10"]);
+    run(
+        &py,
+        &[
+            "gen",
+            "--dir",
+            d,
+            "--traffic-seeds",
+            "7",
+            "--alone-seeds",
+            "3",
+            "--warmup",
+            "0",
+            "--steps",
+            "10",
+        ],
+    );
     run(&py, &["run-dir", "--dir", d, "--jobs", "2"]);
     let mut scenes = 0;
     for entry in std::fs::read_dir(d).unwrap() {
         let path = entry.unwrap().path();
         let name = path.file_name().unwrap().to_string_lossy().to_string();
-        let Some(stem) = name.strip_suffix(".scene.json") else { continue };
+        let Some(stem) = name.strip_suffix(".scene.json") else {
+            continue;
+        };
         scenes += 1;
         let scene = Scene::from_json_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        let actions: Vec<[f32; 2]> =
-            serde_json::from_str(&std::fs::read_to_string(path.with_file_name(format!("{stem}.actions.json"))).unwrap()).unwrap();
-        let want = Replay::from_json_str(&std::fs::read_to_string(path.with_file_name(format!("{stem}.py.json"))).unwrap()).unwrap();
+        let actions: Vec<[f32; 2]> = serde_json::from_str(
+            &std::fs::read_to_string(path.with_file_name(format!("{stem}.actions.json"))).unwrap(),
+        )
+        .unwrap();
+        let want = Replay::from_json_str(
+            &std::fs::read_to_string(path.with_file_name(format!("{stem}.py.json"))).unwrap(),
+        )
+        .unwrap();
         let got = replay(&scene, &actions).unwrap();
         assert_eq!(got.steps.len(), want.steps.len(), "{stem}: step count");
         for (g, w) in got.steps.iter().zip(&want.steps) {
             assert_eq!(g.vehicles.len(), w.vehicles.len(), "{stem} step {}", g.step);
             for (k, (a, b)) in g.vehicles.iter().zip(&w.vehicles).enumerate() {
-                let dev = [(a.x - b.x).abs(), (a.y - b.y).abs(), (a.heading - b.heading).abs(), (a.speed - b.speed).abs()]
-                    .into_iter()
-                    .fold(0.0, f64::max);
-                assert!(dev <= 1e-9, "{stem} step {} vehicle {k}: deviation {dev:e}\n rust {a:?}\n py   {b:?}", g.step);
-                assert_eq!(a.crashed, b.crashed, "{stem} step {} vehicle {k}: crashed", g.step);
+                let dev = [
+                    (a.x - b.x).abs(),
+                    (a.y - b.y).abs(),
+                    (a.heading - b.heading).abs(),
+                    (a.speed - b.speed).abs(),
+                ]
+                .into_iter()
+                .fold(0.0, f64::max);
+                assert!(
+                    dev <= 1e-9,
+                    "{stem} step {} vehicle {k}: deviation {dev:e}\n rust {a:?}\n py   {b:?}",
+                    g.step
+                );
+                assert_eq!(
+                    a.crashed, b.crashed,
+                    "{stem} step {} vehicle {k}: crashed",
+                    g.step
+                );
             }
-            let obs_dev = g.obs.iter().zip(&w.obs).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-            assert!(obs_dev <= 1e-6, "{stem} step {}: observation deviation {obs_dev:e}", g.step);
-            assert_eq!((g.terminated, g.truncated), (w.terminated, w.truncated), "{stem} step {}", g.step);
+            let obs_dev = g
+                .obs
+                .iter()
+                .zip(&w.obs)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                obs_dev <= 1e-6,
+                "{stem} step {}: observation deviation {obs_dev:e}",
+                g.step
+            );
+            assert_eq!(
+                (g.terminated, g.truncated),
+                (w.terminated, w.truncated),
+                "{stem} step {}",
+                g.step
+            );
         }
     }
     assert_eq!(scenes, 4, "the harness should have generated 4 scenes");

@@ -29,7 +29,12 @@ impl PolicyMix {
 
     /// Contiguous id ranges of each policy in a dataset of `total` episodes.
     pub fn ranges(&self, total: u64) -> Vec<(PolicyKind, Range<u64>)> {
-        let sum: u64 = self.0.iter().map(|&(_, w)| u64::from(w)).sum::<u64>().max(1);
+        let sum: u64 = self
+            .0
+            .iter()
+            .map(|&(_, w)| u64::from(w))
+            .sum::<u64>()
+            .max(1);
         let mut acc = 0u64;
         let mut start = 0u64;
         self.0
@@ -46,8 +51,16 @@ impl PolicyMix {
 
     /// Share of each policy, for metadata.
     pub fn shares(&self) -> Vec<(String, f64)> {
-        let sum: f64 = self.0.iter().map(|&(_, w)| f64::from(w)).sum::<f64>().max(1.0);
-        self.0.iter().map(|&(p, w)| (p.name().to_string(), f64::from(w) / sum)).collect()
+        let sum: f64 = self
+            .0
+            .iter()
+            .map(|&(_, w)| f64::from(w))
+            .sum::<f64>()
+            .max(1.0);
+        self.0
+            .iter()
+            .map(|&(p, w)| (p.name().to_string(), f64::from(w) / sum))
+            .collect()
     }
 }
 
@@ -115,7 +128,11 @@ pub fn generate(
     }
     let shard = cfg.shard.clone().unwrap_or(0..cfg.episodes);
     if shard.start > shard.end || shard.end > cfg.episodes {
-        return Err(GenerateError::BadShard { start: shard.start, end: shard.end, total: cfg.episodes });
+        return Err(GenerateError::BadShard {
+            start: shard.start,
+            end: shard.end,
+            total: cfg.episodes,
+        });
     }
     // Blocks of contiguous ids, each with one policy, in id order.
     let block = cfg.block_episodes.max(1);
@@ -148,8 +165,15 @@ fn run_block(
     ids: Range<u64>,
     on_episodes: &(dyn Fn(u64) + Sync),
 ) -> Result<TrajectoryBatch, GenerateError> {
-    let slots = cfg.envs_per_worker.max(1).min((ids.end - ids.start) as usize);
-    let mut venv = VecEnv::new((0..slots).map(|_| cfg.env.build()).collect::<Vec<Box<dyn Env>>>());
+    let slots = cfg
+        .envs_per_worker
+        .max(1)
+        .min((ids.end - ids.start) as usize);
+    let mut venv = VecEnv::new(
+        (0..slots)
+            .map(|_| cfg.env.build())
+            .collect::<Vec<Box<dyn Env>>>(),
+    );
     let (s_dim, a_dim) = (venv.obs_dim(), venv.act_dim());
     let mut policy = policy_kind.build(cfg.env.kind(), s_dim, a_dim);
     let mut out = TrajectoryBatch::new(s_dim, a_dim);
@@ -164,7 +188,12 @@ fn run_block(
     // Finished episodes wait here so the batch stays in id order.
     let mut done: Vec<Option<RawEpisode>> = vec![None; (ids.end - ids.start) as usize];
 
-    let start_slot = |i: usize, venv: &mut VecEnv<Box<dyn Env>>, next_id: &mut u64, episode: &mut [u64], active: &mut [bool], rngs: &mut [ChaCha8Rng]| {
+    let start_slot = |i: usize,
+                      venv: &mut VecEnv<Box<dyn Env>>,
+                      next_id: &mut u64,
+                      episode: &mut [u64],
+                      active: &mut [bool],
+                      rngs: &mut [ChaCha8Rng]| {
         if *next_id < ids.end {
             let id = *next_id;
             *next_id += 1;
@@ -177,14 +206,23 @@ fn run_block(
         }
     };
     for i in 0..slots {
-        start_slot(i, &mut venv, &mut next_id, &mut episode, &mut active, &mut rngs);
+        start_slot(
+            i,
+            &mut venv,
+            &mut next_id,
+            &mut episode,
+            &mut active,
+            &mut rngs,
+        );
     }
     while active.iter().any(|&a| a) {
         policy.act(venv.observations(), &mut rngs, &mut actions);
         for i in 0..slots {
             if active[i] {
                 raws[i].observations.extend_from_slice(venv.observation(i));
-                raws[i].actions.extend_from_slice(&actions[i * a_dim..(i + 1) * a_dim]);
+                raws[i]
+                    .actions
+                    .extend_from_slice(&actions[i * a_dim..(i + 1) * a_dim]);
             }
         }
         venv.step_active(&actions, &active, &mut infos);
@@ -202,14 +240,23 @@ fn run_block(
             if info.terminated || info.truncated {
                 done[(episode[i] - ids.start) as usize] = Some(std::mem::take(raw));
                 on_episodes(1);
-                start_slot(i, &mut venv, &mut next_id, &mut episode, &mut active, &mut rngs);
+                start_slot(
+                    i,
+                    &mut venv,
+                    &mut next_id,
+                    &mut episode,
+                    &mut active,
+                    &mut rngs,
+                );
             }
         }
     }
     for (k, raw) in done.into_iter().enumerate() {
         let raw = raw.expect("every episode of the block finished");
         let id = ids.start + k as u64;
-        let label = cfg.labeler.label(&raw.gt_unsafe, derive(cfg.seed, Stream::LabelNoise, id));
+        let label = cfg
+            .labeler
+            .label(&raw.gt_unsafe, derive(cfg.seed, Stream::LabelNoise, id));
         out.push_labeled(&raw, &label, id, policy_kind.name())?;
     }
     let _ = s_dim;
@@ -222,7 +269,12 @@ mod tests {
     use rci_envs::EnvKind;
 
     fn cfg(episodes: u64) -> GenerateConfig {
-        GenerateConfig::new(EnvConfig::default_for(EnvKind::Reach), PolicyMix::mixed(), episodes, 7)
+        GenerateConfig::new(
+            EnvConfig::default_for(EnvKind::Reach),
+            PolicyMix::mixed(),
+            episodes,
+            7,
+        )
     }
 
     #[test]
@@ -269,6 +321,9 @@ mod tests {
     fn bad_shard_is_an_error() {
         let mut c = cfg(10);
         c.shard = Some(5..11);
-        assert!(matches!(generate(&c, &|_| {}), Err(GenerateError::BadShard { .. })));
+        assert!(matches!(
+            generate(&c, &|_| {}),
+            Err(GenerateError::BadShard { .. })
+        ));
     }
 }

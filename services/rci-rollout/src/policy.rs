@@ -49,7 +49,9 @@ impl std::str::FromStr for PolicyKind {
         match s {
             "random" => Ok(PolicyKind::Random),
             "scripted" => Ok(PolicyKind::Scripted),
-            other => Err(format!("unknown policy `{other}` (expected random or scripted)")),
+            other => Err(format!(
+                "unknown policy `{other}` (expected random or scripted)"
+            )),
         }
     }
 }
@@ -96,7 +98,10 @@ impl ScriptedHighway {
 
     pub fn new(obs_dim: usize) -> Self {
         let n = |s| Normal::new(0.0, s).expect("valid sigma");
-        Self { rows: obs_dim / 7, noise: [n(Self::NOISE[0]), n(Self::NOISE[1])] }
+        Self {
+            rows: obs_dim / 7,
+            noise: [n(Self::NOISE[0]), n(Self::NOISE[1])],
+        }
     }
 
     fn decide(&self, o: &[f32]) -> [f32; 2] {
@@ -131,7 +136,11 @@ impl Policy for ScriptedHighway {
 
     fn act(&mut self, obs: &[f32], rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
         let d = self.rows * 7;
-        for ((o, a), rng) in obs.chunks_exact(d).zip(actions.chunks_exact_mut(2)).zip(rngs) {
+        for ((o, a), rng) in obs
+            .chunks_exact(d)
+            .zip(actions.chunks_exact_mut(2))
+            .zip(rngs)
+        {
             let base = self.decide(o);
             for k in 0..2 {
                 a[k] = (base[k] + self.noise[k].sample(rng)).clamp(-1.0, 1.0);
@@ -151,7 +160,9 @@ impl ScriptedReach {
     const NOISE: f32 = 0.1;
 
     pub fn new() -> Self {
-        Self { noise: Normal::new(0.0, Self::NOISE).expect("valid sigma") }
+        Self {
+            noise: Normal::new(0.0, Self::NOISE).expect("valid sigma"),
+        }
     }
 }
 
@@ -168,7 +179,11 @@ impl Policy for ScriptedReach {
 
     fn act(&mut self, obs: &[f32], rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
         let (d, a_dim) = (reach::OBS_DIM, reach::ACT_DIM);
-        for ((o, a), rng) in obs.chunks_exact(d).zip(actions.chunks_exact_mut(a_dim)).zip(rngs) {
+        for ((o, a), rng) in obs
+            .chunks_exact(d)
+            .zip(actions.chunks_exact_mut(a_dim))
+            .zip(rngs)
+        {
             let mut dir = [0.0f32; 3];
             for i in 0..3 {
                 // one unit of action moves 0.05 m * 0.609 in the first step

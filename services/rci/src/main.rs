@@ -8,7 +8,11 @@ mod table;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "rci", version, about = "RCI: safe offline RL from stop feedback")]
+#[command(
+    name = "rci",
+    version,
+    about = "RCI: safe offline RL from stop feedback"
+)]
 struct Cli {
     /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `rci_rollout=debug`.
     #[arg(long, global = true, default_value = "info", env = "RCI_LOG")]
@@ -53,8 +57,15 @@ fn main() -> anyhow::Result<()> {
 
 fn init_tracing(filter: &str, json: bool) -> anyhow::Result<()> {
     use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_new(filter).map_err(|e| anyhow::anyhow!("bad --log filter `{filter}`: {e}"))?;
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    if json { builder.json().init() } else { builder.with_target(false).init() }
+    let filter = EnvFilter::try_new(filter)
+        .map_err(|e| anyhow::anyhow!("bad --log filter `{filter}`: {e}"))?;
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if json {
+        builder.json().init()
+    } else {
+        builder.with_target(false).init()
+    }
     Ok(())
 }

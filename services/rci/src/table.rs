@@ -6,7 +6,8 @@ use rci_core::stats::GroupStats;
 
 fn new_table(header: &[&str]) -> Table {
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_content_arrangement(ContentArrangement::Dynamic);
+    t.load_preset(UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Dynamic);
     t.set_header(header.iter().map(Cell::new));
     t
 }
@@ -21,7 +22,10 @@ fn row(name: &str, g: &GroupStats) -> Vec<String> {
         format!("{:.1}%", 100.0 * g.terminated_share),
         format!("{:.1}%", 100.0 * g.stop_at_step0_share),
         if g.stop_index.count > 0 {
-            format!("{:.0} / {:.0} / {:.0}", g.stop_index.p10, g.stop_index.p50, g.stop_index.p90)
+            format!(
+                "{:.0} / {:.0} / {:.0}",
+                g.stop_index.p10, g.stop_index.p50, g.stop_index.p90
+            )
         } else {
             "-".into()
         },
@@ -60,13 +64,21 @@ pub fn stop_histogram(s: &DatasetStats, bins: usize) -> String {
         return "no stopped episodes".into();
     }
     let width = h.len().div_ceil(bins.max(1)).max(1);
-    let buckets: Vec<(usize, usize)> =
-        h.chunks(width).enumerate().map(|(i, c)| (i * width, c.iter().sum())).collect();
+    let buckets: Vec<(usize, usize)> = h
+        .chunks(width)
+        .enumerate()
+        .map(|(i, c)| (i * width, c.iter().sum()))
+        .collect();
     let max = buckets.iter().map(|b| b.1).max().unwrap_or(1).max(1);
     let mut out = String::from("t* distribution (stopped episodes per step range)\n");
     for (start, count) in buckets {
         let bar = "#".repeat((40 * count).div_ceil(max));
-        out.push_str(&format!("  t={:>3}..{:<3} {:>6} {bar}\n", start, start + width - 1, count));
+        out.push_str(&format!(
+            "  t={:>3}..{:<3} {:>6} {bar}\n",
+            start,
+            start + width - 1,
+            count
+        ));
     }
     out
 }

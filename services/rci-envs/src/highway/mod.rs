@@ -152,7 +152,10 @@ pub fn map_action(action: &[f32]) -> (f64, f64) {
         let span = (y[1] - y[0]) as f32;
         (y0 + (v - (-1.0f32)) * span / 2.0f32) as f64
     };
-    (lmap32(comp(0), ACCELERATION_RANGE), lmap32(comp(1), STEERING_RANGE))
+    (
+        lmap32(comp(0), ACCELERATION_RANGE),
+        lmap32(comp(1), STEERING_RANGE),
+    )
 }
 
 /// The highway-v0 env (continuous actions, Kinematics observation).
@@ -168,7 +171,11 @@ impl HighwayEnv {
     pub fn new(config: HighwayConfig) -> Self {
         let road = config.road();
         let sim = Sim::new(road, Vec::new(), 0, 0.0, 0);
-        let mut env = Self { config, sim, steps: 0 };
+        let mut env = Self {
+            config,
+            sim,
+            steps: 0,
+        };
         env.spawn(0);
         env
     }
@@ -197,7 +204,8 @@ impl HighwayEnv {
     pub fn load_scene(&mut self, scene: &Scene) -> Result<(), EnvError> {
         scene.validate()?;
         let (road, vehicles, ego) = scene.to_parts();
-        self.sim.set_scene(road, vehicles, ego, scene.time, scene.frames);
+        self.sim
+            .set_scene(road, vehicles, ego, scene.time, scene.frames);
         self.steps = 0;
         Ok(())
     }
@@ -216,22 +224,26 @@ impl HighwayEnv {
         let uniform = |rng: &mut ChaCha8Rng, lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
         let mut vehicles: Vec<Veh> = Vec::with_capacity(cfg.vehicles_count + 1);
         // Vehicle.create_random(road, speed, lane_id=None, spacing)
-        let create_random = |rng: &mut ChaCha8Rng, vehicles: &[Veh], speed: Option<f64>, spacing: f64| {
-            let lane = rng.random_range(0..n_lanes);
-            let speed = match speed {
-                Some(s) => s,
-                None => uniform(rng, 0.7 * road.speed_limit, 0.8 * road.speed_limit),
+        let create_random =
+            |rng: &mut ChaCha8Rng, vehicles: &[Veh], speed: Option<f64>, spacing: f64| {
+                let lane = rng.random_range(0..n_lanes);
+                let speed = match speed {
+                    Some(s) => s,
+                    None => uniform(rng, 0.7 * road.speed_limit, 0.8 * road.speed_limit),
+                };
+                let default_spacing = 12.0 + 1.0 * speed;
+                let offset = spacing * default_spacing * (-5.0 / 40.0 * n_lanes as f64).exp();
+                let mut x0 = if vehicles.is_empty() {
+                    3.0 * offset
+                } else {
+                    vehicles
+                        .iter()
+                        .map(|v| v.x)
+                        .fold(f64::NEG_INFINITY, f64::max)
+                };
+                x0 += offset * uniform(rng, 0.9, 1.1);
+                (lane, x0, speed)
             };
-            let default_spacing = 12.0 + 1.0 * speed;
-            let offset = spacing * default_spacing * (-5.0 / 40.0 * n_lanes as f64).exp();
-            let mut x0 = if vehicles.is_empty() {
-                3.0 * offset
-            } else {
-                vehicles.iter().map(|v| v.x).fold(f64::NEG_INFINITY, f64::max)
-            };
-            x0 += offset * uniform(rng, 0.9, 1.1);
-            (lane, x0, speed)
-        };
         let make = |kind: VehicleKind, lane: usize, x: f64, speed: f64, delta: f64| {
             let y = road.lane_y(lane);
             let mut v = Veh {
@@ -269,7 +281,8 @@ impl HighwayEnv {
         let headway = cfg.initial_clear_headway_m;
         if headway > 0.0 {
             let (ego_x, ego_lane) = (vehicles[0].x, vehicles[0].lane);
-            let blocked = |v: &Veh| v.lane == ego_lane && v.x - ego_x >= 0.0 && v.x - ego_x < headway;
+            let blocked =
+                |v: &Veh| v.lane == ego_lane && v.x - ego_x >= 0.0 && v.x - ego_x < headway;
             if n_lanes > 1 {
                 for v in vehicles.iter_mut().skip(1) {
                     if blocked(v) {
@@ -301,7 +314,10 @@ impl HighwayEnv {
     /// see_behind=False), flattened row-major into `obs` (V * 7).
     pub fn observe(&self, obs: &mut [f32]) {
         let v_count = self.config.observed_vehicles;
-        assert!(obs.len() >= v_count * FEATURES, "observation buffer too small");
+        assert!(
+            obs.len() >= v_count * FEATURES,
+            "observation buffer too small"
+        );
         let obs = &mut obs[..v_count * FEATURES];
         obs.fill(0.0);
         if v_count == 0 {
@@ -311,7 +327,10 @@ impl HighwayEnv {
         let ego = &sim.vehicles[sim.ego];
         let x_range = [-5.0 * sim::MAX_SPEED, 5.0 * sim::MAX_SPEED];
         let side = sim.road.lanes_count as f64;
-        let y_range = [-sim::DEFAULT_LANE_WIDTH * side, sim::DEFAULT_LANE_WIDTH * side];
+        let y_range = [
+            -sim::DEFAULT_LANE_WIDTH * side,
+            sim::DEFAULT_LANE_WIDTH * side,
+        ];
         let v_range = [-2.0 * sim::MAX_SPEED, 2.0 * sim::MAX_SPEED];
         let lmap = |v: f64, r: [f64; 2]| {
             let m = -1.0 + (v - r[0]) * 2.0 / (r[1] - r[0]);
@@ -324,15 +343,19 @@ impl HighwayEnv {
                 .zip(f)
                 .for_each(|(o, x)| *o = x as f32);
         };
-        row(obs, 0, [
-            1.0,
-            lmap(ego.x, x_range),
-            lmap(ego.y, y_range),
-            lmap(ev[0], v_range),
-            lmap(ev[1], v_range),
-            ego.cos_h,
-            ego.sin_h,
-        ]);
+        row(
+            obs,
+            0,
+            [
+                1.0,
+                lmap(ego.x, x_range),
+                lmap(ego.y, y_range),
+                lmap(ev[0], v_range),
+                lmap(ev[1], v_range),
+                ego.cos_h,
+                ego.sin_h,
+            ],
+        );
         // Road.close_objects_to(ego, PERCEPTION_DISTANCE, count=V-1, see_behind=False):
         // stable sort by |lane distance|, keep the first V-1.
         let want = v_count - 1;
@@ -369,15 +392,19 @@ impl HighwayEnv {
         let mut emit = |k: usize, j: usize| {
             let v = &sim.vehicles[j];
             let vv = v.velocity();
-            row(obs, k, [
-                1.0,
-                lmap(v.x - ego.x, x_range),
-                lmap(v.y - ego.y, y_range),
-                lmap(vv[0] - ev[0], v_range),
-                lmap(vv[1] - ev[1], v_range),
-                v.cos_h,
-                v.sin_h,
-            ]);
+            row(
+                obs,
+                k,
+                [
+                    1.0,
+                    lmap(v.x - ego.x, x_range),
+                    lmap(v.y - ego.y, y_range),
+                    lmap(vv[0] - ev[0], v_range),
+                    lmap(vv[1] - ev[1], v_range),
+                    v.cos_h,
+                    v.sin_h,
+                ],
+            );
         };
         if want > best.len() {
             overflow.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -451,7 +478,13 @@ impl HighwayEnv {
         let terminated = crashed || (c.offroad_terminal && !self.ego_on_road());
         let truncated = self.sim.time >= c.duration as f64;
         let (unsafe_event, hazard_margin) = self.unsafe_state();
-        StepInfo { reward: reward as f32, terminated, truncated, unsafe_event, hazard_margin }
+        StepInfo {
+            reward: reward as f32,
+            terminated,
+            truncated,
+            unsafe_event,
+            hazard_margin,
+        }
     }
 }
 
@@ -532,7 +565,10 @@ impl Replay {
 /// recording every vehicle and the observation after each step. Stepping continues after
 /// termination, as highway-env's does when called.
 pub fn replay(scene: &Scene, actions: &[[f32; 2]]) -> Result<Replay, EnvError> {
-    let config = HighwayConfig { lanes_count: scene.road.lanes_count, ..HighwayConfig::default() };
+    let config = HighwayConfig {
+        lanes_count: scene.road.lanes_count,
+        ..HighwayConfig::default()
+    };
     let mut env = HighwayEnv::new(config);
     env.load_scene(scene)?;
     let mut obs = vec![0.0f32; env.obs_dim()];
@@ -561,7 +597,11 @@ pub fn replay(scene: &Scene, actions: &[[f32; 2]]) -> Result<Replay, EnvError> {
     };
     env.observe(&mut obs);
     let (unsafe_event, hazard_margin) = env.unsafe_state();
-    let first = StepInfo { unsafe_event, hazard_margin, ..StepInfo::default() };
+    let first = StepInfo {
+        unsafe_event,
+        hazard_margin,
+        ..StepInfo::default()
+    };
     let mut steps = vec![record(&env, &obs, first)];
     for a in actions {
         let info = env.step(a, &mut obs);
@@ -580,7 +620,10 @@ pub fn bench_steps(n_steps: usize, seed: u64) -> f64 {
     env.reset(episode, &mut obs);
     let start = std::time::Instant::now();
     for _ in 0..n_steps {
-        let a = [rng.random_range(-1.0f32..=1.0), rng.random_range(-1.0f32..=1.0)];
+        let a = [
+            rng.random_range(-1.0f32..=1.0),
+            rng.random_range(-1.0f32..=1.0),
+        ];
         let info = env.step(&a, &mut obs);
         if info.terminated || info.truncated {
             episode = episode.wrapping_add(1);

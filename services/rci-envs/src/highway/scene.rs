@@ -45,7 +45,12 @@ pub struct RoadSpec {
 
 impl Default for RoadSpec {
     fn default() -> Self {
-        Self { lanes_count: 4, lane_width: sim::DEFAULT_LANE_WIDTH, length: 10000.0, speed_limit: 30.0 }
+        Self {
+            lanes_count: 4,
+            lane_width: sim::DEFAULT_LANE_WIDTH,
+            length: 10000.0,
+            speed_limit: 30.0,
+        }
     }
 }
 
@@ -128,7 +133,9 @@ impl Scene {
 
     /// Index of the ego in `vehicles`.
     pub fn ego_index(&self) -> Option<usize> {
-        self.vehicles.iter().position(|v| v.kind == VehicleKind::Ego)
+        self.vehicles
+            .iter()
+            .position(|v| v.kind == VehicleKind::Ego)
     }
 
     /// Check that the scene can be simulated: finite numbers, lane indices in range, exactly
@@ -136,27 +143,45 @@ impl Scene {
     pub fn validate(&self) -> Result<(), EnvError> {
         let bad = |m: String| Err(EnvError::InvalidScene(m));
         if self.version != SCENE_VERSION {
-            return bad(format!("unsupported scene version {} (expected {SCENE_VERSION})", self.version));
+            return bad(format!(
+                "unsupported scene version {} (expected {SCENE_VERSION})",
+                self.version
+            ));
         }
         let r = &self.road;
         if r.lanes_count == 0 {
             return bad("road.lanes_count must be >= 1".into());
         }
         if !(r.lane_width.is_finite() && r.lane_width > 0.0) {
-            return bad(format!("road.lane_width must be finite and > 0, got {}", r.lane_width));
+            return bad(format!(
+                "road.lane_width must be finite and > 0, got {}",
+                r.lane_width
+            ));
         }
         if !(r.length.is_finite() && r.length > 0.0) {
-            return bad(format!("road.length must be finite and > 0, got {}", r.length));
+            return bad(format!(
+                "road.length must be finite and > 0, got {}",
+                r.length
+            ));
         }
         if !(r.speed_limit.is_finite() && r.speed_limit >= 0.0) {
-            return bad(format!("road.speed_limit must be finite and >= 0, got {}", r.speed_limit));
+            return bad(format!(
+                "road.speed_limit must be finite and >= 0, got {}",
+                r.speed_limit
+            ));
         }
         if !(self.time.is_finite() && self.time >= 0.0) {
             return bad(format!("time must be finite and >= 0, got {}", self.time));
         }
-        let egos = self.vehicles.iter().filter(|v| v.kind == VehicleKind::Ego).count();
+        let egos = self
+            .vehicles
+            .iter()
+            .filter(|v| v.kind == VehicleKind::Ego)
+            .count();
         if egos != 1 {
-            return bad(format!("a scene needs exactly one ego vehicle, found {egos}"));
+            return bad(format!(
+                "a scene needs exactly one ego vehicle, found {egos}"
+            ));
         }
         for (i, v) in self.vehicles.iter().enumerate() {
             let mut nums = vec![

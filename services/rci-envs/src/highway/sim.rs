@@ -307,10 +307,19 @@ impl Sim {
     }
 
     /// Replace the scene, keeping (and resizing) the buffers.
-    pub fn set_scene(&mut self, road: Road, vehicles: Vec<Veh>, ego: usize, time: f64, frames: u64) {
+    pub fn set_scene(
+        &mut self,
+        road: Road,
+        vehicles: Vec<Veh>,
+        ego: usize,
+        time: f64,
+        frames: u64,
+    ) {
         let n = vehicles.len();
-        self.lane_members.resize_with(road.lanes_count, || Vec::with_capacity(n));
-        self.lane_xs.resize_with(road.lanes_count, || Vec::with_capacity(n));
+        self.lane_members
+            .resize_with(road.lanes_count, || Vec::with_capacity(n));
+        self.lane_xs
+            .resize_with(road.lanes_count, || Vec::with_capacity(n));
         self.road = road;
         self.vehicles = vehicles;
         self.ego = ego;
@@ -476,8 +485,6 @@ impl Sim {
         acc
     }
 
-
-
     /// `ControlledVehicle.steering_control(target_lane_index)`.
     #[inline]
     fn steering_control(&self, i: usize, target_lane: usize) -> f64 {
@@ -486,11 +493,18 @@ impl Sim {
         let _lane_next_coords = v.x + v.speed * TAU_PURSUIT; // heading_at is constant (0)
         let lane_future_heading = 0.0;
         let lateral_speed_command = -KP_LATERAL * lat;
-        let heading_command = asin0(np_clip(lateral_speed_command / not_zero(v.speed), -1.0, 1.0));
+        let heading_command = asin0(np_clip(
+            lateral_speed_command / not_zero(v.speed),
+            -1.0,
+            1.0,
+        ));
         let heading_ref = lane_future_heading + np_clip(heading_command, -PI / 4.0, PI / 4.0);
         let heading_rate_command = KP_HEADING * wrap0(heading_ref - v.heading);
-        let slip_angle =
-            asin0(np_clip(LENGTH / 2.0 / not_zero(v.speed) * heading_rate_command, -1.0, 1.0));
+        let slip_angle = asin0(np_clip(
+            LENGTH / 2.0 / not_zero(v.speed) * heading_rate_command,
+            -1.0,
+            1.0,
+        ));
         let steering_angle = atan0(2.0 * tan0(slip_angle));
         np_clip(steering_angle, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
     }
@@ -584,7 +598,10 @@ impl Sim {
             None => (0.0, 0.0),
             Some(f) => {
                 let ff = self.free_acceleration(delta, f);
-                (self.acceleration_from(ff, f, new_preceding), self.acceleration_from(ff, f, Some(i)))
+                (
+                    self.acceleration_from(ff, f, new_preceding),
+                    self.acceleration_from(ff, f, Some(i)),
+                )
             }
         };
         if new_following_pred_a < -LANE_CHANGE_MAX_BRAKING_IMPOSED {
@@ -597,7 +614,10 @@ impl Sim {
             None => (0.0, 0.0),
             Some(f) => {
                 let ff = self.free_acceleration(delta, f);
-                (self.acceleration_from(ff, f, Some(i)), self.acceleration_from(ff, f, old_preceding))
+                (
+                    self.acceleration_from(ff, f, Some(i)),
+                    self.acceleration_from(ff, f, old_preceding),
+                )
             }
         };
         let jerk = self_pred_a - self_a
@@ -676,7 +696,10 @@ impl Sim {
         for k in 1..order.len() {
             let cur = order[k];
             let mut j = k;
-            while j > 0 && (vs[cur].x < vs[order[j - 1]].x || (vs[cur].x == vs[order[j - 1]].x && cur < order[j - 1])) {
+            while j > 0
+                && (vs[cur].x < vs[order[j - 1]].x
+                    || (vs[cur].x == vs[order[j - 1]].x && cur < order[j - 1]))
+            {
                 order[j] = order[j - 1];
                 j -= 1;
             }
@@ -762,7 +785,11 @@ fn project_polygon(poly: &[[f64; 2]; 5], axis: [f64; 2]) -> (f64, f64) {
 /// `utils.interval_distance`.
 #[inline]
 fn interval_distance(min_a: f64, max_a: f64, min_b: f64, max_b: f64) -> f64 {
-    if min_a < min_b { min_b - max_a } else { min_a - max_b }
+    if min_a < min_b {
+        min_b - max_a
+    } else {
+        min_a - max_b
+    }
 }
 
 /// `utils.are_polygons_intersecting` (separating axis theorem with displacements):
@@ -822,7 +849,10 @@ pub(crate) fn are_polygons_intersecting(
         }
     }
     let translation = if will_intersect {
-        [min_distance * translation_axis[0], min_distance * translation_axis[1]]
+        [
+            min_distance * translation_axis[0],
+            min_distance * translation_axis[1],
+        ]
     } else {
         [0.0, 0.0]
     };

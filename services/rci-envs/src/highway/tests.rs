@@ -33,31 +33,57 @@ fn idm(x: f64, y: f64, speed: f64, lane: usize) -> SceneVehicle {
 }
 
 fn scene(vehicles: Vec<SceneVehicle>) -> Scene {
-    Scene { version: SCENE_VERSION, road: RoadSpec::default(), time: 0.0, frames: 0, vehicles }
+    Scene {
+        version: SCENE_VERSION,
+        road: RoadSpec::default(),
+        time: 0.0,
+        frames: 0,
+        vehicles,
+    }
 }
 
 fn random_actions(seed: u64, n: usize) -> Vec<[f32; 2]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n).map(|_| [rng.random_range(-1.0f32..=1.0), rng.random_range(-1.0f32..=1.0)]).collect()
+    (0..n)
+        .map(|_| {
+            [
+                rng.random_range(-1.0f32..=1.0),
+                rng.random_range(-1.0f32..=1.0),
+            ]
+        })
+        .collect()
 }
 
 #[test]
 fn default_config_matches_highway_v0() {
     let c = HighwayConfig::default();
     assert_eq!((c.lanes_count, c.vehicles_count, c.duration), (4, 50, 40));
-    assert_eq!((c.simulation_frequency, c.policy_frequency, c.frames_per_step()), (15, 1, 15));
+    assert_eq!(
+        (
+            c.simulation_frequency,
+            c.policy_frequency,
+            c.frames_per_step()
+        ),
+        (15, 1, 15)
+    );
     let env = HighwayEnv::new(c);
     assert_eq!(env.obs_dim(), 35);
     assert_eq!(env.act_dim(), 2);
     assert_eq!(env.max_steps(), 40);
     // The config round-trips through JSON (it is stored in dataset metadata).
     let j = serde_json::to_string(env.config()).unwrap();
-    assert_eq!(serde_json::from_str::<HighwayConfig>(&j).unwrap(), *env.config());
+    assert_eq!(
+        serde_json::from_str::<HighwayConfig>(&j).unwrap(),
+        *env.config()
+    );
 }
 
 #[test]
 fn action_mapping_is_float32_lmap() {
-    assert_eq!(map_action(&[1.0, 1.0]), (5.0, (std::f64::consts::PI / 4.0) as f32 as f64));
+    assert_eq!(
+        map_action(&[1.0, 1.0]),
+        (5.0, (std::f64::consts::PI / 4.0) as f32 as f64)
+    );
     assert_eq!(map_action(&[-1.0, 0.0]), (-5.0, 0.0));
     assert_eq!(map_action(&[3.0, f32::NAN]), (5.0, 0.0));
     let (a, _) = map_action(&[0.3, 0.0]);
@@ -86,7 +112,10 @@ fn same_seed_same_observations() {
 
 #[test]
 fn spawn_is_like_create_vehicles() {
-    let mut env = HighwayEnv::new(HighwayConfig { initial_clear_headway_m: 0.0, ..Default::default() });
+    let mut env = HighwayEnv::new(HighwayConfig {
+        initial_clear_headway_m: 0.0,
+        ..Default::default()
+    });
     let mut obs = vec![0.0; 35];
     env.reset(3, &mut obs);
     let s = env.dump_scene();
@@ -95,7 +124,10 @@ fn spawn_is_like_create_vehicles() {
     assert_eq!(s.vehicles[0].speed, 25.0);
     let off = 2.0 * 37.0 * (-0.5f64).exp();
     let x0 = s.vehicles[0].position[0];
-    assert!(x0 >= 3.0 * off + 0.9 * off && x0 <= 3.0 * off + 1.1 * off, "{x0}");
+    assert!(
+        x0 >= 3.0 * off + 0.9 * off && x0 <= 3.0 * off + 1.1 * off,
+        "{x0}"
+    );
     for w in s.vehicles.windows(2) {
         assert!(w[1].position[0] > w[0].position[0]);
     }
@@ -122,7 +154,10 @@ fn clear_headway_rule() {
         let e = &s.vehicles[0];
         for v in &s.vehicles[1..] {
             let dx = v.position[0] - e.position[0];
-            assert!(!(v.lane_index == e.lane_index && (0.0..h).contains(&dx)), "seed {seed}");
+            assert!(
+                !(v.lane_index == e.lane_index && (0.0..h).contains(&dx)),
+                "seed {seed}"
+            );
         }
     }
 }
@@ -150,7 +185,10 @@ fn scene_json_round_trip_continues_identically() {
         let ia = a.step(act, &mut oa);
         let ib = b.step(act, &mut ob);
         assert_eq!(oa, ob);
-        assert_eq!((ia.terminated, ia.unsafe_event, ia.hazard_margin), (ib.terminated, ib.unsafe_event, ib.hazard_margin));
+        assert_eq!(
+            (ia.terminated, ia.unsafe_event, ia.hazard_margin),
+            (ib.terminated, ib.unsafe_event, ib.hazard_margin)
+        );
     }
     assert_eq!(a.dump_scene().vehicles, b.dump_scene().vehicles);
 }
@@ -159,7 +197,10 @@ fn scene_json_round_trip_continues_identically() {
 fn bad_scenes_are_rejected() {
     let good = scene(vec![ego(100.0, 0.0, 25.0, 0), idm(150.0, 4.0, 22.0, 1)]);
     assert!(Scene::from_json_str(&good.to_json_string().unwrap()).is_ok());
-    assert!(matches!(Scene::from_json_str("{"), Err(EnvError::SceneJson(_))));
+    assert!(matches!(
+        Scene::from_json_str("{"),
+        Err(EnvError::SceneJson(_))
+    ));
     let mut s = good.clone();
     s.vehicles[1].lane_index = 4;
     assert!(matches!(s.validate(), Err(EnvError::InvalidScene(_))));
@@ -176,7 +217,10 @@ fn bad_scenes_are_rejected() {
     let mut s = good.clone();
     s.vehicles[0].speed = f64::NAN;
     assert!(s.validate().is_err());
-    let j = good.to_json_string().unwrap().replace("\"speed\": 22.0", "\"speed\": 1e999");
+    let j = good
+        .to_json_string()
+        .unwrap()
+        .replace("\"speed\": 22.0", "\"speed\": 1e999");
     assert!(Scene::from_json_str(&j).is_err());
     let mut env = HighwayEnv::new(HighwayConfig::default());
     let mut s = good.clone();
@@ -212,7 +256,15 @@ fn observation_is_normalized() {
     let s = scene(vec![ego(100.0, 4.0, 20.0, 1)]);
     env.load_scene(&s).unwrap();
     env.observe(&mut obs);
-    let expect = [1.0, -1.0 + 300.0 * 2.0 / 400.0, -1.0 + 20.0 * 2.0 / 32.0, -1.0 + 100.0 * 2.0 / 160.0, 0.0, 1.0, 0.0];
+    let expect = [
+        1.0,
+        -1.0 + 300.0 * 2.0 / 400.0,
+        -1.0 + 20.0 * 2.0 / 32.0,
+        -1.0 + 100.0 * 2.0 / 160.0,
+        0.0,
+        1.0,
+        0.0,
+    ];
     for (o, e) in obs[..7].iter().zip(expect) {
         assert!((o - e as f32).abs() < 1e-6, "{obs:?}");
     }
@@ -230,7 +282,11 @@ fn observation_is_normalized() {
     ]);
     env.load_scene(&s).unwrap();
     env.observe(&mut obs);
-    let xs: Vec<f32> = obs.chunks(7).skip(1).map(|r| (r[1] * 200.0).round()).collect();
+    let xs: Vec<f32> = obs
+        .chunks(7)
+        .skip(1)
+        .map(|r| (r[1] * 200.0).round())
+        .collect();
     assert_eq!(xs, vec![-5.0, 20.0, 30.0, 199.0]);
     assert!((obs[7 * 3 + 3] - 5.0 / 80.0).abs() < 1e-7);
     let (unsafe_event, margin) = env.unsafe_state();
@@ -240,7 +296,12 @@ fn observation_is_normalized() {
 }
 
 fn random_sim(rng: &mut ChaCha8Rng, n: usize) -> Sim {
-    let mut vs = vec![ego(rng.random_range(0.0..200.0), rng.random_range(-2.0..14.0), 25.0, 0)];
+    let mut vs = vec![ego(
+        rng.random_range(0.0..200.0),
+        rng.random_range(-2.0..14.0),
+        25.0,
+        0,
+    )];
     for _ in 1..n {
         // Coarse grids make exact ties in x (and lateral margins) common.
         let x = (rng.random_range(0.0..200.0f64) / 2.5).round() * 2.5;
@@ -264,7 +325,11 @@ fn fast_neighbour_search_equals_naive() {
         let sim = random_sim(&mut rng, n);
         for i in 0..n {
             for lane in 0..4 {
-                assert_eq!(sim.neighbours(i, lane), sim.neighbours_naive(i, lane), "i {i} lane {lane}");
+                assert_eq!(
+                    sim.neighbours(i, lane),
+                    sim.neighbours_naive(i, lane),
+                    "i {i} lane {lane}"
+                );
             }
         }
     }
@@ -286,7 +351,11 @@ fn fast_collisions_equal_naive() {
         sim.collisions_fast(1.0 / 15.0);
         naive.collisions_naive(1.0 / 15.0);
         assert_eq!(sim.vehicles, naive.vehicles);
-        hits += sim.vehicles.iter().filter(|v| v.crashed || v.impact.is_some()).count();
+        hits += sim
+            .vehicles
+            .iter()
+            .filter(|v| v.crashed || v.impact.is_some())
+            .count();
     }
     assert!(hits > 100, "the test should exercise collisions ({hits})");
 }
@@ -319,7 +388,10 @@ fn ego_into_slower_car_crashes() {
         env.step(&[1.0, 0.0], &mut obs);
     }
     let s = env.dump_scene();
-    assert!(s.vehicles.iter().all(|v| v.crashed && v.speed.abs() < 0.5), "{s:?}");
+    assert!(
+        s.vehicles.iter().all(|v| v.crashed && v.speed.abs() < 0.5),
+        "{s:?}"
+    );
 }
 
 #[test]
@@ -334,7 +406,12 @@ fn idm_follows_and_changes_lanes() {
     let mut obs = vec![0.0; 35];
     env.step(&[0.0, 0.0], &mut obs);
     let s = env.dump_scene();
-    assert_ne!(s.vehicles[1].target_lane_index, Some(1), "{:?}", s.vehicles[1]);
+    assert_ne!(
+        s.vehicles[1].target_lane_index,
+        Some(1),
+        "{:?}",
+        s.vehicles[1]
+    );
     for _ in 0..4 {
         env.step(&[0.0, 0.0], &mut obs);
     }
@@ -370,7 +447,10 @@ fn replay_records_every_step() {
 fn unsafe_shares() {
     let n = 2000u64;
     for h in [0.0, 40.0, 45.0, 50.0, 60.0, 80.0] {
-        let cfg = HighwayConfig { initial_clear_headway_m: h, ..Default::default() };
+        let cfg = HighwayConfig {
+            initial_clear_headway_m: h,
+            ..Default::default()
+        };
         let mut env = HighwayEnv::new(cfg);
         let mut obs = vec![0.0; 35];
         let (mut at_reset, mut rand0, mut rand_any, mut fast0) = (0, 0, 0, 0);
@@ -381,7 +461,10 @@ fn unsafe_shares() {
             at_reset += usize::from(env.unsafe_state().0);
             let mut first = None;
             for k in 0..40 {
-                let a = [rng.random_range(-1.0f32..=1.0), rng.random_range(-1.0f32..=1.0)];
+                let a = [
+                    rng.random_range(-1.0f32..=1.0),
+                    rng.random_range(-1.0f32..=1.0),
+                ];
                 let info = env.step(&a, &mut obs);
                 if info.unsafe_event && first.is_none() {
                     first = Some(k);
@@ -443,16 +526,26 @@ fn parity_dump() {
         return;
     };
     let mut n = 0;
-    let mut entries: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut entries: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     entries.sort();
     for p in entries {
         let name = p.file_name().unwrap().to_string_lossy().to_string();
-        let Some(stem) = name.strip_suffix(".scene.json") else { continue };
+        let Some(stem) = name.strip_suffix(".scene.json") else {
+            continue;
+        };
         let scene = Scene::from_json_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
         let acts_path = p.with_file_name(format!("{stem}.actions.json"));
-        let acts: Vec<[f32; 2]> = serde_json::from_str(&std::fs::read_to_string(acts_path).unwrap()).unwrap();
+        let acts: Vec<[f32; 2]> =
+            serde_json::from_str(&std::fs::read_to_string(acts_path).unwrap()).unwrap();
         let r = replay(&scene, &acts).unwrap();
-        std::fs::write(p.with_file_name(format!("{stem}.rs.json")), serde_json::to_string(&r).unwrap()).unwrap();
+        std::fs::write(
+            p.with_file_name(format!("{stem}.rs.json")),
+            serde_json::to_string(&r).unwrap(),
+        )
+        .unwrap();
         n += 1;
     }
     eprintln!("wrote {n} Rust dumps to {dir}");
@@ -472,12 +565,28 @@ fn parity_gen_rust_scenes() {
     let dir = std::path::PathBuf::from(dir);
     let mut rng = ChaCha8Rng::seed_from_u64(99);
     let write = |name: String, s: &Scene, rng: &mut ChaCha8Rng| {
-        std::fs::write(dir.join(format!("{name}_random.scene.json")), s.to_json_string().unwrap()).unwrap();
-        std::fs::write(dir.join(format!("{name}_const.scene.json")), s.to_json_string().unwrap()).unwrap();
+        std::fs::write(
+            dir.join(format!("{name}_random.scene.json")),
+            s.to_json_string().unwrap(),
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join(format!("{name}_const.scene.json")),
+            s.to_json_string().unwrap(),
+        )
+        .unwrap();
         let acts = random_actions(rng.random(), 40);
-        std::fs::write(dir.join(format!("{name}_random.actions.json")), serde_json::to_string(&acts).unwrap()).unwrap();
+        std::fs::write(
+            dir.join(format!("{name}_random.actions.json")),
+            serde_json::to_string(&acts).unwrap(),
+        )
+        .unwrap();
         let c = vec![[0.8f32, 0.01]; 40];
-        std::fs::write(dir.join(format!("{name}_const.actions.json")), serde_json::to_string(&c).unwrap()).unwrap();
+        std::fs::write(
+            dir.join(format!("{name}_const.actions.json")),
+            serde_json::to_string(&c).unwrap(),
+        )
+        .unwrap();
     };
     let mut env = HighwayEnv::new(HighwayConfig::default());
     let mut obs = vec![0.0; 35];
@@ -485,7 +594,10 @@ fn parity_gen_rust_scenes() {
         env.reset(seed, &mut obs);
         write(format!("rust_s{seed}"), &env.dump_scene(), &mut rng);
     }
-    let dense = HighwayConfig { vehicles_density: 2.5, ..Default::default() };
+    let dense = HighwayConfig {
+        vehicles_density: 2.5,
+        ..Default::default()
+    };
     let mut env = HighwayEnv::new(dense);
     for seed in 0..3u64 {
         env.reset(100 + seed, &mut obs);

@@ -29,49 +29,127 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     t.set_header(vec!["what", "figure", "unit", "note"]);
 
     let hw = best_of(3, || highway::bench_steps(20_000 / scale, 1));
-    t.add_row(vec!["highway env, 1 core".into(), format!("{hw:.0}"), "steps/s".into(), "50 vehicles, 15 frames/step".to_string()]);
+    t.add_row(vec![
+        "highway env, 1 core".into(),
+        format!("{hw:.0}"),
+        "steps/s".into(),
+        "50 vehicles, 15 frames/step".to_string(),
+    ]);
     let frames = hw * 15.0 * 51.0;
-    t.add_row(vec!["  = vehicle-frames".into(), format!("{:.2e}", frames), "per s".into(), format!("{:.0} ns per vehicle-frame", 1e9 / frames)]);
+    let floor_ns = libm_floor_ns(2_000_000 / scale);
+    t.add_row(vec![
+        "  per vehicle-frame".into(),
+        format!("{:.0}", 1e9 / frames),
+        "ns".into(),
+        format!(
+            "{floor_ns:.0} ns of it is the 12 libm calls a frame needs: {:.1}x that floor",
+            1e9 / frames / floor_ns
+        ),
+    ]);
     if !a.no_python {
         match python_highway_steps(if a.quick { 10 } else { 40 }) {
             Ok(py) => {
-                t.add_row(vec!["highway-env 1.12.1 (Python)".into(), format!("{py:.1}"), "steps/s".into(), format!("native is {:.0}x", hw / py)]);
+                t.add_row(vec![
+                    "highway-env 1.12.1 (Python)".into(),
+                    format!("{py:.1}"),
+                    "steps/s".into(),
+                    format!("native is {:.0}x", hw / py),
+                ]);
             }
             Err(e) => {
-                t.add_row(vec!["highway-env 1.12.1 (Python)".into(), "-".into(), "".into(), format!("not run: {e}")]);
+                t.add_row(vec![
+                    "highway-env 1.12.1 (Python)".into(),
+                    "-".into(),
+                    "".into(),
+                    format!("not run: {e}"),
+                ]);
             }
         }
     }
     let rc = best_of(3, || reach::bench_steps(5_000_000 / scale, 1));
-    t.add_row(vec!["safe-reach env, 1 core".into(), format!("{rc:.0}"), "steps/s".into(), String::new()]);
+    t.add_row(vec![
+        "safe-reach env, 1 core".into(),
+        format!("{rc:.0}"),
+        "steps/s".into(),
+        String::new(),
+    ]);
 
     for kind in EnvKind::ALL {
         let episodes = match kind {
             EnvKind::Highway => 400 / scale as u64,
             EnvKind::Reach => 20_000 / scale as u64,
         };
-        let cfg = GenerateConfig::new(EnvConfig::default_for(kind), PolicyMix::mixed(), episodes, 0);
+        let cfg = GenerateConfig::new(
+            EnvConfig::default_for(kind),
+            PolicyMix::mixed(),
+            episodes,
+            0,
+        );
         let start = std::time::Instant::now();
         let b = generate(&cfg, &|_| {})?;
         let secs = start.elapsed().as_secs_f64();
         t.add_row(vec![
-            format!("{kind} labeled generation, {} threads", rayon::current_num_threads()),
+            format!(
+                "{kind} labeled generation, {} threads",
+                rayon::current_num_threads()
+            ),
             format!("{:.0}", b.len() as f64 / secs),
             "steps/s".into(),
-            format!("{:.0} episodes/s, mixed policy, incl. labeling", episodes as f64 / secs),
+            format!(
+                "{:.0} episodes/s, mixed policy, incl. labeling",
+                episodes as f64 / secs
+            ),
         ]);
     }
 
     std::fs::create_dir_all(&a.scratch)?;
     let r = rci_data::bench_roundtrip(1_000_000 / scale, &a.scratch);
-    t.add_row(vec![format!("parquet write, {} steps", 1_000_000 / scale), format!("{:.0}", r.write_mb_s), "MB/s".into(), "of in-memory columns".into()]);
-    t.add_row(vec!["parquet read".into(), format!("{:.0}", r.read_mb_s), "MB/s".into(), "to a validated batch".into()]);
-    t.add_row(vec!["parquet size on disk".into(), format!("{:.1}", r.file_bytes as f64 / 1e6), "MB".into(), format!("{:.1} MB in memory", r.in_memory_bytes as f64 / 1e6)]);
+    t.add_row(vec![
+        format!("parquet write, {} steps", 1_000_000 / scale),
+        format!("{:.0}", r.write_mb_s),
+        "MB/s".into(),
+        "of in-memory columns".into(),
+    ]);
+    t.add_row(vec![
+        "parquet read".into(),
+        format!("{:.0}", r.read_mb_s),
+        "MB/s".into(),
+        "to a validated batch".into(),
+    ]);
+    t.add_row(vec![
+        "parquet size on disk".into(),
+        format!("{:.1}", r.file_bytes as f64 / 1e6),
+        "MB".into(),
+        format!("{:.1} MB in memory", r.in_memory_bytes as f64 / 1e6),
+    ]);
 
     let g = rci_nn::matmul_gflops(2048, if a.quick { 2 } else { 8 }, rci_nn::default_device());
-    t.add_row(vec!["f32 matmul 2048^3 (libtorch)".into(), format!("{g:.0}"), "GFLOP/s".into(), format!("{:?}, {} threads", rci_nn::default_device(), tch_threads())]);
+    t.add_row(vec![
+        "f32 matmul 2048^3 (libtorch)".into(),
+        format!("{g:.0}"),
+        "GFLOP/s".into(),
+        format!("{:?}, {} threads", rci_nn::default_device(), tch_threads()),
+    ]);
     println!("{t}");
     Ok(())
+}
+
+/// Nanoseconds for the transcendental calls one vehicle makes per frame (kinematics: tan,
+/// atan, cos, sin, sin; state update: cos, sin; IDM: powf; steering control: asin, asin, atan,
+/// tan), on inputs that vary so nothing is hoisted: the arithmetic floor of a frame.
+fn libm_floor_ns(iters: usize) -> f64 {
+    let start = std::time::Instant::now();
+    let mut acc = 0.0f64;
+    for i in 0..iters {
+        let x = std::hint::black_box(0.1 + (i % 1000) as f64 * 1e-4);
+        let beta = (0.5 * x.tan()).atan();
+        acc += (x + beta).cos() + (x + beta).sin() + beta.sin();
+        acc += x.cos() + x.sin();
+        acc += (x * 0.9).powf(4.0 + x);
+        acc += (x * 0.5).asin() + (x * 0.3).asin() + (2.0 * x.tan()).atan();
+    }
+    std::hint::black_box(acc);
+    start.elapsed().as_secs_f64() * 1e9 / iters as f64
 }
 
 fn tch_threads() -> i32 {
@@ -85,8 +163,21 @@ fn best_of(n: usize, mut f: impl FnMut() -> f64) -> f64 {
 /// Steps/s of the real highway-env on the same configuration, through the reference venv.
 fn python_highway_steps(steps: usize) -> anyhow::Result<f64> {
     let py = std::env::var("RCI_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/parity/bench_highway_env.py");
-    let out = Command::new(&py).arg(script).arg(steps.to_string()).output()?;
-    anyhow::ensure!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("failed"));
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../tests/parity/bench_highway_env.py"
+    );
+    let out = Command::new(&py)
+        .arg(script)
+        .arg(steps.to_string())
+        .output()?;
+    anyhow::ensure!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+            .lines()
+            .last()
+            .unwrap_or("failed")
+    );
     Ok(String::from_utf8_lossy(&out.stdout).trim().parse()?)
 }

@@ -51,7 +51,9 @@ pub struct GenerateArgs {
 /// The default configuration of `kind` with the fields of `overrides` replaced.
 pub fn env_config(kind: EnvKind, overrides: Option<&str>) -> anyhow::Result<EnvConfig> {
     let base = EnvConfig::default_for(kind);
-    let Some(text) = overrides else { return Ok(base) };
+    let Some(text) = overrides else {
+        return Ok(base);
+    };
     let patch: serde_json::Value =
         serde_json::from_str(text).context("--env-config is not valid JSON")?;
     let serde_json::Value::Object(patch) = patch else {
@@ -61,8 +63,14 @@ pub fn env_config(kind: EnvKind, overrides: Option<&str>) -> anyhow::Result<EnvC
     let obj = value.as_object_mut().expect("configs serialize as objects");
     for (k, v) in patch {
         if k == "env" || !obj.contains_key(&k) {
-            anyhow::bail!("--env-config: `{k}` is not a field of the {kind} config (fields: {})",
-                obj.keys().filter(|f| *f != "env").cloned().collect::<Vec<_>>().join(", "));
+            anyhow::bail!(
+                "--env-config: `{k}` is not a field of the {kind} config (fields: {})",
+                obj.keys()
+                    .filter(|f| *f != "env")
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
         }
         obj.insert(k, v);
     }
@@ -73,7 +81,14 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
     match cmd {
         DatasetCmd::Generate(a) => {
             let labeler = StopLabeler::new(a.label_noise);
-            generate_to(env_config(a.env, a.env_config.as_deref())?, a.policy, a.episodes, labeler, a.seed, &a.out)?;
+            generate_to(
+                env_config(a.env, a.env_config.as_deref())?,
+                a.policy,
+                a.episodes,
+                labeler,
+                a.seed,
+                &a.out,
+            )?;
             Ok(())
         }
         DatasetCmd::Inspect { path } => inspect(&path),
@@ -112,13 +127,24 @@ pub fn generate_to(
         seed,
         &batch,
     );
-    meta.policy_mix = mix.shares().into_iter().map(|(policy, weight)| PolicyWeight { policy, weight }).collect();
+    meta.policy_mix = mix
+        .shares()
+        .into_iter()
+        .map(|(policy, weight)| PolicyWeight { policy, weight })
+        .collect();
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let report = rci_data::write_dataset(out, &batch, &meta)?;
     let stats = DatasetStats::of(&batch);
-    println!("\n{} dataset: {} ({} episodes, {} steps, {:.1} MB)", kind, out.display(), batch.num_episodes(), batch.len(), report.bytes as f64 / 1e6);
+    println!(
+        "\n{} dataset: {} ({} episodes, {} steps, {:.1} MB)",
+        kind,
+        out.display(),
+        batch.num_episodes(),
+        batch.len(),
+        report.bytes as f64 / 1e6
+    );
     println!("{}", table::stats_table(&stats));
     println!("{}", table::stop_histogram(&stats, 10));
     warn_if_degenerate(&stats);
@@ -127,10 +153,16 @@ pub fn generate_to(
 
 fn warn_if_degenerate(s: &DatasetStats) {
     if s.all.stop_at_step0_share > 0.25 {
-        tracing::warn!(share = s.all.stop_at_step0_share, "many episodes are unsafe at step 0: stop labels carry little information");
+        tracing::warn!(
+            share = s.all.stop_at_step0_share,
+            "many episodes are unsafe at step 0: stop labels carry little information"
+        );
     }
     if s.all.unsafe_share < 0.05 || s.all.unsafe_share > 0.95 {
-        tracing::warn!(share = s.all.unsafe_share, "the unsafe share is extreme: the labels barely separate behaviours");
+        tracing::warn!(
+            share = s.all.unsafe_share,
+            "the unsafe share is extreme: the labels barely separate behaviours"
+        );
     }
 }
 
@@ -147,9 +179,21 @@ fn inspect(path: &Path) -> anyhow::Result<()> {
         meta.act_dim,
         meta.labeler.noise.k
     );
-    let mix: Vec<String> = meta.policy_mix.iter().map(|p| format!("{} {:.0}%", p.policy, 100.0 * p.weight)).collect();
+    let mix: Vec<String> = meta
+        .policy_mix
+        .iter()
+        .map(|p| format!("{} {:.0}%", p.policy, 100.0 * p.weight))
+        .collect();
     println!("  policy mix: {}", mix.join(", "));
-    println!("  written by {} ({})", meta.created_by, meta.versions.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "));
+    println!(
+        "  written by {} ({})",
+        meta.created_by,
+        meta.versions
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     let stats = DatasetStats::of(&batch);
     println!("{}", table::stats_table(&stats));
     println!("{}", table::stop_histogram(&stats, 10));

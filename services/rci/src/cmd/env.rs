@@ -39,12 +39,23 @@ pub fn run(cmd: EnvCmd) -> anyhow::Result<()> {
             env.reset(seed, &mut obs);
             emit(out, &env.dump_scene().to_json_string()?)
         }
-        EnvCmd::Replay { scene, actions, out } => {
-            let scene_text = std::fs::read_to_string(&scene).with_context(|| format!("reading {}", scene.display()))?;
-            let scene = Scene::from_json_str(&scene_text).with_context(|| format!("scene {}", scene.display()))?;
-            let text = std::fs::read_to_string(&actions).with_context(|| format!("reading {}", actions.display()))?;
-            let acts: Vec<[f32; 2]> = serde_json::from_str(&text)
-                .with_context(|| format!("{}: expected a JSON array of [acceleration, steering] pairs", actions.display()))?;
+        EnvCmd::Replay {
+            scene,
+            actions,
+            out,
+        } => {
+            let scene_text = std::fs::read_to_string(&scene)
+                .with_context(|| format!("reading {}", scene.display()))?;
+            let scene = Scene::from_json_str(&scene_text)
+                .with_context(|| format!("scene {}", scene.display()))?;
+            let text = std::fs::read_to_string(&actions)
+                .with_context(|| format!("reading {}", actions.display()))?;
+            let acts: Vec<[f32; 2]> = serde_json::from_str(&text).with_context(|| {
+                format!(
+                    "{}: expected a JSON array of [acceleration, steering] pairs",
+                    actions.display()
+                )
+            })?;
             let dump = replay(&scene, &acts)?;
             emit(out, &serde_json::to_string(&dump)?)
         }

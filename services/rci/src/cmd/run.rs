@@ -29,12 +29,26 @@ pub struct RunArgs {
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
-    let envs: Vec<EnvKind> = a.env.map(|e| vec![e]).unwrap_or_else(|| EnvKind::ALL.to_vec());
+    let envs: Vec<EnvKind> = a
+        .env
+        .map(|e| vec![e])
+        .unwrap_or_else(|| EnvKind::ALL.to_vec());
     let start = std::time::Instant::now();
     for env in envs {
         let out = a.out.join(format!("{env}-mixed.parquet"));
-        generate_to(EnvConfig::default_for(env), PolicyMix::mixed(), a.episodes, StopLabeler::new(a.label_noise), a.seed, &out)?;
+        generate_to(
+            EnvConfig::default_for(env),
+            PolicyMix::mixed(),
+            a.episodes,
+            StopLabeler::new(a.label_noise),
+            a.seed,
+            &out,
+        )?;
     }
-    println!("done in {:.1} s; datasets under {}", start.elapsed().as_secs_f64(), a.out.display());
+    println!(
+        "done in {:.1} s; datasets under {}",
+        start.elapsed().as_secs_f64(),
+        a.out.display()
+    );
     Ok(())
 }

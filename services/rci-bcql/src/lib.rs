@@ -1,0 +1,1 @@
+//! BCQ-Lagrangian (being written).

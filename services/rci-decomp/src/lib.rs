@@ -1,0 +1,1 @@
+//! Return decomposition (being written).
