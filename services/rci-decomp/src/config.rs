@@ -1,0 +1,143 @@
+//! Hyperparameters of the return decomposition, in one struct (ALGORITHMS.md §2).
+
+use serde::{Deserialize, Serialize};
+
+/// The recurrent cell of the sequence model C^(x_0:t).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CellKind {
+    /// libtorch's fused LSTM (`tch::nn::lstm`): forget, input and output gates, all fed by
+    /// the input and the recurrent state. The default.
+    #[default]
+    Lstm,
+    /// RUDDER's reference cell: no forget gate and no output gate; the cell input sees only
+    /// x_t (z_t = tanh(W x_t + b)), the input gate sees only h_{t-1}
+    /// (i_t = sigmoid(R h_{t-1} + b_i)), c_t = c_{t-1} + i_t * z_t and h_t = c_t. Without a
+    /// forget gate the cell can only accumulate evidence, which makes the prediction
+    /// monotone in what it has seen: a natural fit for "blame" that never goes away.
+    Rudder,
+}
+
+/// Where the prediction error C(tau) - C^_T goes, so that the costs sum to C(tau).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResidualMode {
+    /// Added to the last step ("folded at the end", paper §5). The default.
+    #[default]
+    FoldEnd,
+    /// Spread evenly over all steps of the trajectory (RUDDER tutorial's alternative).
+    Uniform,
+}
+
+/// How unsafe and safe trajectories are weighted in the loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClassBalance {
+    /// Every trajectory counts the same: the model fits the dataset's base rate.
+    None,
+    /// Per-sequence loss weights N / (2 N_class), so that the unsafe and the safe class carry
+    /// equal total weight. The default. Chosen over a balanced sampler because every epoch
+    /// still sees every trajectory exactly once (no duplicated minority sequences to overfit,
+    /// no majority sequences dropped), minibatches stay a plain shuffle (simple to make
+    /// deterministic), and it reduces to `None` when the classes are balanced. Like any
+    /// balancing it moves the model's base rate (and so C^_0 = c~_0) towards 0.5.
+    #[default]
+    SequenceWeights,
+}
+
+/// Configuration of [`crate::fit`] and of the fitted [`crate::ReturnDecomposer`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DecompConfig {
+    /// Units of the recurrent layer. Reference: 64 (RUDDER uses 16-64).
+    pub hidden: usize,
+    /// Recurrent cell. Reference: `Lstm` (tch's LSTM); `Rudder` is RUDDER's reduced cell.
+    pub cell: CellKind,
+    /// Append the state delta s_t - s_{t-1} (zero at t = 0) to x_t = [s_t, a_t], as in
+    /// RUDDER's demonstration code. Reference: true.
+    pub state_delta: bool,
+    /// Append the time feature t / T_max (T_max: the longest trajectory seen by `fit`).
+    /// Reference: true.
+    pub time_feature: bool,
+    /// Standardise every input feature with the training set's mean and standard deviation
+    /// (stored with the model). Reference: true.
+    pub normalize_inputs: bool,
+    /// Adam learning rate. Reference: 1e-3.
+    pub lr: f64,
+    /// Adam (L2) weight decay. Reference: 1e-5.
+    pub weight_decay: f64,
+    /// Gradient clipping by global norm; 0 disables it. Reference: 1.0.
+    pub grad_clip_norm: f64,
+    /// Passes over the training trajectories. Reference: 100 (about 1,600 updates on a
+    /// 1,000-trajectory dataset with minibatches of 64).
+    pub epochs: usize,
+    /// Trajectories per training minibatch (padded to the longest one in it). Reference: 64.
+    pub batch_size: usize,
+    /// Weight of the auxiliary loss (every step predicts C(tau)). Reference: 0.5 (RUDDER).
+    pub aux_weight: f64,
+    /// Class-imbalance handling. Reference: `SequenceWeights` (see its doc for why).
+    pub class_balance: ClassBalance,
+    /// Seed of weight initialisation and minibatch shuffling. Reference: 0.
+    pub seed: u64,
+    /// libtorch intra-op threads to set before fitting; `None` keeps the process setting.
+    /// A fit is bitwise reproducible for a given seed and thread count. Reference: `None`.
+    pub threads: Option<i32>,
+    /// Where the residual C(tau) - C^_T goes. Reference: `FoldEnd` (paper §5).
+    pub residual: ResidualMode,
+    /// Trajectories per inference minibatch in `redistribute` (sorted by length first so a
+    /// minibatch holds similar lengths). Reference: 1024.
+    pub infer_batch: usize,
+}
+
+impl Default for DecompConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 64,
+            cell: CellKind::Lstm,
+            state_delta: true,
+            time_feature: true,
+            normalize_inputs: true,
+            lr: 1e-3,
+            weight_decay: 1e-5,
+            grad_clip_norm: 1.0,
+            epochs: 100,
+            batch_size: 64,
+            aux_weight: 0.5,
+            class_balance: ClassBalance::SequenceWeights,
+            seed: 0,
+            threads: None,
+            residual: ResidualMode::FoldEnd,
+            infer_batch: 1024,
+        }
+    }
+}
+
+impl DecompConfig {
+    /// Width of x_t for the given observation and action sizes.
+    pub fn input_dim(&self, obs_dim: usize, act_dim: usize) -> usize {
+        obs_dim
+            + act_dim
+            + if self.state_delta { obs_dim } else { 0 }
+            + usize::from(self.time_feature)
+    }
+
+    pub(crate) fn check(&self) -> Result<(), crate::DecompError> {
+        let bad = |what: &str| Err(crate::DecompError::Config(what.to_string()));
+        if self.hidden == 0 {
+            return bad("hidden must be positive");
+        }
+        if self.batch_size == 0 || self.infer_batch == 0 {
+            return bad("batch_size and infer_batch must be positive");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr must be positive");
+        }
+        if !(self.weight_decay >= 0.0 && self.grad_clip_norm >= 0.0 && self.aux_weight >= 0.0) {
+            return bad("weight_decay, grad_clip_norm and aux_weight must be non-negative");
+        }
+        if matches!(self.threads, Some(n) if n < 1) {
+            return bad("threads must be at least 1");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,253 @@
+//! The sequence model C^(x_0:t): per-step features, a recurrent cell, a linear head.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rci_core::TrajectoryBatch;
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, RNN};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{CellKind, DecompConfig};
+
+/// What the fitted model needs besides its weights and config: the feature layout and the
+/// input standardisation learned from the training set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelMeta {
+    /// Version of this layout, bumped when the saved format changes.
+    pub format: u32,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Width of x_t.
+    pub input_dim: usize,
+    /// Divisor of the time feature: the longest training trajectory (at least 1).
+    pub t_max: usize,
+    /// Per-feature mean subtracted from x_t (zeros when normalisation is off).
+    pub feature_mean: Vec<f32>,
+    /// Per-feature standard deviation dividing x_t (ones when normalisation is off).
+    pub feature_std: Vec<f32>,
+}
+
+pub(crate) const FORMAT: u32 = 1;
+
+/// Raw (unnormalised) features of row `t` of an episode starting at `row0`, appended to `out`.
+fn push_features(
+    batch: &TrajectoryBatch,
+    cfg: &DecompConfig,
+    t_max: usize,
+    row0: usize,
+    t: usize,
+    out: &mut Vec<f32>,
+) {
+    let (s, a) = (batch.obs_dim, batch.act_dim);
+    let row = row0 + t;
+    let obs = &batch.observations[row * s..(row + 1) * s];
+    out.extend_from_slice(obs);
+    out.extend_from_slice(&batch.actions[row * a..(row + 1) * a]);
+    if cfg.state_delta {
+        if t == 0 {
+            out.extend(std::iter::repeat_n(0.0, s));
+        } else {
+            let prev = &batch.observations[(row - 1) * s..row * s];
+            out.extend(obs.iter().zip(prev).map(|(x, p)| x - p));
+        }
+    }
+    if cfg.time_feature {
+        out.push(t as f32 / t_max as f32);
+    }
+}
+
+/// Feature standardisation over every row of `batch` (two-pass, f64).
+pub(crate) fn feature_stats(
+    batch: &TrajectoryBatch,
+    cfg: &DecompConfig,
+    t_max: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let f = cfg.input_dim(batch.obs_dim, batch.act_dim);
+    if !cfg.normalize_inputs || batch.is_empty() {
+        return (vec![0.0; f], vec![1.0; f]);
+    }
+    let mut sum = vec![0.0f64; f];
+    let mut sq = vec![0.0f64; f];
+    let mut buf = Vec::with_capacity(f);
+    for ep in 0..batch.num_episodes() {
+        let rows = batch.episode_starts[ep]..batch.episode_starts[ep + 1];
+        for t in 0..rows.len() {
+            buf.clear();
+            push_features(batch, cfg, t_max, rows.start, t, &mut buf);
+            for (k, &x) in buf.iter().enumerate() {
+                sum[k] += f64::from(x);
+                sq[k] += f64::from(x) * f64::from(x);
+            }
+        }
+    }
+    let n = batch.len() as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let std = sq
+        .iter()
+        .zip(&mean)
+        .map(|(q, m)| {
+            let var = (q / n - m * m).max(0.0);
+            let sd = var.sqrt();
+            if sd < 1e-6 { 1.0 } else { sd as f32 }
+        })
+        .collect();
+    (mean.iter().map(|&m| m as f32).collect(), std)
+}
+
+/// Padded, standardised inputs of the given episodes: `[B, L, F]` with L the longest of
+/// them, zeros past each sequence's end. Returns the tensor (on `device`) and the lengths.
+pub(crate) fn padded_inputs(
+    batch: &TrajectoryBatch,
+    cfg: &DecompConfig,
+    meta: &ModelMeta,
+    episodes: &[usize],
+    device: Device,
+) -> (Tensor, Vec<usize>) {
+    let f = meta.input_dim;
+    let lens: Vec<usize> = episodes
+        .iter()
+        .map(|&e| batch.episode_starts[e + 1] - batch.episode_starts[e])
+        .collect();
+    let l = lens.iter().copied().max().unwrap_or(0).max(1);
+    let mut data = Vec::with_capacity(episodes.len() * l * f);
+    for (&e, &len) in episodes.iter().zip(&lens) {
+        let row0 = batch.episode_starts[e];
+        for t in 0..len {
+            let start = data.len();
+            push_features(batch, cfg, meta.t_max, row0, t, &mut data);
+            for (k, x) in data[start..].iter_mut().enumerate() {
+                *x = (*x - meta.feature_mean[k]) / meta.feature_std[k];
+            }
+        }
+        data.extend(std::iter::repeat_n(0.0, (l - len) * f));
+    }
+    let x = Tensor::from_slice(&data)
+        .view([episodes.len() as i64, l as i64, f as i64])
+        .to_device(device);
+    (x, lens)
+}
+
+/// RUDDER's reduced LSTM cell (see [`CellKind::Rudder`]).
+#[derive(Debug)]
+pub(crate) struct RudderCell {
+    w_ci: Tensor,
+    b_ci: Tensor,
+    w_ig: Tensor,
+    b_ig: Tensor,
+}
+
+impl RudderCell {
+    fn new(p: nn::Path, input: i64, hidden: i64) -> Self {
+        let z = nn::Init::Const(0.0);
+        Self {
+            w_ci: p.var("w_ci", &[hidden, input], z),
+            b_ci: p.var("b_ci", &[hidden], z),
+            w_ig: p.var("w_ig", &[hidden, hidden], z),
+            b_ig: p.var("b_ig", &[hidden], z),
+        }
+    }
+
+    /// `[B, L, F]` -> `[B, L, H]`.
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let (b, l) = (x.size()[0], x.size()[1]);
+        let h_dim = self.w_ci.size()[0];
+        // The cell input depends on x only: one matmul for every step.
+        let z = x.matmul(&self.w_ci.tr()).g_add(&self.b_ci).tanh();
+        let mut c = Tensor::zeros([b, h_dim], (x.kind(), x.device()));
+        let mut outs = Vec::with_capacity(l as usize);
+        for t in 0..l {
+            let i = c.matmul(&self.w_ig.tr()).g_add(&self.b_ig).sigmoid();
+            c = &c + i * z.select(1, t);
+            outs.push(c.shallow_clone());
+        }
+        Tensor::stack(&outs, 1)
+    }
+}
+
+#[derive(Debug)]
+pub(crate) enum Cell {
+    Lstm(nn::LSTM),
+    Rudder(RudderCell),
+}
+
+/// Recurrent layer plus linear head.
+#[derive(Debug)]
+pub(crate) struct Net {
+    cell: Cell,
+    head: nn::Linear,
+}
+
+impl Net {
+    /// Build the network's variables in `vs` (all zero; see [`init_weights`]).
+    pub(crate) fn new(vs: &nn::VarStore, kind: CellKind, input: i64, hidden: i64) -> Self {
+        let root = vs.root();
+        let cell = match kind {
+            CellKind::Lstm => Cell::Lstm(nn::lstm(
+                &root / "lstm",
+                input,
+                hidden,
+                nn::RNNConfig {
+                    w_ih_init: nn::Init::Const(0.0),
+                    w_hh_init: nn::Init::Const(0.0),
+                    ..Default::default()
+                },
+            )),
+            CellKind::Rudder => Cell::Rudder(RudderCell::new(&root / "rudder", input, hidden)),
+        };
+        let head = nn::linear(
+            &root / "head",
+            hidden,
+            1,
+            nn::LinearConfig {
+                ws_init: nn::Init::Const(0.0),
+                bs_init: Some(nn::Init::Const(0.0)),
+                bias: true,
+            },
+        );
+        Self { cell, head }
+    }
+
+    /// Predictions C^_t for every position: `[B, L, F]` -> `[B, L]`. The model is causal,
+    /// so the prediction at a real step never depends on the padding after it.
+    pub(crate) fn forward(&self, x: &Tensor) -> Tensor {
+        let h = match &self.cell {
+            Cell::Lstm(l) => l.seq(x).0,
+            Cell::Rudder(r) => r.forward(x),
+        };
+        self.head.forward(&h).squeeze_dim(-1)
+    }
+}
+
+/// Seeded initialisation of every variable, from our own generator (not libtorch's global
+/// one, so concurrent fits in one process cannot disturb each other). LSTM and head follow
+/// PyTorch's defaults, U(-1/sqrt(H), 1/sqrt(H)); the RUDDER cell follows RUDDER's example
+/// code: weights N(0, 0.1), cell-input bias N(0, 1), input-gate bias N(-3, 1) (a negative
+/// input-gate bias keeps the accumulating cell from saturating early).
+pub(crate) fn init_weights(vs: &nn::VarStore, hidden: usize, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5275_6464_6572_0001);
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let k = 1.0 / (hidden as f32).sqrt();
+    tch::no_grad(|| {
+        for (name, mut var) in vars {
+            let n = var.numel();
+            let values: Vec<f32> = if name.starts_with("rudder.") {
+                let (mean, sd) = match name.as_str() {
+                    "rudder.b_ig" => (-3.0, 1.0),
+                    "rudder.b_ci" => (0.0, 1.0),
+                    _ => (0.0, 0.1),
+                };
+                let d = Normal::new(mean, sd).expect("valid normal");
+                (0..n).map(|_| d.sample(&mut rng)).collect()
+            } else {
+                (0..n).map(|_| rng.random_range(-k..k)).collect()
+            };
+            let src = Tensor::from_slice(&values)
+                .view(var.size().as_slice())
+                .to_kind(Kind::Float)
+                .to_device(var.device());
+            var.copy_(&src);
+        }
+    });
+}

@@ -1,0 +1,189 @@
+//! The `rci` binary as a user runs it: generate, inspect, and clear errors on bad input.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn rci(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rci"))
+        .args(args)
+        .output()
+        .expect("rci runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+#[test]
+fn generate_then_inspect() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("reach.parquet");
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "reach",
+        "--policy",
+        "mixed",
+        "--episodes",
+        "60",
+        "--label-noise",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("scripted") && text.contains("random"),
+        "stats table per policy:\n{text}"
+    );
+    let o = rci(&["dataset", "inspect", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("env reach") && text.contains("episodes 60") && text.contains("k=3"),
+        "{text}"
+    );
+}
+
+#[test]
+fn bad_input_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.parquet");
+    let out = out.to_str().unwrap();
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &["dataset", "generate", "--env", "mars", "--out", out],
+            "unknown env `mars`",
+        ),
+        (
+            &[
+                "dataset", "generate", "--env", "reach", "--policy", "ppx", "--out", out,
+            ],
+            "unknown policy `ppx`",
+        ),
+        (
+            &[
+                "dataset",
+                "generate",
+                "--env",
+                "reach",
+                "--episodes",
+                "0",
+                "--out",
+                out,
+            ],
+            "episodes must be positive",
+        ),
+        (
+            &[
+                "dataset",
+                "generate",
+                "--env",
+                "reach",
+                "--env-config",
+                "{\"radius\": 1}",
+                "--out",
+                out,
+            ],
+            "`radius` is not a field",
+        ),
+        (
+            &[
+                "dataset",
+                "generate",
+                "--env",
+                "reach",
+                "--env-config",
+                "[1]",
+                "--out",
+                out,
+            ],
+            "must be a JSON object",
+        ),
+        (
+            &["dataset", "inspect", "/nonexistent/file.parquet"],
+            "/nonexistent/file.parquet",
+        ),
+    ];
+    for (args, want) in cases {
+        let o = rci(args);
+        assert!(!o.status.success(), "{args:?} should fail");
+        assert!(
+            stderr(&o).contains(want),
+            "{args:?}: expected `{want}` in:\n{}",
+            stderr(&o)
+        );
+        assert!(
+            !stderr(&o).contains("panicked"),
+            "{args:?} panicked:\n{}",
+            stderr(&o)
+        );
+    }
+    assert!(!Path::new(out).exists(), "nothing is written on bad input");
+}
+
+#[test]
+fn inspect_refuses_a_file_that_is_not_a_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("notes.parquet");
+    std::fs::write(&p, b"this is not parquet").unwrap();
+    let o = rci(&["dataset", "inspect", p.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("not a Parquet file") || stderr(&o).contains("Parquet"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn scene_replay_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene.json");
+    let actions = dir.path().join("actions.json");
+    let dump = dir.path().join("dump.json");
+    let o = rci(&[
+        "env",
+        "scene",
+        "--seed",
+        "3",
+        "--out",
+        scene.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::write(&actions, "[[0.5, 0.0], [0.2, 0.01], [-0.3, 0.0]]").unwrap();
+    let o = rci(&[
+        "env",
+        "replay",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        dump.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&dump).unwrap()).unwrap();
+    assert_eq!(
+        v["steps"].as_array().unwrap().len(),
+        4,
+        "the loaded scene plus one entry per action"
+    );
+    std::fs::write(&actions, "[[0.5]]").unwrap();
+    let o = rci(&[
+        "env",
+        "replay",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("actions.json"),
+        "{}",
+        stderr(&o)
+    );
+}
