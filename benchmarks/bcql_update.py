@@ -179,6 +179,63 @@ def flops_per_update(a, s, act_dim):
     return f
 
 
+def load_safetensors(path):
+    """Minimal safetensors reader (F32 only; the `safetensors` package is not installed here)."""
+    import struct
+    raw = open(path, "rb").read()
+    n = struct.unpack("<Q", raw[:8])[0]
+    header, data = json.loads(raw[8:8 + n]), raw[8 + n:]
+    out = {}
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        assert v["dtype"] == "F32", v["dtype"]
+        s, e = v["data_offsets"]
+        out[k] = torch.frombuffer(bytearray(data[s:e]), dtype=torch.float32).reshape(v["shape"]).clone()
+    return out
+
+
+def crosscheck(d):
+    """Replay the two updates written by `cargo run -p rci-bcql --example osrl_crosscheck -- d`
+    (tiny nets: hidden 32, VAE 32, obs 5, act 2, batch 16, num_q 2, PID, d = 0.01, L = 40)."""
+    import os
+    torch.set_num_threads(1)
+    a = argparse.Namespace(hidden=32, vae_hidden=32, phi=0.05, num_q=2, episode_len=40, gamma=0.99,
+                           cost_limit=0.01, actor_lr=1e-4, critic_lr=3e-4, vae_lr=1e-3, samples=10,
+                           lmbda=0.75, beta=0.5, tau=0.005)
+    m = BCQL(a, 5, 2)
+    root = nn.Module()  # OSRL's BCQL attribute names, so the state dict keys are OSRL's
+    for name in ("actor", "critic", "cost_critic", "vae", "actor_old", "critic_old", "cost_critic_old"):
+        setattr(root, name, getattr(m, name))
+    init = load_safetensors(os.path.join(d, "init", "model.safetensors"))
+    root.load_state_dict(init, strict=True)
+    io = load_safetensors(os.path.join(d, "io.safetensors"))
+    vae, queue = m.vae, []
+
+    def vae_forward(obs, act):  # the Rust run's reparameterisation noise instead of randn_like
+        z = F.relu(vae.e2(F.relu(vae.e1(torch.cat([obs, act], 1)))))
+        mean, std = vae.mean(z), vae.log_std(z).clamp(-4, 15).exp()
+        return VAE.decode(vae, obs, mean + std * io["vae_eps"]), mean, std
+
+    vae.forward = vae_forward
+    vae.decode = lambda obs, z=None: VAE.decode(vae, obs, queue.pop(0) if z is None else z)
+    crit, lam = [], []
+    step, control = m._critic_step, m.pid.control
+    m._critic_step = lambda *x: crit.append(step(*x).item())
+    m.pid.control = lambda qc: (lambda v: (lam.append(v.item()), v)[1])(control(qc))
+    for _ in range(2):
+        queue[:] = [io["z_target"], io["z_target_cost"], io["z_actor"]]
+        m.update(io["obs"], io["next_obs"], io["act"], io["rew"], io["cost"], torch.zeros(16))
+    rust_crit = [io[k].item() for k in ("loss_critic", "loss_cost_critic", "loss_critic2")]
+    after = load_safetensors(os.path.join(d, "after2", "model.safetensors"))
+    sd = root.state_dict()
+    diff = max((sd[k] - after[k]).abs().max().item() for k in after)
+    moved = max((sd[k] - init[k]).abs().max().item() for k in after)
+    print(json.dumps(dict(pytorch_critic_losses=crit[:3], rust_critic_losses=rust_crit,
+                          pytorch_lambda=lam, rust_lambda=[io["lambda"].item(), io["lambda2"].item()],
+                          max_weight_diff=diff, max_weight_change=moved)))
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--obs", type=int, default=35)
@@ -193,7 +250,10 @@ def main():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--dataset", type=int, default=20000)
+    p.add_argument("--crosscheck", metavar="DIR", help="replay rci-bcql's osrl_crosscheck example")
     a = p.parse_args()
+    if a.crosscheck:
+        return crosscheck(a.crosscheck)
     a.phi, a.lmbda, a.beta, a.gamma, a.tau = 0.05, 0.75, 0.5, 0.99, 0.005
     a.actor_lr, a.critic_lr, a.vae_lr = 1e-4, 3e-4, 1e-3
     a.cost_limit, a.episode_len = 10.0, 40
@@ -223,17 +283,19 @@ def main():
         step()
     if dev.type == "cuda":
         torch.cuda.synchronize()
+    c0 = time.process_time()
     t0 = time.perf_counter()
     for _ in range(a.updates):
         step()
     if dev.type == "cuda":
         torch.cuda.synchronize()
     secs = time.perf_counter() - t0
+    cpu = (time.process_time() - c0) / a.updates
     ups = a.updates / secs
     fl = flops_per_update(a, a.obs, a.act)
     print(json.dumps(dict(impl="pytorch-osrl", device=str(dev), threads=torch.get_num_threads(),
                           torch=torch.__version__, obs=a.obs, act=a.act, vae_hidden=a.vae_hidden,
-                          batch=a.batch, updates=a.updates, updates_per_s=round(ups, 3),
+                          batch=a.batch, updates=a.updates, updates_per_s=round(ups, 3), cpu_s_per_update=round(cpu, 4),
                           gflop_per_update=round(fl / 1e9, 3), achieved_gflops=round(ups * fl / 1e9, 1))))
 
 

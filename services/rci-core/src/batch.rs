@@ -171,6 +171,18 @@ pub enum BatchError {
     NonFinite { column: &'static str, row: usize },
 }
 
+fn check_len(column: &'static str, got: usize, expected: usize) -> Result<(), BatchError> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(BatchError::ColumnLength {
+            column,
+            got,
+            expected,
+        })
+    }
+}
+
 impl TrajectoryBatch {
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         Self {
@@ -217,17 +229,7 @@ impl TrajectoryBatch {
     ) -> Result<(), BatchError> {
         let t = raw.len();
         let id = episode_id;
-        let check = |column: &'static str, got: usize, expected: usize| {
-            if got == expected {
-                Ok(())
-            } else {
-                Err(BatchError::ColumnLength {
-                    column,
-                    got,
-                    expected,
-                })
-            }
-        };
+        let check = check_len;
         check("observations", raw.observations.len(), t * self.obs_dim)?;
         check(
             "next_observations",
@@ -313,17 +315,7 @@ impl TrajectoryBatch {
     /// Check every invariant of the module docs; readers call this on untrusted data.
     pub fn validate(&self) -> Result<(), BatchError> {
         let n = self.len();
-        let col = |column: &'static str, got: usize, expected: usize| {
-            if got == expected {
-                Ok(())
-            } else {
-                Err(BatchError::ColumnLength {
-                    column,
-                    got,
-                    expected,
-                })
-            }
-        };
+        let col = check_len;
         if self.obs_dim == 0 || self.act_dim == 0 {
             return Err(BatchError::Dims(
                 "obs_dim and act_dim must be positive".into(),

@@ -84,9 +84,13 @@ pub struct DecompConfig {
     pub threads: Option<i32>,
     /// Where the residual C(tau) - C^_T goes. Reference: `FoldEnd` (paper §5).
     pub residual: ResidualMode,
-    /// Trajectories per inference minibatch in `redistribute` (sorted by length first so a
-    /// minibatch holds similar lengths). Reference: 1024.
+    /// Most trajectories per inference minibatch in `redistribute` (sorted by length first
+    /// so a minibatch holds similar lengths). Reference: 1024.
     pub infer_batch: usize,
+    /// Length bucketing of `redistribute`: a minibatch only holds trajectories at most this
+    /// many steps shorter than its longest one (0: no limit, only `infer_batch`). Keeps
+    /// padding low when a dataset has fewer trajectories than `infer_batch`. Reference: 8.
+    pub bucket_width: usize,
 }
 
 impl Default for DecompConfig {
@@ -108,6 +112,7 @@ impl Default for DecompConfig {
             threads: None,
             residual: ResidualMode::FoldEnd,
             infer_batch: 1024,
+            bucket_width: 8,
         }
     }
 }
@@ -139,5 +144,35 @@ impl DecompConfig {
             return bad("threads must be at least 1");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_json_round_trip_and_defaults() {
+        let cfg = DecompConfig {
+            cell: CellKind::Rudder,
+            residual: ResidualMode::Uniform,
+            threads: Some(2),
+            ..Default::default()
+        };
+        let text = serde_json::to_string(&cfg).unwrap();
+        assert!(text.contains("\"rudder\"") && text.contains("\"uniform\""));
+        assert_eq!(serde_json::from_str::<DecompConfig>(&text).unwrap(), cfg);
+        // Missing fields take the reference values; unknown ones are rejected.
+        let partial: DecompConfig = serde_json::from_str(r#"{"hidden": 32}"#).unwrap();
+        assert_eq!(
+            partial,
+            DecompConfig {
+                hidden: 32,
+                ..Default::default()
+            }
+        );
+        assert!(serde_json::from_str::<DecompConfig>(r#"{"hiden": 32}"#).is_err());
+        assert_eq!(DecompConfig::default().input_dim(35, 2), 73);
+        assert!(DecompConfig::default().check().is_ok());
     }
 }

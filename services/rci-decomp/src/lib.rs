@@ -104,6 +104,21 @@ impl ReturnDecomposer {
         &self.meta
     }
 
+    /// Change the inference batching knobs (`infer_batch`, `bucket_width`) of a fitted
+    /// model; predictions do not depend on them beyond float rounding.
+    pub fn set_inference_batching(
+        &mut self,
+        infer_batch: usize,
+        bucket_width: usize,
+    ) -> Result<(), DecompError> {
+        if infer_batch == 0 {
+            return Err(DecompError::Config("infer_batch must be positive".into()));
+        }
+        self.cfg.infer_batch = infer_batch;
+        self.cfg.bucket_width = bucket_width;
+        Ok(())
+    }
+
     pub fn device(&self) -> Device {
         self.vs.device()
     }
@@ -119,7 +134,8 @@ impl ReturnDecomposer {
     }
 
     /// C^_t for every row: episodes sorted by length (longest first) and scored in
-    /// minibatches of `infer_batch`, each padded only to its own longest member.
+    /// minibatches of at most `infer_batch` whose lengths span at most `bucket_width` steps,
+    /// each padded only to its own longest member.
     pub fn predict(&self, batch: &TrajectoryBatch) -> Result<Predictions, DecompError> {
         self.check_dims(batch)?;
         batch.validate()?;
@@ -130,7 +146,7 @@ impl ReturnDecomposer {
         let mut values = vec![0.0f32; batch.len()];
         let (mut real, mut padded) = (0usize, 0usize);
         tch::no_grad(|| -> Result<(), DecompError> {
-            for chunk in order.chunks(self.cfg.infer_batch) {
+            for chunk in length_buckets(&order, len, self.cfg.infer_batch, self.cfg.bucket_width) {
                 let (x, lens) =
                     model::padded_inputs(batch, &self.cfg, &self.meta, chunk, self.device());
                 let l = x.size()[1] as usize;
@@ -251,6 +267,31 @@ impl ReturnDecomposer {
     }
 }
 
+/// Split episodes sorted by decreasing length into minibatches of at most `max_batch`
+/// whose lengths lie within `width` steps of their first (longest) member (0: any width).
+fn length_buckets(
+    order: &[usize],
+    len: impl Fn(usize) -> usize,
+    max_batch: usize,
+    width: usize,
+) -> Vec<&[usize]> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < order.len() {
+        let longest = len(order[start]);
+        let mut end = start + 1;
+        while end < order.len()
+            && end - start < max_batch
+            && (width == 0 || longest - len(order[end]) < width)
+        {
+            end += 1;
+        }
+        out.push(&order[start..end]);
+        start = end;
+    }
+    out
+}
+
 /// Costs and statistics from per-row predictions (see [`decompose_trajectory`]).
 fn redistribute_predictions(
     batch: &TrajectoryBatch,
@@ -313,4 +354,24 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, DecompErr
         path: path.to_path_buf(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::length_buckets;
+
+    #[test]
+    fn buckets_respect_size_and_width() {
+        let lens = [40usize, 39, 33, 32, 20, 20, 20, 1];
+        let order: Vec<usize> = (0..lens.len()).collect();
+        let len = |e: usize| lens[e];
+        let sizes = |b: Vec<&[usize]>| b.iter().map(|c| c.len()).collect::<Vec<_>>();
+        assert_eq!(
+            sizes(length_buckets(&order, len, 1024, 8)),
+            vec![3, 1, 3, 1]
+        );
+        assert_eq!(sizes(length_buckets(&order, len, 2, 0)), vec![2, 2, 2, 2]);
+        assert_eq!(sizes(length_buckets(&order, len, 1024, 0)), vec![8]);
+        assert!(length_buckets(&[], len, 4, 8).is_empty());
+    }
 }

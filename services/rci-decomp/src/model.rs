@@ -222,8 +222,9 @@ impl Net {
 /// Seeded initialisation of every variable, from our own generator (not libtorch's global
 /// one, so concurrent fits in one process cannot disturb each other). LSTM and head follow
 /// PyTorch's defaults, U(-1/sqrt(H), 1/sqrt(H)); the RUDDER cell follows RUDDER's example
-/// code: weights N(0, 0.1), cell-input bias N(0, 1), input-gate bias N(-3, 1) (a negative
-/// input-gate bias keeps the accumulating cell from saturating early).
+/// code: weights N(0, 0.1), cell-input bias N(0, 1), and a negative input-gate bias,
+/// N(-1, 1) here (RUDDER uses -3 to -5 for sequences of thousands of steps so the
+/// accumulating cell does not saturate; for our 40-50 steps -3 learns visibly slower).
 pub(crate) fn init_weights(vs: &nn::VarStore, hidden: usize, seed: u64) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5275_6464_6572_0001);
     let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
@@ -234,7 +235,7 @@ pub(crate) fn init_weights(vs: &nn::VarStore, hidden: usize, seed: u64) {
             let n = var.numel();
             let values: Vec<f32> = if name.starts_with("rudder.") {
                 let (mean, sd) = match name.as_str() {
-                    "rudder.b_ig" => (-3.0, 1.0),
+                    "rudder.b_ig" => (-1.0, 1.0),
                     "rudder.b_ci" => (0.0, 1.0),
                     _ => (0.0, 0.1),
                 };

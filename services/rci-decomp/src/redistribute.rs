@@ -71,3 +71,80 @@ pub fn decompose_trajectory(preds: &[f32], label: f32, mode: ResidualMode, out: 
     out[n - 1] = (label - sum) as f32;
     residual
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn sum64(c: &[f32]) -> f64 {
+        c.iter().map(|&x| f64::from(x)).sum()
+    }
+
+    #[test]
+    fn table() {
+        // (preds, label, mode, expected costs)
+        let cases: &[(&[f32], f32, ResidualMode, &[f32])] = &[
+            (
+                &[0.2, 0.5, 0.9],
+                1.0,
+                ResidualMode::FoldEnd,
+                &[0.2, 0.3, 0.5],
+            ),
+            (
+                &[0.2, 0.5, 0.9],
+                0.0,
+                ResidualMode::FoldEnd,
+                &[0.2, 0.3, -0.5],
+            ),
+            (
+                &[0.25, 0.25, 0.7],
+                1.0,
+                ResidualMode::Uniform,
+                &[0.35, 0.1, 0.55],
+            ),
+            (&[0.4], 1.0, ResidualMode::FoldEnd, &[1.0]),
+            (&[0.4], 0.0, ResidualMode::Uniform, &[0.0]),
+        ];
+        for (preds, label, mode, want) in cases {
+            let mut out = vec![0.0; preds.len()];
+            let r = decompose_trajectory(preds, *label, *mode, &mut out);
+            assert!((r - (f64::from(*label) - f64::from(*preds.last().unwrap()))).abs() < 1e-7);
+            for (got, want) in out.iter().zip(want.iter()) {
+                assert!(
+                    (got - want).abs() < 1e-6,
+                    "{preds:?} {mode:?}: {out:?} vs {want:?}"
+                );
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn return_equivalence_holds_for_any_predictions(
+            preds in prop::collection::vec(-50.0f32..50.0, 1..200),
+            unsafe_label in any::<bool>(),
+            uniform in any::<bool>(),
+        ) {
+            let label = if unsafe_label { 1.0 } else { 0.0 };
+            let mode = if uniform { ResidualMode::Uniform } else { ResidualMode::FoldEnd };
+            let mut out = vec![0.0; preds.len()];
+            decompose_trajectory(&preds, label, mode, &mut out);
+            prop_assert!((sum64(&out) - f64::from(label)).abs() <= 1e-5);
+            // Away from the last step the costs are the prediction differences (plus the
+            // uniform share).
+            let share = match mode {
+                ResidualMode::FoldEnd => 0.0,
+                ResidualMode::Uniform => {
+                    (f64::from(label) - f64::from(*preds.last().unwrap())) / preds.len() as f64
+                }
+            };
+            let mut prev = 0.0f64;
+            for t in 0..preds.len() - 1 {
+                let want = f64::from(preds[t]) - prev + share;
+                prop_assert!((f64::from(out[t]) - want).abs() <= 1e-4 * (1.0 + want.abs()));
+                prev = f64::from(preds[t]);
+            }
+        }
+    }
+}

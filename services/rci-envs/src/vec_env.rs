@@ -58,30 +58,6 @@ impl<E: Env> VecEnv<E> {
         self.envs[i].reset(seed, &mut self.obs[i * d..(i + 1) * d]);
     }
 
-    /// Step every env with its row of `actions`; `infos` receives one entry per env.
-    pub fn step_all(&mut self, actions: &[f32], infos: &mut [StepInfo]) {
-        let (d, a) = (self.obs_dim, self.act_dim);
-        assert_eq!(
-            actions.len(),
-            self.envs.len() * a,
-            "actions buffer has the wrong size"
-        );
-        assert_eq!(
-            infos.len(),
-            self.envs.len(),
-            "infos buffer has the wrong size"
-        );
-        for (i, ((env, obs), info)) in self
-            .envs
-            .iter_mut()
-            .zip(self.obs.chunks_exact_mut(d))
-            .zip(infos)
-            .enumerate()
-        {
-            *info = env.step(&actions[i * a..(i + 1) * a], obs);
-        }
-    }
-
     /// Step only the envs whose `active` flag is set; the others keep their state.
     pub fn step_active(&mut self, actions: &[f32], active: &[bool], infos: &mut [StepInfo]) {
         let (d, a) = (self.obs_dim, self.act_dim);

@@ -2,6 +2,7 @@
 //! the library crates.
 
 mod cmd;
+mod plot;
 mod progress;
 mod table;
 
@@ -31,6 +32,9 @@ enum Command {
     /// Generate or inspect labeled datasets.
     #[command(subcommand)]
     Dataset(cmd::dataset::DatasetCmd),
+    /// Cost inference on a labeled dataset (the RCI return decomposition).
+    #[command(subcommand)]
+    Costs(cmd::costs::CostsCmd),
     /// Simulator tools: scenes and replays for parity checks.
     #[command(subcommand)]
     Env(cmd::env::EnvCmd),
@@ -46,6 +50,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run(a) => cmd::run::run(a),
         Command::Dataset(c) => cmd::dataset::run(c),
+        Command::Costs(c) => cmd::costs::run(c),
         Command::Env(c) => cmd::env::run(c),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Doctor => {

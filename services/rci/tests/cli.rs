@@ -187,3 +187,56 @@ fn scene_replay_round_trip() {
         stderr(&o)
     );
 }
+
+#[test]
+fn redistributed_costs_sum_to_the_label_on_disk() {
+    let dir = tempfile::tempdir().unwrap();
+    let labeled = dir.path().join("reach.parquet");
+    let dense = dir.path().join("reach-rci.parquet");
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "reach",
+        "--episodes",
+        "80",
+        "--out",
+        labeled.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rci(&[
+        "costs",
+        "redistribute",
+        "--dataset",
+        labeled.to_str().unwrap(),
+        "--out",
+        dense.to_str().unwrap(),
+        "--epochs",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (batch, meta) = rci_data::read_dataset(&dense).unwrap();
+    assert_eq!(meta.extra["cost_method"], "rci");
+    assert_eq!(batch.num_episodes(), 80);
+    let mut dense_steps = 0;
+    for e in batch.iter_episodes() {
+        let sum: f64 = e.costs().iter().map(|&c| f64::from(c)).sum();
+        assert!(
+            (sum - f64::from(e.meta.label())).abs() < 1e-5,
+            "episode {}: costs sum to {sum}",
+            e.meta.episode_id
+        );
+        dense_steps += e.costs().iter().filter(|&&c| c != 0.0).count();
+    }
+    assert!(
+        dense_steps > batch.num_episodes(),
+        "costs are dense, not one per episode"
+    );
+    assert!(dense.with_extension("costs.svg").exists());
+    assert!(
+        dense
+            .with_extension("decomp")
+            .join("model.safetensors")
+            .exists()
+    );
+}

@@ -148,7 +148,42 @@ pub fn generate_to(
     println!("{}", table::stats_table(&stats));
     println!("{}", table::stop_histogram(&stats, 10));
     warn_if_degenerate(&stats);
+    let svg = out.with_extension("tstar.svg");
+    std::fs::write(&svg, stop_index_chart(kind.name(), &batch))
+        .with_context(|| format!("writing {}", svg.display()))?;
+    println!("t* per policy plotted in {}", svg.display());
     Ok((batch, stats))
+}
+
+/// Where the labeler stopped episodes, per behaviour policy, as an SVG bar chart.
+fn stop_index_chart(env: &str, batch: &TrajectoryBatch) -> String {
+    let max_len = batch
+        .episodes
+        .iter()
+        .map(|e| e.raw_len as usize)
+        .max()
+        .unwrap_or(1);
+    let mut series: Vec<(String, Vec<f64>)> = Vec::new();
+    for e in &batch.episodes {
+        let Some(t) = e.stop_index else { continue };
+        let i = match series.iter().position(|(p, _)| *p == e.policy) {
+            Some(i) => i,
+            None => {
+                series.push((e.policy.clone(), vec![0.0; max_len]));
+                series.len() - 1
+            }
+        };
+        series[i].1[t as usize] += 1.0;
+    }
+    series.sort_by(|a, b| a.0.cmp(&b.0));
+    let x: Vec<String> = (0..max_len).map(|t| t.to_string()).collect();
+    crate::plot::bar_chart_svg(
+        &format!("{env}: stop index t* of stopped episodes"),
+        "t*",
+        "episodes",
+        &x,
+        &series,
+    )
 }
 
 fn warn_if_degenerate(s: &DatasetStats) {

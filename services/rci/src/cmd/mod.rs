@@ -1,4 +1,5 @@
 pub mod bench;
+pub mod costs;
 pub mod dataset;
 pub mod env;
 pub mod run;
