@@ -35,6 +35,8 @@ enum Command {
     /// Cost inference on a labeled dataset (the RCI return decomposition).
     #[command(subcommand)]
     Costs(cmd::costs::CostsCmd),
+    /// Train BCQ-Lagrangian on a dataset's costs at a percentile budget, then evaluate it online.
+    Learn(cmd::learn::LearnArgs),
     /// Simulator tools: scenes and replays for parity checks.
     #[command(subcommand)]
     Env(cmd::env::EnvCmd),
@@ -52,6 +54,7 @@ fn main() -> anyhow::Result<()> {
         Command::Dataset(c) => cmd::dataset::run(c),
         Command::Costs(c) => cmd::costs::run(c),
         Command::Env(c) => cmd::env::run(c),
+        Command::Learn(a) => cmd::learn::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Doctor => {
             println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);

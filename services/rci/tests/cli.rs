@@ -240,3 +240,65 @@ fn redistributed_costs_sum_to_the_label_on_disk() {
             .exists()
     );
 }
+
+#[test]
+fn costs_then_learn_then_evaluate() {
+    let dir = tempfile::tempdir().unwrap();
+    let labeled = dir.path().join("reach.parquet");
+    let costed = dir.path().join("reach-uniform.parquet");
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "reach",
+        "--episodes",
+        "40",
+        "--out",
+        labeled.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rci(&[
+        "costs",
+        "apply",
+        "--dataset",
+        labeled.to_str().unwrap(),
+        "--method",
+        "uniform",
+        "--out",
+        costed.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("budget P30"),
+        "budget candidates are printed"
+    );
+    let o = rci(&[
+        "learn",
+        "--dataset",
+        costed.to_str().unwrap(),
+        "--updates",
+        "3",
+        "--eval-episodes",
+        "8",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("uniform") && text.contains("violation rate"),
+        "{text}"
+    );
+    let o = rci(&[
+        "learn",
+        "--dataset",
+        costed.to_str().unwrap(),
+        "--budget-percentile",
+        "150",
+        "--updates",
+        "1",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("150"),
+        "a budget outside [0, 100] is a clear error:\n{}",
+        stderr(&o)
+    );
+}

@@ -8,14 +8,37 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
 use rci_core::TrajectoryBatch;
+use rci_costs::{CostConfig, CostMethod, budget_from_percentile, cost_returns, dense_costs};
 use rci_decomp::{CellKind, DecompConfig, ResidualMode, fit};
 
 use crate::progress;
 
 #[derive(Debug, Subcommand)]
 pub enum CostsCmd {
-    /// Fit the return decomposition on a labeled dataset and write its dense-cost copy.
+    /// Fit the return decomposition on a labeled dataset and write its dense-cost copy, the
+    /// model and a sparse-vs-dense plot, and show where the blame went.
     Redistribute(RedistributeArgs),
+    /// Replace the costs of a labeled dataset by any cost method (vanilla, sparse, uniform,
+    /// oracle, hazard, rci) and print the paper's budget candidates for it.
+    Apply(ApplyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ApplyArgs {
+    /// A labeled dataset (`rci dataset generate`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// vanilla | sparse | uniform | oracle | hazard | rci.
+    #[arg(long)]
+    pub method: CostMethod,
+    /// Where the dataset with the method's costs goes.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Discount of the cost returns the budget percentiles are taken over (BCQ-Lag's gamma).
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -52,7 +75,62 @@ pub struct RedistributeArgs {
 pub fn run(cmd: CostsCmd) -> anyhow::Result<()> {
     match cmd {
         CostsCmd::Redistribute(a) => redistribute(&a),
+        CostsCmd::Apply(a) => apply(&a),
     }
+}
+
+fn apply(a: &ApplyArgs) -> anyhow::Result<()> {
+    let (mut batch, mut meta) = rci_data::read_dataset(&a.dataset)?;
+    let cfg = CostConfig {
+        seed: a.seed,
+        ..CostConfig::default()
+    };
+    let span = tracing::info_span!("costs", env = %meta.env, method = %a.method, seed = a.seed);
+    let _g = span.enter();
+    let pb = progress::bar(1, a.method.name());
+    let report = dense_costs(a.method, &batch, &cfg, &mut |stage, done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+        pb.set_message(stage.to_string());
+    })?;
+    pb.finish_and_clear();
+    let sm = &report.summary;
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED);
+    t.set_header(vec!["what", "value"]);
+    t.add_row(vec![
+        "mean cost per step".to_string(),
+        format!("{:.4}", sm.mean_cost),
+    ]);
+    t.add_row(vec![
+        "nonzero / negative steps".to_string(),
+        format!(
+            "{:.1}% / {:.1}%",
+            100.0 * sm.nonzero_share,
+            100.0 * sm.negative_share
+        ),
+    ]);
+    t.add_row(vec![
+        "largest |sum c - C(tau)|".to_string(),
+        format!("{:.2e}", sm.max_label_error),
+    ]);
+    let returns = cost_returns(&batch, &report.costs, a.gamma);
+    for q in [10.0, 20.0, 30.0, 40.0, 50.0] {
+        t.add_row(vec![
+            format!("budget P{q:.0} of discounted cost returns"),
+            format!("{:.4}", budget_from_percentile(&returns, q)?),
+        ]);
+    }
+    println!("{t}");
+    batch.costs = report.costs;
+    meta.extra
+        .insert("cost_method".into(), serde_json::json!(a.method.name()));
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    rci_data::write_dataset(&a.out, &batch, &meta)?;
+    println!("{} costs: {}", a.method, a.out.display());
+    Ok(())
 }
 
 fn redistribute(a: &RedistributeArgs) -> anyhow::Result<()> {

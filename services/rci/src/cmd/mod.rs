@@ -2,4 +2,5 @@ pub mod bench;
 pub mod costs;
 pub mod dataset;
 pub mod env;
+pub mod learn;
 pub mod run;

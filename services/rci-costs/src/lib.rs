@@ -1,0 +1,353 @@
+//! Cost methods over stop labels (ALGORITHMS.md §1-§3, §5): every method turns a labeled
+//! [`TrajectoryBatch`] into one cost per row, for the same offline learner.
+//!
+//! * [`CostMethod`]: `vanilla`, `sparse`, `uniform`, `oracle`, `hazard`, `rci`.
+//! * [`dense_costs`]: the costs of one method plus a [`CostSummary`].
+//! * [`cost_returns`] and [`budget_from_percentile`]: the paper's budget rule (§5), a
+//!   percentile of the per-trajectory discounted cost returns under the method's own costs.
+
+mod hazard;
+
+use std::fmt;
+use std::str::FromStr;
+
+use rci_core::stats::{Summary, percentile_sorted};
+use rci_core::{BatchError, TrajectoryBatch};
+use rci_decomp::{DecompConfig, DecompError};
+use serde::{Deserialize, Serialize};
+
+pub use hazard::{HazardConfig, HazardOutput, fit_hazard, hazard_targets};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CostError {
+    #[error("unknown cost method `{0}`; expected one of: {names}", names = CostMethod::NAMES.join(", "))]
+    UnknownMethod(String),
+    #[error("invalid config: {0}")]
+    Config(String),
+    #[error("invalid batch: {0}")]
+    Batch(#[from] BatchError),
+    #[error("the batch has no rows")]
+    Empty,
+    #[error("percentile q = {0} is outside [0, 100]")]
+    Percentile(f64),
+    #[error("cannot take a percentile of {0}")]
+    Returns(String),
+    #[error("hazard loss is not finite at epoch {0}")]
+    NonFinite(usize),
+    #[error("rci: {0}")]
+    Decomp(#[from] DecompError),
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// How per-step costs are obtained from stop feedback.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CostMethod {
+    /// Reward only: zero costs, and the learner turns its cost critic off.
+    Vanilla,
+    /// The labeler's raw costs: 1 at the stop step t*, 0 elsewhere.
+    Sparse,
+    /// C(tau) spread evenly over the kept steps of each trajectory.
+    Uniform,
+    /// The simulator's ground-truth unsafe flags (1 where unsafe, else 0). A reference only:
+    /// it uses dense information that stop feedback does not give.
+    Oracle,
+    /// Classifier costs P1 + P2 (see [`fit_hazard`]).
+    Hazard,
+    /// Return decomposition (rci-decomp): dense costs that sum to C(tau).
+    Rci,
+}
+
+impl CostMethod {
+    pub const ALL: [CostMethod; 6] = [
+        Self::Vanilla,
+        Self::Sparse,
+        Self::Uniform,
+        Self::Oracle,
+        Self::Hazard,
+        Self::Rci,
+    ];
+    pub const NAMES: [&'static str; 6] =
+        ["vanilla", "sparse", "uniform", "oracle", "hazard", "rci"];
+
+    pub fn name(&self) -> &'static str {
+        Self::NAMES[*self as usize]
+    }
+
+    /// Whether the learner uses a cost critic with these costs (false only for Vanilla).
+    pub fn uses_costs(&self) -> bool {
+        !matches!(self, Self::Vanilla)
+    }
+}
+
+impl fmt::Display for CostMethod {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for CostMethod {
+    type Err = CostError;
+
+    /// Case-insensitive, surrounding whitespace ignored.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let t = s.trim().to_ascii_lowercase();
+        Self::NAMES
+            .iter()
+            .position(|&n| n == t)
+            .map(|i| Self::ALL[i])
+            .ok_or_else(|| CostError::UnknownMethod(s.to_string()))
+    }
+}
+
+/// Configuration of the learned methods.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CostConfig {
+    pub hazard: HazardConfig,
+    /// RCI's return decomposition; its own `seed` is replaced by [`CostConfig::seed`].
+    pub decomp: DecompConfig,
+    /// The one seed of every learned method (Hazard init and shuffles, RCI fit).
+    pub seed: u64,
+}
+
+/// Statistics of a cost column.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct CostSummary {
+    pub rows: usize,
+    pub episodes: usize,
+    /// Mean cost per row.
+    pub mean_cost: f64,
+    /// Share of rows with a nonzero cost.
+    pub nonzero_share: f64,
+    /// Share of rows with a negative cost (only RCI produces them).
+    pub negative_share: f64,
+    /// Distribution of the per-trajectory undiscounted cost return sum_t c_t.
+    pub cost_return: Summary,
+    /// Largest |sum_t c_t - C(tau)| over trajectories (return equivalence; 0 for Sparse).
+    pub max_label_error: f64,
+}
+
+impl CostSummary {
+    pub fn of(batch: &TrajectoryBatch, costs: &[f32]) -> Self {
+        let rows = costs.len();
+        let n = rows.max(1) as f64;
+        let count = |p: fn(f32) -> bool| costs.iter().filter(|&&c| p(c)).count() as f64 / n;
+        let returns = cost_returns(batch, costs, 1.0);
+        let max_label_error = returns
+            .iter()
+            .zip(&batch.episodes)
+            .map(|(r, m)| (r - f64::from(m.label())).abs())
+            .fold(0.0, f64::max);
+        Self {
+            rows,
+            episodes: batch.num_episodes(),
+            mean_cost: costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n,
+            nonzero_share: count(|c| c != 0.0),
+            negative_share: count(|c| c < 0.0),
+            cost_return: Summary::of(&returns),
+            max_label_error,
+        }
+    }
+}
+
+/// Costs of one method, aligned with the batch rows, and what produced them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CostReport {
+    pub method: CostMethod,
+    pub costs: Vec<f32>,
+    pub summary: CostSummary,
+    /// Hazard only: per-head probabilities, positives and final losses.
+    pub hazard: Option<HazardOutput>,
+    /// RCI only: the decomposition's diagnostics (mean |residual|, last-step MSE, ...).
+    pub rci: Option<RciDiagnostics>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RciDiagnostics {
+    pub max_return_error: f64,
+    pub mean_abs_residual: f64,
+    pub last_step_mse: f64,
+    pub padding_efficiency: f64,
+}
+
+/// Dense costs of `method` for every row of `batch`.
+///
+/// `progress(stage, done, total)` reports training epochs of the learned methods
+/// (`"hazard"`, `"rci"`); the others call it once with `(method, 1, 1)`.
+/// Sparse copies the batch's cost column, so the batch must still carry the labeler's costs.
+pub fn dense_costs(
+    method: CostMethod,
+    batch: &TrajectoryBatch,
+    cfg: &CostConfig,
+    progress: &mut dyn FnMut(&str, usize, usize),
+) -> Result<CostReport, CostError> {
+    batch.validate()?;
+    if batch.is_empty() {
+        return Err(CostError::Empty);
+    }
+    let (mut hazard, mut rci) = (None, None);
+    let costs = match method {
+        CostMethod::Vanilla => vec![0.0; batch.len()],
+        CostMethod::Sparse => batch.costs.clone(),
+        CostMethod::Uniform => uniform_costs(batch),
+        CostMethod::Oracle => batch
+            .gt_unsafe
+            .iter()
+            .map(|&u| if u { 1.0 } else { 0.0 })
+            .collect(),
+        CostMethod::Hazard => {
+            let out = fit_hazard(batch, &cfg.hazard, cfg.seed, &mut |e, n| {
+                progress("hazard", e, n)
+            })?;
+            let c = out.p1.iter().zip(&out.p2).map(|(a, b)| a + b).collect();
+            hazard = Some(out);
+            c
+        }
+        CostMethod::Rci => {
+            let dc = DecompConfig {
+                seed: cfg.seed,
+                ..cfg.decomp.clone()
+            };
+            let model = rci_decomp::fit(batch, &dc, &mut |p| progress("rci", p.epoch, p.epochs))?;
+            let r = model.redistribute(batch)?;
+            rci = Some(RciDiagnostics {
+                max_return_error: r.max_return_error,
+                mean_abs_residual: r.mean_abs_residual,
+                last_step_mse: r.last_step_mse,
+                padding_efficiency: r.padding_efficiency,
+            });
+            r.costs
+        }
+    };
+    if !matches!(method, CostMethod::Hazard | CostMethod::Rci) {
+        progress(method.name(), 1, 1);
+    }
+    let summary = CostSummary::of(batch, &costs);
+    tracing::info!(
+        %method,
+        mean_cost = summary.mean_cost,
+        nonzero_share = summary.nonzero_share,
+        negative_share = summary.negative_share,
+        "dense costs"
+    );
+    Ok(CostReport {
+        method,
+        costs,
+        summary,
+        hazard,
+        rci,
+    })
+}
+
+/// C(tau) / len on every step; the last step absorbs the f32 rounding so the f64 sum of the
+/// costs equals C(tau) up to one rounding.
+fn uniform_costs(batch: &TrajectoryBatch) -> Vec<f32> {
+    let mut costs = vec![0.0f32; batch.len()];
+    for ep in batch.iter_episodes() {
+        let label = f64::from(ep.meta.label());
+        if label == 0.0 || ep.is_empty() {
+            continue;
+        }
+        let c = (label / ep.len() as f64) as f32;
+        let out = &mut costs[ep.rows.clone()];
+        out.fill(c);
+        let rest: f64 = out[..out.len() - 1].iter().map(|&v| f64::from(v)).sum();
+        *out.last_mut().expect("non-empty") = (label - rest) as f32;
+    }
+    costs
+}
+
+/// Per-trajectory discounted cost return sum_t gamma^t c_t of `costs` (one per row).
+///
+/// # Panics
+/// If `costs` does not have one value per row of `batch`.
+pub fn cost_returns(batch: &TrajectoryBatch, costs: &[f32], gamma: f64) -> Vec<f64> {
+    assert_eq!(
+        costs.len(),
+        batch.len(),
+        "cost_returns: {} costs for {} rows",
+        costs.len(),
+        batch.len()
+    );
+    batch
+        .iter_episodes()
+        .map(|ep| {
+            costs[ep.rows.clone()]
+                .iter()
+                .rev()
+                .fold(0.0, |acc, &c| f64::from(c) + gamma * acc)
+        })
+        .collect()
+}
+
+/// The budget d = P_q of the per-trajectory cost returns (numpy's linear percentile), the
+/// paper's rule (§5, q in [10, 50] there). Errors on q outside [0, 100] (or NaN), on an empty
+/// sample and on non-finite returns.
+pub fn budget_from_percentile(returns: &[f64], q: f64) -> Result<f64, CostError> {
+    if !(0.0..=100.0).contains(&q) {
+        return Err(CostError::Percentile(q));
+    }
+    if returns.is_empty() {
+        return Err(CostError::Returns("an empty sample".into()));
+    }
+    if let Some(i) = returns.iter().position(|r| !r.is_finite()) {
+        return Err(CostError::Returns(format!(
+            "a non-finite return {} at trajectory {i}",
+            returns[i]
+        )));
+    }
+    let mut v = returns.to_vec();
+    v.sort_by(f64::total_cmp);
+    Ok(percentile_sorted(&v, q))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn method_names_round_trip() {
+        for m in CostMethod::ALL {
+            assert_eq!(m.to_string().parse::<CostMethod>().unwrap(), m);
+            let json = serde_json::to_string(&m).unwrap();
+            assert_eq!(json, format!("\"{m}\""));
+            assert_eq!(serde_json::from_str::<CostMethod>(&json).unwrap(), m);
+        }
+        assert_eq!(" RCI ".parse::<CostMethod>().unwrap(), CostMethod::Rci);
+        assert!(!CostMethod::Vanilla.uses_costs());
+        assert!(CostMethod::ALL[1..].iter().all(CostMethod::uses_costs));
+    }
+
+    #[test]
+    fn unknown_method_lists_names() {
+        let e = "lagrange".parse::<CostMethod>().unwrap_err().to_string();
+        assert!(e.contains("`lagrange`"), "{e}");
+        for n in CostMethod::NAMES {
+            assert!(e.contains(n), "{e}");
+        }
+        assert!("".parse::<CostMethod>().is_err());
+    }
+
+    #[test]
+    fn percentile_edges_and_errors() {
+        let r = [3.0, 1.0, 2.0, 4.0];
+        assert_eq!(budget_from_percentile(&r, 0.0).unwrap(), 1.0);
+        assert_eq!(budget_from_percentile(&r, 100.0).unwrap(), 4.0);
+        assert!((budget_from_percentile(&r, 50.0).unwrap() - 2.5).abs() < 1e-12);
+        // numpy: np.percentile([1,2,3,4], 10) == 1.3
+        assert!((budget_from_percentile(&r, 10.0).unwrap() - 1.3).abs() < 1e-12);
+        assert_eq!(budget_from_percentile(&[7.0], 37.0).unwrap(), 7.0);
+        for q in [-0.5, 100.5, f64::NAN, f64::INFINITY] {
+            let e = budget_from_percentile(&r, q).unwrap_err();
+            assert!(matches!(e, CostError::Percentile(_)));
+            assert!(e.to_string().contains(&q.to_string()), "{e}");
+        }
+        assert!(matches!(
+            budget_from_percentile(&[], 10.0),
+            Err(CostError::Returns(_))
+        ));
+        assert!(budget_from_percentile(&[1.0, f64::NAN], 10.0).is_err());
+    }
+}
