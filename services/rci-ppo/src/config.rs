@@ -102,8 +102,10 @@ impl PpoConfig {
     }
 
     /// The paper preset of `env` with a short budget (Highway 30k, Reach 50k steps), same nets
-    /// and update rule: a few minutes at most on 2 CPU cores (see the crate docs for measured
-    /// throughput). For smoke runs and CI, not for the paper's datasets.
+    /// and update rule: a few minutes on 2 CPU cores. Measured on 2 heavily shared cores,
+    /// training ran at 130-550 env steps/s (each 1024-step update's 40 minibatch steps take
+    /// 1-7 s; the rollout itself is well under 1 s), i.e. about 1-4 min per preset; an idle
+    /// machine is faster. For smoke runs and CI, not for the paper's datasets.
     pub fn quick(env: EnvKind) -> Self {
         let total_timesteps = match env {
             EnvKind::Highway => 30_000,

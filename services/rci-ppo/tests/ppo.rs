@@ -3,7 +3,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rci_envs::{EnvConfig, EnvKind};
-use rci_ppo::{PpoConfig, PpoLog, PpoPolicy, compute_gae, train_on};
+use rci_ppo::{PpoConfig, PpoLog, PpoPolicy, bench_env_steps_per_s, compute_gae, train_on};
 use rci_rollout::Policy;
 use tch::Device;
 
@@ -234,4 +234,14 @@ fn learns_on_reach() {
         last > first + 2.5,
         "no clear improvement: first two {first:.2}, last two {last:.2} ({returns:.2?})"
     );
+}
+
+#[test]
+fn bench_reports_positive_throughput() {
+    let cfg = PpoConfig {
+        n_epochs: 1,
+        ..tiny(0)
+    };
+    let sps = bench_env_steps_per_s(&EnvConfig::default_for(EnvKind::Highway), &cfg, 256);
+    assert!(sps.is_finite() && sps > 0.0, "{sps}");
 }

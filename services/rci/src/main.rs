@@ -35,6 +35,9 @@ enum Command {
     /// Cost inference on a labeled dataset (the RCI return decomposition).
     #[command(subcommand)]
     Costs(cmd::costs::CostsCmd),
+    /// Behaviour policies: train PPO (safety-unaware).
+    #[command(subcommand)]
+    Policy(cmd::policy::PolicyCmd),
     /// Train BCQ-Lagrangian on a dataset's costs at a percentile budget, then evaluate it online.
     Learn(cmd::learn::LearnArgs),
     /// Simulator tools: scenes and replays for parity checks.
@@ -55,6 +58,7 @@ fn main() -> anyhow::Result<()> {
         Command::Costs(c) => cmd::costs::run(c),
         Command::Env(c) => cmd::env::run(c),
         Command::Learn(a) => cmd::learn::run(a),
+        Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Doctor => {
             println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);

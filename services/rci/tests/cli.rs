@@ -302,3 +302,34 @@ fn costs_then_learn_then_evaluate() {
         stderr(&o)
     );
 }
+
+#[test]
+fn ppo_policy_trains_and_saves() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ppo");
+    let o = rci(&[
+        "policy",
+        "train",
+        "--env",
+        "reach",
+        "--steps",
+        "1024",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("ppo.safetensors").exists() && out.join("ppo.json").exists());
+    let o = rci(&[
+        "policy",
+        "train",
+        "--env",
+        "mars",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("unknown env `mars`"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -3,4 +3,5 @@ pub mod costs;
 pub mod dataset;
 pub mod env;
 pub mod learn;
+pub mod policy;
 pub mod run;
