@@ -20,7 +20,9 @@ impl Policy for Zeros {
 fn run(kind: EnvKind, policy: PolicyKind, cfg: &EvalConfig) -> EvalResult {
     let env = EnvConfig::default_for(kind);
     let probe = env.build();
-    let mut p = policy.build(kind, probe.obs_dim(), probe.act_dim());
+    let mut p = policy
+        .builtin(kind, probe.obs_dim(), probe.act_dim())
+        .expect("a built-in policy");
     evaluate(&env, p.as_mut(), cfg)
 }
 

@@ -10,7 +10,7 @@ use rci_core::{BatchError, RawEpisode, StopLabeler, TrajectoryBatch};
 use rci_envs::{Env, EnvConfig, StepInfo, VecEnv};
 use serde::{Deserialize, Serialize};
 
-use crate::policy::PolicyKind;
+use crate::policy::{Builtin, PolicyKind, PolicySource};
 
 /// Which behaviour policy generates which episodes: weights over policies, assigned to
 /// contiguous ranges of episode ids (so "mixed" has exactly equal episodes of each).
@@ -70,7 +70,7 @@ impl std::str::FromStr for PolicyMix {
         match s {
             "mixed" => Ok(PolicyMix::mixed()),
             other => Ok(PolicyMix::single(other.parse().map_err(|e: String| {
-                format!("{e}; or `mixed` for equal shares of scripted and random")
+                format!("{e}; or `mixed` for equal shares of a goal-seeker (scripted, or PPO with --ppo) and random")
             })?)),
         }
     }
@@ -111,16 +111,27 @@ impl GenerateConfig {
 pub enum GenerateError {
     #[error("episodes must be positive")]
     NoEpisodes,
+    #[error("{0}")]
+    Policy(String),
     #[error("shard {start}..{end} is outside 0..{total}")]
     BadShard { start: u64, end: u64, total: u64 },
     #[error(transparent)]
     Batch(#[from] BatchError),
 }
 
-/// Generate and label the configured episodes. `on_episodes(n)` is called as episodes
-/// finish (from worker threads), for progress bars.
+/// Generate and label the configured episodes with the built-in policies. `on_episodes(n)`
+/// is called as episodes finish (from worker threads), for progress bars.
 pub fn generate(
     cfg: &GenerateConfig,
+    on_episodes: &(dyn Fn(u64) + Sync),
+) -> Result<TrajectoryBatch, GenerateError> {
+    generate_with(cfg, &Builtin, on_episodes)
+}
+
+/// [`generate`] with the policies of `source` (for learned ones such as PPO).
+pub fn generate_with(
+    cfg: &GenerateConfig,
+    source: &dyn PolicySource,
     on_episodes: &(dyn Fn(u64) + Sync),
 ) -> Result<TrajectoryBatch, GenerateError> {
     if cfg.episodes == 0 {
@@ -148,7 +159,7 @@ pub fn generate(
     }
     let parts: Vec<Result<TrajectoryBatch, GenerateError>> = blocks
         .into_par_iter()
-        .map(|(policy, ids)| run_block(cfg, policy, ids, on_episodes))
+        .map(|(policy, ids)| run_block(cfg, source, policy, ids, on_episodes))
         .collect();
     let probe = cfg.env.build();
     let mut out = TrajectoryBatch::new(probe.obs_dim(), probe.act_dim());
@@ -161,6 +172,7 @@ pub fn generate(
 /// Roll out episodes `ids` with `policy`, `envs_per_worker` at a time.
 fn run_block(
     cfg: &GenerateConfig,
+    source: &dyn PolicySource,
     policy_kind: PolicyKind,
     ids: Range<u64>,
     on_episodes: &(dyn Fn(u64) + Sync),
@@ -175,7 +187,9 @@ fn run_block(
             .collect::<Vec<Box<dyn Env>>>(),
     );
     let (s_dim, a_dim) = (venv.obs_dim(), venv.act_dim());
-    let mut policy = policy_kind.build(cfg.env.kind(), s_dim, a_dim);
+    let mut policy = source
+        .build(policy_kind, cfg.env.kind(), s_dim, a_dim)
+        .map_err(GenerateError::Policy)?;
     let mut out = TrajectoryBatch::new(s_dim, a_dim);
 
     let mut next_id = ids.start;
@@ -315,6 +329,18 @@ mod tests {
             let first = e.gt_unsafe().iter().position(|&u| u);
             assert_eq!(first.map(|x| x as u32), e.meta.stop_index);
         }
+    }
+
+    #[test]
+    fn a_learned_policy_without_a_checkpoint_is_an_error() {
+        let c = GenerateConfig::new(
+            EnvConfig::default_for(EnvKind::Reach),
+            PolicyMix::single(PolicyKind::Ppo),
+            4,
+            0,
+        );
+        let e = generate(&c, &|_| {}).unwrap_err().to_string();
+        assert!(e.contains("needs a trained checkpoint"), "{e}");
     }
 
     #[test]

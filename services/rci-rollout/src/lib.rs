@@ -8,5 +8,5 @@
 pub mod generate;
 pub mod policy;
 
-pub use generate::{GenerateConfig, GenerateError, PolicyMix, generate};
-pub use policy::{Policy, PolicyKind};
+pub use generate::{GenerateConfig, GenerateError, PolicyMix, generate, generate_with};
+pub use policy::{Builtin, Policy, PolicyKind, PolicySource};

@@ -24,6 +24,8 @@ pub enum PolicyKind {
     /// A safety-unaware goal-seeker: highway drives fast and tailgates, reach goes straight
     /// for the goal.
     Scripted,
+    /// A trained PPO policy (reward only); built by a [`PolicySource`] that knows its checkpoint.
+    Ppo,
 }
 
 impl PolicyKind {
@@ -31,15 +33,50 @@ impl PolicyKind {
         match self {
             PolicyKind::Random => "random",
             PolicyKind::Scripted => "scripted",
+            PolicyKind::Ppo => "ppo",
         }
     }
 
-    pub fn build(self, env: EnvKind, obs_dim: usize, act_dim: usize) -> Box<dyn Policy> {
+    /// The policy of a kind that needs no training; `None` for learned kinds.
+    pub fn builtin(self, env: EnvKind, obs_dim: usize, act_dim: usize) -> Option<Box<dyn Policy>> {
         match (self, env) {
-            (PolicyKind::Random, _) => Box::new(RandomPolicy { act_dim }),
-            (PolicyKind::Scripted, EnvKind::Highway) => Box::new(ScriptedHighway::new(obs_dim)),
-            (PolicyKind::Scripted, EnvKind::Reach) => Box::new(ScriptedReach::new()),
+            (PolicyKind::Random, _) => Some(Box::new(RandomPolicy { act_dim })),
+            (PolicyKind::Scripted, EnvKind::Highway) => {
+                Some(Box::new(ScriptedHighway::new(obs_dim)))
+            }
+            (PolicyKind::Scripted, EnvKind::Reach) => Some(Box::new(ScriptedReach::new())),
+            (PolicyKind::Ppo, _) => None,
         }
+    }
+}
+
+/// Builds each worker's policy of a kind. Generation runs blocks of episodes on several
+/// threads, and each block gets its own policy instance from here.
+pub trait PolicySource: Sync {
+    fn build(
+        &self,
+        kind: PolicyKind,
+        env: EnvKind,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Box<dyn Policy>, String>;
+}
+
+/// The built-in policies only.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Builtin;
+
+impl PolicySource for Builtin {
+    fn build(
+        &self,
+        kind: PolicyKind,
+        env: EnvKind,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Box<dyn Policy>, String> {
+        kind.builtin(env, obs_dim, act_dim).ok_or_else(|| {
+            format!("the `{}` policy needs a trained checkpoint (`rci policy train`, then pass it with --ppo DIR)", kind.name())
+        })
     }
 }
 
@@ -49,8 +86,9 @@ impl std::str::FromStr for PolicyKind {
         match s {
             "random" => Ok(PolicyKind::Random),
             "scripted" => Ok(PolicyKind::Scripted),
+            "ppo" => Ok(PolicyKind::Ppo),
             other => Err(format!(
-                "unknown policy `{other}` (expected random or scripted)"
+                "unknown policy `{other}` (expected random, scripted or ppo)"
             )),
         }
     }

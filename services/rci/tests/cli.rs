@@ -319,6 +319,64 @@ fn ppo_policy_trains_and_saves() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(out.join("ppo.safetensors").exists() && out.join("ppo.json").exists());
+    // mixed with a checkpoint = PPO + random (paper §5)
+    let data = dir.path().join("reach-ppo.parquet");
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "reach",
+        "--episodes",
+        "20",
+        "--ppo",
+        out.to_str().unwrap(),
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (batch, _) = rci_data::read_dataset(&data).unwrap();
+    let ppo = batch.episodes.iter().filter(|e| e.policy == "ppo").count();
+    let random = batch
+        .episodes
+        .iter()
+        .filter(|e| e.policy == "random")
+        .count();
+    assert_eq!((ppo, random), (10, 10));
+    // a checkpoint of another task, or PPO without one, is a clear error
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "highway",
+        "--episodes",
+        "2",
+        "--ppo",
+        out.to_str().unwrap(),
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("trained on reach, not highway"),
+        "{}",
+        stderr(&o)
+    );
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "reach",
+        "--episodes",
+        "2",
+        "--policy",
+        "ppo",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("needs a trained checkpoint"),
+        "{}",
+        stderr(&o)
+    );
     let o = rci(&[
         "policy",
         "train",

@@ -7,7 +7,10 @@ use clap::{Args, Subcommand};
 use rci_core::{DatasetStats, StopLabeler, TrajectoryBatch};
 use rci_data::{DatasetMeta, PolicyWeight};
 use rci_envs::{EnvConfig, EnvKind};
-use rci_rollout::{GenerateConfig, PolicyMix, generate};
+use rci_ppo::PpoPolicy;
+use rci_rollout::{
+    Builtin, GenerateConfig, Policy, PolicyKind, PolicyMix, PolicySource, generate_with,
+};
 
 use crate::{progress, table};
 
@@ -39,6 +42,10 @@ pub struct GenerateArgs {
     /// Run seed; every episode's randomness derives from it and the episode id.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// A PPO checkpoint (`rci policy train`): `--policy ppo` uses it, and `mixed` becomes
+    /// PPO + random as in the paper instead of scripted + random.
+    #[arg(long)]
+    pub ppo: Option<PathBuf>,
     /// Override parts of the env configuration with a JSON object, e.g.
     /// '{"hazard_radius": 0.05}' (see `EnvConfig`; unknown fields are an error).
     #[arg(long)]
@@ -81,13 +88,16 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
     match cmd {
         DatasetCmd::Generate(a) => {
             let labeler = StopLabeler::new(a.label_noise);
+            let env = env_config(a.env, a.env_config.as_deref())?;
+            let (mix, source) = policy_source(a.policy, a.ppo.as_deref(), a.env)?;
             generate_to(
-                env_config(a.env, a.env_config.as_deref())?,
-                a.policy,
+                env,
+                mix,
                 a.episodes,
                 labeler,
                 a.seed,
                 &a.out,
+                source.as_ref(),
             )?;
             Ok(())
         }
@@ -103,6 +113,7 @@ pub fn generate_to(
     labeler: StopLabeler,
     seed: u64,
     out: &Path,
+    source: &dyn PolicySource,
 ) -> anyhow::Result<(TrajectoryBatch, DatasetStats)> {
     let kind = env.kind();
     let span = tracing::info_span!("generate", env = %kind, episodes, seed);
@@ -111,7 +122,7 @@ pub fn generate_to(
     cfg.labeler = labeler;
     let pb = progress::bar(episodes, kind.name());
     let start = std::time::Instant::now();
-    let batch = generate(&cfg, &|n| pb.inc(n)).context("generating episodes")?;
+    let batch = generate_with(&cfg, source, &|n| pb.inc(n)).context("generating episodes")?;
     pb.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
     tracing::info!(
@@ -153,6 +164,70 @@ pub fn generate_to(
         .with_context(|| format!("writing {}", svg.display()))?;
     println!("t* per policy plotted in {}", svg.display());
     Ok((batch, stats))
+}
+
+/// Built-in policies, plus PPO from a checkpoint (checked once here, so a wrong path or env
+/// fails before any rollout). With a checkpoint the goal-seeker of a mix is PPO.
+pub fn policy_source(
+    mix: PolicyMix,
+    ppo: Option<&Path>,
+    env: EnvKind,
+) -> anyhow::Result<(PolicyMix, Box<dyn PolicySource>)> {
+    let Some(dir) = ppo else {
+        return Ok((mix, Box::new(Builtin)));
+    };
+    let policy = PpoPolicy::load(dir)
+        .with_context(|| format!("loading the PPO checkpoint in {}", dir.display()))?;
+    anyhow::ensure!(
+        policy.env() == env,
+        "the PPO checkpoint in {} was trained on {}, not {env}",
+        dir.display(),
+        policy.env()
+    );
+    let mix = PolicyMix(
+        mix.0
+            .into_iter()
+            .map(|(k, w)| {
+                (
+                    if k == PolicyKind::Scripted {
+                        PolicyKind::Ppo
+                    } else {
+                        k
+                    },
+                    w,
+                )
+            })
+            .collect(),
+    );
+    Ok((
+        mix,
+        Box::new(PpoSource {
+            dir: dir.to_path_buf(),
+        }),
+    ))
+}
+
+/// Loads one PPO instance per generation block from its checkpoint.
+#[derive(Debug)]
+struct PpoSource {
+    dir: PathBuf,
+}
+
+impl PolicySource for PpoSource {
+    fn build(
+        &self,
+        kind: PolicyKind,
+        env: EnvKind,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Box<dyn Policy>, String> {
+        if kind != PolicyKind::Ppo {
+            return Builtin.build(kind, env, obs_dim, act_dim);
+        }
+        let p = PpoPolicy::load(&self.dir)
+            .map_err(|e| format!("PPO checkpoint {}: {e}", self.dir.display()))?;
+        Ok(Box::new(p))
+    }
 }
 
 /// Where the labeler stopped episodes, per behaviour policy, as an SVG bar chart.

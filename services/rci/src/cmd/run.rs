@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::Args;
 use rci_core::StopLabeler;
 use rci_envs::{EnvConfig, EnvKind};
-use rci_rollout::PolicyMix;
+use rci_rollout::{Builtin, PolicyMix};
 
 use super::dataset::generate_to;
 
@@ -43,6 +43,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             StopLabeler::new(a.label_noise),
             a.seed,
             &out,
+            &Builtin,
         )?;
     }
     println!(
