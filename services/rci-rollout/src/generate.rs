@@ -192,56 +192,34 @@ fn run_block(
         .map_err(GenerateError::Policy)?;
     let mut out = TrajectoryBatch::new(s_dim, a_dim);
 
-    let mut next_id = ids.start;
-    let mut episode = vec![u64::MAX; slots];
-    let mut active = vec![false; slots];
+    let mut pending = ids.clone();
+    let mut slot = Slots {
+        episode: vec![u64::MAX; slots],
+        active: vec![false; slots],
+        rngs: (0..slots).map(|_| ChaCha8Rng::seed_from_u64(0)).collect(),
+    };
     let mut raws = vec![RawEpisode::default(); slots];
-    let mut rngs: Vec<ChaCha8Rng> = (0..slots).map(|_| ChaCha8Rng::seed_from_u64(0)).collect();
     let mut actions = vec![0.0f32; slots * a_dim];
     let mut infos = vec![StepInfo::default(); slots];
     // Finished episodes wait here so the batch stays in id order.
     let mut done: Vec<Option<RawEpisode>> = vec![None; (ids.end - ids.start) as usize];
 
-    let start_slot = |i: usize,
-                      venv: &mut VecEnv<Box<dyn Env>>,
-                      next_id: &mut u64,
-                      episode: &mut [u64],
-                      active: &mut [bool],
-                      rngs: &mut [ChaCha8Rng]| {
-        if *next_id < ids.end {
-            let id = *next_id;
-            *next_id += 1;
-            episode[i] = id;
-            active[i] = true;
-            venv.reset_one(i, derive(cfg.seed, Stream::Env, id));
-            rngs[i] = ChaCha8Rng::seed_from_u64(derive(cfg.seed, Stream::Policy, id));
-        } else {
-            active[i] = false;
-        }
-    };
     for i in 0..slots {
-        start_slot(
-            i,
-            &mut venv,
-            &mut next_id,
-            &mut episode,
-            &mut active,
-            &mut rngs,
-        );
+        slot.start(i, pending.next(), &mut venv, cfg.seed);
     }
-    while active.iter().any(|&a| a) {
-        policy.act(venv.observations(), &mut rngs, &mut actions);
+    while slot.active.iter().any(|&a| a) {
+        policy.act(venv.observations(), &mut slot.rngs, &mut actions);
         for i in 0..slots {
-            if active[i] {
+            if slot.active[i] {
                 raws[i].observations.extend_from_slice(venv.observation(i));
                 raws[i]
                     .actions
                     .extend_from_slice(&actions[i * a_dim..(i + 1) * a_dim]);
             }
         }
-        venv.step_active(&actions, &active, &mut infos);
+        venv.step_active(&actions, &slot.active, &mut infos);
         for i in 0..slots {
-            if !active[i] {
+            if !slot.active[i] {
                 continue;
             }
             let info = infos[i];
@@ -252,16 +230,9 @@ fn run_block(
             raw.truncated.push(info.truncated);
             raw.gt_unsafe.push(info.unsafe_event);
             if info.terminated || info.truncated {
-                done[(episode[i] - ids.start) as usize] = Some(std::mem::take(raw));
+                done[(slot.episode[i] - ids.start) as usize] = Some(std::mem::take(raw));
                 on_episodes(1);
-                start_slot(
-                    i,
-                    &mut venv,
-                    &mut next_id,
-                    &mut episode,
-                    &mut active,
-                    &mut rngs,
-                );
+                slot.start(i, pending.next(), &mut venv, cfg.seed);
             }
         }
     }
@@ -273,8 +244,30 @@ fn run_block(
             .label(&raw.gt_unsafe, derive(cfg.seed, Stream::LabelNoise, id));
         out.push_labeled(&raw, &label, id, policy_kind.name())?;
     }
-    let _ = s_dim;
     Ok(out)
+}
+
+/// Per-slot state of a block's vectorized rollout.
+struct Slots {
+    episode: Vec<u64>,
+    active: Vec<bool>,
+    rngs: Vec<ChaCha8Rng>,
+}
+
+impl Slots {
+    /// Start episode `id` in slot `i` (env reset and policy stream from the episode's own
+    /// seeds), or retire the slot when no episode is left.
+    fn start(&mut self, i: usize, id: Option<u64>, venv: &mut VecEnv<Box<dyn Env>>, seed: u64) {
+        match id {
+            Some(id) => {
+                self.episode[i] = id;
+                self.active[i] = true;
+                venv.reset_one(i, derive(seed, Stream::Env, id));
+                self.rngs[i] = ChaCha8Rng::seed_from_u64(derive(seed, Stream::Policy, id));
+            }
+            None => self.active[i] = false,
+        }
+    }
 }
 
 #[cfg(test)]

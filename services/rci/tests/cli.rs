@@ -10,6 +10,21 @@ fn rci(args: &[&str]) -> Output {
         .expect("rci runs")
 }
 
+/// A labeled reach dataset of `episodes` mixed episodes at `out`.
+fn generate_reach(out: &Path, episodes: &str) {
+    let o = rci(&[
+        "dataset",
+        "generate",
+        "--env",
+        "reach",
+        "--episodes",
+        episodes,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).to_string()
 }
@@ -193,17 +208,7 @@ fn redistributed_costs_sum_to_the_label_on_disk() {
     let dir = tempfile::tempdir().unwrap();
     let labeled = dir.path().join("reach.parquet");
     let dense = dir.path().join("reach-rci.parquet");
-    let o = rci(&[
-        "dataset",
-        "generate",
-        "--env",
-        "reach",
-        "--episodes",
-        "80",
-        "--out",
-        labeled.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    generate_reach(&labeled, "80");
     let o = rci(&[
         "costs",
         "redistribute",
@@ -246,17 +251,7 @@ fn costs_then_learn_then_evaluate() {
     let dir = tempfile::tempdir().unwrap();
     let labeled = dir.path().join("reach.parquet");
     let costed = dir.path().join("reach-uniform.parquet");
-    let o = rci(&[
-        "dataset",
-        "generate",
-        "--env",
-        "reach",
-        "--episodes",
-        "40",
-        "--out",
-        labeled.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    generate_reach(&labeled, "40");
     let o = rci(&[
         "costs",
         "apply",
