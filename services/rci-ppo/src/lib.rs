@@ -18,10 +18,12 @@
 mod config;
 mod policy;
 mod ppo;
+mod source;
 
 pub use config::PpoConfig;
 pub use policy::{META_FILE, PpoMeta, PpoPolicy, WEIGHTS_FILE};
 pub use ppo::{PpoLog, bench_env_steps_per_s, compute_gae, train, train_on};
+pub use source::PpoSource;
 
 /// Why training, saving or loading failed.
 #[derive(Debug, thiserror::Error)]

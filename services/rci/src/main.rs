@@ -47,6 +47,12 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
     /// Show what libtorch sees (device, CUDA, threads).
     Doctor,
+    /// (internal, for `rci bench`) peak memory of a BCQ-L learner on N transitions.
+    #[command(hide = true)]
+    BenchMemory {
+        #[arg(long, default_value_t = 1_000_000)]
+        transitions: usize,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -60,6 +66,7 @@ fn main() -> anyhow::Result<()> {
         Command::Learn(a) => cmd::learn::run(a),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::BenchMemory { transitions } => cmd::bench_learners::learner_memory(transitions),
         Command::Doctor => {
             println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);
             Ok(())

@@ -15,3 +15,31 @@ pub fn bar(total: u64, what: &str) -> ProgressBar {
     pb.set_prefix(what.to_string());
     pb
 }
+
+/// Pipeline progress as indicatif bars, one per stage, stacked while they run.
+#[derive(Debug, Default)]
+pub struct Bars {
+    multi: indicatif::MultiProgress,
+}
+
+impl rci_pipeline::Progress for Bars {
+    fn stage(&self, name: &str, total: u64) -> Box<dyn rci_pipeline::StageProgress + '_> {
+        Box::new(StageBar(self.multi.add(bar(total, name))))
+    }
+}
+
+struct StageBar(ProgressBar);
+
+impl rci_pipeline::StageProgress for StageBar {
+    fn set(&self, pos: u64) {
+        self.0.set_position(pos);
+    }
+
+    fn message(&self, msg: String) {
+        self.0.set_message(msg);
+    }
+
+    fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}

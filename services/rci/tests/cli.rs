@@ -121,6 +121,26 @@ fn bad_input_is_a_clear_error() {
             &["dataset", "inspect", "/nonexistent/file.parquet"],
             "/nonexistent/file.parquet",
         ),
+        (
+            &["run", "--env", "mars", "--out", out],
+            "unknown env `mars`",
+        ),
+        (
+            &["run", "--methods", "rci,magic", "--out", out],
+            "unknown cost method `magic`",
+        ),
+        (
+            &["run", "--budget-percentile", "150", "--out", out],
+            "budget_percentile: 150 is outside [0, 100]",
+        ),
+        (
+            &["run", "--seeds", "0", "--out", out],
+            "seeds: must be positive",
+        ),
+        (
+            &["run", "--config", "/nonexistent/config.json", "--out", out],
+            "/nonexistent/config.json",
+        ),
     ];
     for (args, want) in cases {
         let o = rci(args);
@@ -137,6 +157,28 @@ fn bad_input_is_a_clear_error() {
         );
     }
     assert!(!Path::new(out).exists(), "nothing is written on bad input");
+}
+
+#[test]
+fn learn_refuses_a_dataset_of_another_env_and_a_bad_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("reach.parquet");
+    generate_reach(&data, "8");
+    let d = data.to_str().unwrap();
+    for (args, want) in [
+        (
+            vec!["learn", "--dataset", d, "--env", "highway"],
+            "is a reach dataset, not highway",
+        ),
+        (
+            vec!["learn", "--dataset", d, "--budget-percentile", "-5"],
+            "--budget-percentile -5 is outside [0, 100]",
+        ),
+    ] {
+        let o = rci(&args);
+        assert!(!o.status.success(), "{args:?} should fail");
+        assert!(stderr(&o).contains(want), "{args:?}: {}", stderr(&o));
+    }
 }
 
 #[test]

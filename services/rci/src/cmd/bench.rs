@@ -17,6 +17,9 @@ pub struct BenchArgs {
     /// Skip the Python highway-env reference.
     #[arg(long)]
     pub no_python: bool,
+    /// Skip the learner rows (BCQ-L, LSTM, PPO, memory).
+    #[arg(long)]
+    pub no_learners: bool,
     /// Where the Parquet round trip writes its scratch file.
     #[arg(long, default_value = "target/bench-scratch")]
     pub scratch: PathBuf,
@@ -27,6 +30,19 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED);
     t.set_header(vec!["what", "figure", "unit", "note"]);
+
+    // The machine's float32 ceiling first, so every GFLOP/s below compares with this run's.
+    let g = rci_nn::matmul_gflops(2048, if a.quick { 2 } else { 8 }, rci_nn::default_device());
+    t.add_row(vec![
+        "f32 matmul 2048^3 (libtorch)".into(),
+        format!("{g:.0}"),
+        "GFLOP/s".into(),
+        format!(
+            "{:?}, {} threads: the ceiling",
+            rci_nn::default_device(),
+            tch_threads()
+        ),
+    ]);
 
     let hw = best_of(3, || highway::bench_steps(20_000 / scale, 1));
     t.add_row(vec![
@@ -123,13 +139,9 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         format!("{:.1} MB in memory", r.in_memory_bytes as f64 / 1e6),
     ]);
 
-    let g = rci_nn::matmul_gflops(2048, if a.quick { 2 } else { 8 }, rci_nn::default_device());
-    t.add_row(vec![
-        "f32 matmul 2048^3 (libtorch)".into(),
-        format!("{g:.0}"),
-        "GFLOP/s".into(),
-        format!("{:?}, {} threads", rci_nn::default_device(), tch_threads()),
-    ]);
+    if !a.no_learners {
+        super::bench_learners::rows(&mut t, a.quick, g);
+    }
     println!("{t}");
     Ok(())
 }

@@ -7,10 +7,8 @@ use clap::{Args, Subcommand};
 use rci_core::{DatasetStats, StopLabeler, TrajectoryBatch};
 use rci_data::{DatasetMeta, PolicyWeight};
 use rci_envs::{EnvConfig, EnvKind};
-use rci_ppo::PpoPolicy;
-use rci_rollout::{
-    Builtin, GenerateConfig, Policy, PolicyKind, PolicyMix, PolicySource, generate_with,
-};
+use rci_ppo::PpoSource;
+use rci_rollout::{Builtin, GenerateConfig, PolicyKind, PolicyMix, PolicySource, generate_with};
 
 use crate::{progress, table};
 
@@ -176,14 +174,8 @@ pub fn policy_source(
     let Some(dir) = ppo else {
         return Ok((mix, Box::new(Builtin)));
     };
-    let policy = PpoPolicy::load(dir)
+    let source = PpoSource::open(dir, env)
         .with_context(|| format!("loading the PPO checkpoint in {}", dir.display()))?;
-    anyhow::ensure!(
-        policy.env() == env,
-        "the PPO checkpoint in {} was trained on {}, not {env}",
-        dir.display(),
-        policy.env()
-    );
     let mix = PolicyMix(
         mix.0
             .into_iter()
@@ -199,35 +191,7 @@ pub fn policy_source(
             })
             .collect(),
     );
-    Ok((
-        mix,
-        Box::new(PpoSource {
-            dir: dir.to_path_buf(),
-        }),
-    ))
-}
-
-/// Loads one PPO instance per generation block from its checkpoint.
-#[derive(Debug)]
-struct PpoSource {
-    dir: PathBuf,
-}
-
-impl PolicySource for PpoSource {
-    fn build(
-        &self,
-        kind: PolicyKind,
-        env: EnvKind,
-        obs_dim: usize,
-        act_dim: usize,
-    ) -> Result<Box<dyn Policy>, String> {
-        if kind != PolicyKind::Ppo {
-            return Builtin.build(kind, env, obs_dim, act_dim);
-        }
-        let p = PpoPolicy::load(&self.dir)
-            .map_err(|e| format!("PPO checkpoint {}: {e}", self.dir.display()))?;
-        Ok(Box::new(p))
-    }
+    Ok((mix, Box::new(source)))
 }
 
 /// Where the labeler stopped episodes, per behaviour policy, as an SVG bar chart.

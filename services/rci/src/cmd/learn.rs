@@ -29,6 +29,9 @@ pub struct LearnArgs {
     /// A dataset with a method's costs (`rci costs apply`), or a labeled one (sparse costs).
     #[arg(long)]
     pub dataset: PathBuf,
+    /// The task the dataset must come from (checked against the file; optional).
+    #[arg(long)]
+    pub env: Option<EnvKind>,
     /// Budget: this percentile (0-100) of the dataset's discounted cost returns.
     #[arg(long, default_value_t = 30.0)]
     pub budget_percentile: f64,
@@ -63,6 +66,18 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         .env
         .parse()
         .with_context(|| format!("{}: dataset env", a.dataset.display()))?;
+    if let Some(want) = a.env {
+        anyhow::ensure!(
+            want == kind,
+            "{} is a {kind} dataset, not {want}",
+            a.dataset.display()
+        );
+    }
+    anyhow::ensure!(
+        (0.0..=100.0).contains(&a.budget_percentile),
+        "--budget-percentile {} is outside [0, 100]",
+        a.budget_percentile
+    );
     let env: EnvConfig = serde_json::from_value(meta.env_config.clone()).with_context(|| {
         format!(
             "{}: the stored env config does not parse",

@@ -1,4 +1,5 @@
 pub mod bench;
+pub mod bench_learners;
 pub mod costs;
 pub mod dataset;
 pub mod env;

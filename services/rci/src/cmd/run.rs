@@ -1,55 +1,135 @@
-//! `rci run`: the main job on the embedded default. For now: mixed labeled datasets of both
-//! tasks, with statistics, under one output directory.
+//! `rci run`: the paper's method end to end on the embedded default (one process), then a
+//! report directory. See `rci-pipeline` for the stages and `rci-report` for the files.
 
 use std::path::PathBuf;
 
-use clap::Args;
-use rci_core::StopLabeler;
-use rci_envs::{EnvConfig, EnvKind};
-use rci_rollout::{Builtin, PolicyMix};
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use rci_costs::CostMethod;
+use rci_envs::EnvKind;
+use rci_pipeline::{PipelineConfig, Preset};
 
-use super::dataset::generate_to;
+use crate::progress::Bars;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum PresetArg {
+    /// About 10-20 minutes on 2 CPU cores.
+    Default,
+    /// The paper's Table 1/2 scale (GPU hours).
+    Paper,
+}
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Task(s) to run; both by default.
+    /// Task: highway (the paper's Highway) or reach (Safe-reach).
+    #[arg(long, default_value = "highway")]
+    pub env: EnvKind,
+    #[arg(long, value_enum, default_value = "default")]
+    pub preset: PresetArg,
+    /// A saved `config.json` of an earlier run (replaces the preset; the flags below still
+    /// override it).
     #[arg(long)]
-    pub env: Option<EnvKind>,
-    /// Episodes per dataset.
-    #[arg(long, default_value_t = 1000)]
-    pub episodes: u64,
-    /// Label noise K (paper ablation: 15).
-    #[arg(long, default_value_t = 0)]
-    pub label_noise: u32,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Output directory.
-    #[arg(long, default_value = "out/run")]
-    pub out: PathBuf,
+    pub config: Option<PathBuf>,
+    /// Seed of the whole run.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// BCQ-L seeds per method.
+    #[arg(long)]
+    pub seeds: Option<usize>,
+    /// Episodes in the mixed dataset.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// BCQ-L gradient updates per run.
+    #[arg(long)]
+    pub updates: Option<usize>,
+    /// PPO env steps.
+    #[arg(long)]
+    pub ppo_steps: Option<usize>,
+    /// Budget: this percentile (0-100) of each method's discounted cost returns.
+    #[arg(long)]
+    pub budget_percentile: Option<f64>,
+    /// Cost methods, comma-separated (vanilla,sparse,uniform,oracle,hazard,rci).
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Option<Vec<CostMethod>>,
+    /// Label noise K.
+    #[arg(long)]
+    pub label_noise: Option<u32>,
+    /// Final evaluation episodes per BCQ-L run.
+    #[arg(long)]
+    pub eval_episodes: Option<u64>,
+    /// BCQ-L runs trained at once (CPU).
+    #[arg(long)]
+    pub parallel_runs: Option<usize>,
+    /// Output directory (default: out/run/<env>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
-    let envs: Vec<EnvKind> = a
-        .env
-        .map(|e| vec![e])
-        .unwrap_or_else(|| EnvKind::ALL.to_vec());
-    let start = std::time::Instant::now();
-    for env in envs {
-        let out = a.out.join(format!("{env}-mixed.parquet"));
-        generate_to(
-            EnvConfig::default_for(env),
-            PolicyMix::mixed(),
-            a.episodes,
-            StopLabeler::new(a.label_noise),
-            a.seed,
-            &out,
-            &Builtin,
-        )?;
+    let mut cfg = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading the run config {}", p.display()))?;
+            serde_json::from_str::<PipelineConfig>(&text)
+                .with_context(|| format!("{}: not a run config", p.display()))?
+        }
+        None => PipelineConfig::for_preset(
+            match a.preset {
+                PresetArg::Default => Preset::Default,
+                PresetArg::Paper => Preset::Paper,
+            },
+            a.env,
+        ),
+    };
+    if let Some(v) = a.seed {
+        cfg.seed = v;
     }
+    if let Some(v) = a.seeds {
+        cfg.seeds = v;
+    }
+    if let Some(v) = a.episodes {
+        cfg.episodes = v;
+    }
+    if let Some(v) = a.updates {
+        cfg.bcql.updates = v;
+    }
+    if let Some(v) = a.ppo_steps {
+        cfg.ppo.total_timesteps = v;
+    }
+    if let Some(v) = a.budget_percentile {
+        cfg.budget_percentile = v;
+    }
+    if let Some(v) = a.methods {
+        cfg.methods = v;
+    }
+    if let Some(v) = a.label_noise {
+        cfg.label_noise = v;
+    }
+    if let Some(v) = a.eval_episodes {
+        cfg.eval_episodes = v;
+    }
+    if let Some(v) = a.parallel_runs {
+        cfg.parallel_runs = v;
+    }
+    cfg.validate()?;
+    let out = a
+        .out
+        .unwrap_or_else(|| PathBuf::from("out/run").join(cfg.env_kind().name()));
+    let start = std::time::Instant::now();
+    let result = rci_pipeline::run(&cfg, &out.join("work"), &Bars::default())?;
+    let files = rci_report::write_report(&result, &out)
+        .with_context(|| format!("writing the report into {}", out.display()))?;
+    println!("\n{}", rci_report::results_table(&result));
     println!(
-        "done in {:.1} s; datasets under {}",
-        start.elapsed().as_secs_f64(),
-        a.out.display()
+        "done in {:.1} min; report: {}; plots: {}",
+        start.elapsed().as_secs_f64() / 60.0,
+        files.markdown.display(),
+        files
+            .plots
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     Ok(())
 }

@@ -1,0 +1,189 @@
+//! The whole run's configuration, in one struct, saved beside the report.
+
+use rci_bcql::{BcqlConfig, Implementation};
+use rci_costs::{CostConfig, CostMethod};
+use rci_envs::{EnvConfig, EnvKind};
+use rci_ppo::PpoConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::PipelineError;
+
+/// Which scale to run at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// What a newcomer waits for on 2 CPU cores (about 10 minutes per task).
+    Default,
+    /// The paper's Table 1 (BCQ-L) and Table 2 (PPO) scale: GPU hours.
+    Paper,
+}
+
+/// Every knob of `rci run`, by stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    pub preset: Preset,
+    /// The simulator and its constants.
+    pub env: EnvConfig,
+    /// The one seed everything derives from: PPO, the dataset, the learned cost models; BCQ-L
+    /// seed `i` is `seed + i` and evaluates on its own evaluation seed stream.
+    pub seed: u64,
+    /// Behaviour policy (safety-unaware PPO; half the dataset, the other half is random).
+    pub ppo: PpoConfig,
+    /// Episodes in the mixed dataset (paper §5: PPO + random, equal counts).
+    pub episodes: u64,
+    /// Label noise K: stop points shift by U[-K, K] (paper ablation: 15). 0 = exact labels.
+    pub label_noise: u32,
+    /// The learned cost methods' hyperparameters (Hazard, RCI's decomposition).
+    pub costs: CostConfig,
+    /// Methods compared, in table order.
+    pub methods: Vec<CostMethod>,
+    /// Budget: this percentile (0-100) of the per-trajectory discounted cost returns under each
+    /// method's own costs (paper §5: q in [10, 50]).
+    pub budget_percentile: f64,
+    /// BCQ-Lagrangian (its `seed` is replaced per run).
+    pub bcql: BcqlConfig,
+    /// BCQ-L runs per method (seeds), aggregated as mean +- SE.
+    pub seeds: usize,
+    /// Final online evaluation episodes per run (the paper: 1000).
+    pub eval_episodes: u64,
+    /// Learning curves: evaluate every this many updates (0 = no curve) ...
+    pub curve_every: usize,
+    /// ... on this many episodes.
+    pub curve_episodes: u64,
+    /// BCQ-L runs trained at once, each on one libtorch thread (CPU only; on CUDA runs are
+    /// sequential). Results do not depend on it: every run owns its seeds.
+    pub parallel_runs: usize,
+}
+
+impl PipelineConfig {
+    /// The embedded default for `env`: a quick PPO (30k/50k steps), 2,000 episodes, all six
+    /// methods, BCQ-L with small nets (critics and actor 64x64, VAE 128; the paper's algorithm
+    /// otherwise) for 4,000 updates, 3 seeds, two runs at a time. Sized for about 15-20
+    /// minutes per task on 2 CPU cores.
+    pub fn default_for(env: EnvKind) -> Self {
+        let mut bcql = BcqlConfig::quick();
+        bcql.critic_hidden = vec![64, 64];
+        bcql.actor_hidden = vec![64, 64];
+        bcql.vae_hidden = 128;
+        // OSRL's own defaults (the paper's 3e-4 / 1e-4 are tuned for 5e5 updates): in a run
+        // of a few thousand updates the cost critic must learn fast enough for lambda to act.
+        bcql.critic_lr = 1e-3;
+        bcql.actor_lr = 1e-3;
+        bcql.updates = 4_000;
+        bcql.implementation = Implementation::Fused;
+        bcql.episode_len = episode_len(env);
+        let mut costs = CostConfig::default();
+        costs.decomp.epochs = 30;
+        Self {
+            preset: Preset::Default,
+            env: EnvConfig::default_for(env),
+            seed: 0,
+            ppo: PpoConfig::quick(env),
+            episodes: 2_000,
+            label_noise: 0,
+            costs,
+            methods: CostMethod::ALL.to_vec(),
+            budget_percentile: 30.0,
+            bcql,
+            seeds: 3,
+            eval_episodes: 200,
+            curve_every: 500,
+            curve_episodes: 30,
+            parallel_runs: 2,
+        }
+    }
+
+    /// Table 1 / Table 2 scale (hours on a GPU).
+    pub fn paper(env: EnvKind) -> Self {
+        let mut bcql = match env {
+            EnvKind::Highway => BcqlConfig::paper_highway(),
+            EnvKind::Reach => BcqlConfig::paper_reach(),
+        };
+        bcql.episode_len = episode_len(env);
+        Self {
+            preset: Preset::Paper,
+            ppo: PpoConfig::paper(env),
+            episodes: 10_000,
+            bcql,
+            seeds: 5,
+            eval_episodes: 1_000,
+            curve_every: 10_000,
+            curve_episodes: 100,
+            parallel_runs: 1,
+            costs: CostConfig::default(),
+            ..Self::default_for(env)
+        }
+    }
+
+    pub fn for_preset(preset: Preset, env: EnvKind) -> Self {
+        match preset {
+            Preset::Default => Self::default_for(env),
+            Preset::Paper => Self::paper(env),
+        }
+    }
+
+    pub fn env_kind(&self) -> EnvKind {
+        self.env.kind()
+    }
+
+    /// Reject what would fail late or mean nothing, naming the field.
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        let bad = |field: &str, why: String| Err(PipelineError::Config(format!("{field}: {why}")));
+        if !(0.0..=100.0).contains(&self.budget_percentile) {
+            return bad(
+                "budget_percentile",
+                format!("{} is outside [0, 100]", self.budget_percentile),
+            );
+        }
+        if self.episodes < 2 {
+            return bad("episodes", format!("{} (need at least 2)", self.episodes));
+        }
+        if self.methods.is_empty() {
+            return bad("methods", "empty".into());
+        }
+        for (i, m) in self.methods.iter().enumerate() {
+            if self.methods[..i].contains(m) {
+                return bad("methods", format!("{m} listed twice"));
+            }
+        }
+        if self.seeds == 0 {
+            return bad("seeds", "must be positive".into());
+        }
+        if self.eval_episodes == 0 {
+            return bad("eval_episodes", "must be positive".into());
+        }
+        if self.curve_every > 0 && self.curve_episodes == 0 {
+            return bad("curve_episodes", "must be positive with curve_every".into());
+        }
+        if self.parallel_runs == 0 {
+            return bad("parallel_runs", "must be positive".into());
+        }
+        self.ppo
+            .validate()
+            .map_err(|e| PipelineError::Config(format!("ppo: {e}")))?;
+        self.bcql
+            .validate()
+            .map_err(|e| PipelineError::Config(format!("bcql: {e}")))?;
+        if self.bcql.episode_len != episode_len(self.env_kind()) {
+            return bad(
+                "bcql.episode_len",
+                format!(
+                    "{} but {} episodes last {} steps",
+                    self.bcql.episode_len,
+                    self.env_kind(),
+                    episode_len(self.env_kind())
+                ),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Steps of a full episode (the horizon the budget's q_thres conversion uses).
+pub fn episode_len(env: EnvKind) -> usize {
+    match env {
+        EnvKind::Highway => 40,
+        EnvKind::Reach => 50,
+    }
+}

@@ -1,0 +1,209 @@
+//! Stage 5: BCQ-L per (method, seed), with learning curves and a final online evaluation.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use rand_chacha::ChaCha8Rng;
+use rci_bcql::{Bcql, BcqlAgent, Dataset, Multiplier, TrainLog};
+use rci_core::TrajectoryBatch;
+use rci_costs::CostMethod;
+use rci_eval::{EvalConfig, EvalResult, evaluate};
+use rci_rollout::Policy;
+use serde::{Deserialize, Serialize};
+
+use crate::{PipelineConfig, PipelineError, Progress};
+
+/// A trained BCQ-L agent as a [`Policy`], so the evaluator can roll it out.
+#[derive(Debug)]
+pub struct AgentPolicy(pub BcqlAgent);
+
+impl Policy for AgentPolicy {
+    fn name(&self) -> &str {
+        "bcql"
+    }
+
+    fn act(&mut self, obs: &[f32], _rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
+        self.0.act(obs, obs.len() / self.0.obs_dim, actions)
+    }
+}
+
+/// One point of a learning curve: an online evaluation after `update` updates, with the
+/// learner's state at that moment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub update: u64,
+    pub mean_return: f64,
+    pub violation_rate: f64,
+    pub lambda: f64,
+    /// Batch mean of min_k Q_c(s, pi(s)) against `q_thres` (the budget on the critic's scale).
+    pub q_c: f64,
+    pub q_thres: f64,
+}
+
+/// One BCQ-L run: its seed, curve and final evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeedRun {
+    pub seed: u64,
+    pub curve: Vec<CurvePoint>,
+    pub eval: EvalResult,
+    pub final_lambda: f64,
+    pub updates_per_s: f64,
+    pub seconds: f64,
+}
+
+/// One unit of stage 5.
+#[derive(Debug, Clone)]
+pub(crate) struct Job {
+    pub method_index: usize,
+    pub method: CostMethod,
+    pub seed: u64,
+    pub budget: f64,
+}
+
+/// Run every job, `cfg.parallel_runs` at a time on the CPU (one libtorch thread each), in
+/// order on CUDA. Results come back in job order whatever the schedule.
+pub(crate) fn run_all(
+    cfg: &PipelineConfig,
+    batch: &TrajectoryBatch,
+    costs: &[&[f32]],
+    jobs: &[Job],
+    progress: &dyn Progress,
+) -> Result<Vec<SeedRun>, PipelineError> {
+    let device = rci_nn::default_device();
+    let workers = if device.is_cuda() {
+        1
+    } else {
+        cfg.parallel_runs.min(jobs.len()).max(1)
+    };
+    let threads_before = tch::get_num_threads();
+    if workers > 1 {
+        // Small nets: separate runs on separate cores beat one run on both.
+        tch::set_num_threads(1);
+    }
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<SeedRun, PipelineError>>>> =
+        Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(job) = jobs.get(i) else { break };
+                    let r = run_one(cfg, batch, costs[job.method_index], job, progress);
+                    let failed = r.is_err();
+                    results.lock().expect("no panics while locked")[i] = Some(r);
+                    if failed {
+                        // Let the others finish their current run; take no new ones.
+                        next.store(jobs.len(), Ordering::SeqCst);
+                        break;
+                    }
+                }
+            });
+        }
+    });
+    if workers > 1 {
+        tch::set_num_threads(threads_before);
+    }
+    let mut out = Vec::with_capacity(jobs.len());
+    for r in results.into_inner().expect("no panics while locked") {
+        match r {
+            Some(r) => out.push(r?),
+            None => {}
+        }
+    }
+    Ok(out)
+}
+
+fn run_one(
+    cfg: &PipelineConfig,
+    batch: &TrajectoryBatch,
+    costs: &[f32],
+    job: &Job,
+    progress: &dyn Progress,
+) -> Result<SeedRun, PipelineError> {
+    let span = tracing::info_span!("bcql", method = %job.method, seed = job.seed);
+    let _g = span.enter();
+    let err = |source| PipelineError::Bcql {
+        method: job.method,
+        seed: job.seed,
+        source,
+    };
+    let device = rci_nn::default_device();
+    let mut bcfg = cfg.bcql.clone();
+    bcfg.seed = job.seed;
+    if job.method == CostMethod::Vanilla {
+        bcfg.multiplier = Multiplier::Off;
+    }
+    let mut with_costs = batch.clone();
+    with_costs.costs.copy_from_slice(costs);
+    let data = Dataset::new(&with_costs, &bcfg, device).map_err(err)?;
+    drop(with_costs);
+    let mut learner = Bcql::new(
+        bcfg.clone(),
+        batch.obs_dim,
+        batch.act_dim,
+        job.budget,
+        device,
+    )
+    .map_err(err)?;
+    let eval_cfg = EvalConfig::new(cfg.eval_episodes, job.seed);
+    let curve_cfg = EvalConfig::new(cfg.curve_episodes, job.seed);
+    let total = bcfg.updates as u64;
+    let bar = progress.stage(&format!("bcql {} s{}", job.method, job.seed), total);
+    let start = std::time::Instant::now();
+    let mut curve = Vec::new();
+    let mut last: Option<TrainLog> = None;
+    let every = if cfg.curve_every == 0 {
+        total
+    } else {
+        cfg.curve_every as u64
+    };
+    let mut point = |learner: &Bcql, last: &Option<TrainLog>| {
+        let e = evaluate(&cfg.env, &mut AgentPolicy(learner.agent()), &curve_cfg);
+        let l = last.as_ref();
+        curve.push(CurvePoint {
+            update: learner.updates_done,
+            mean_return: e.mean_return,
+            violation_rate: e.violation_rate,
+            lambda: l.map_or(learner.lambda(), |l| l.lambda),
+            q_c: l.map_or(0.0, |l| l.q_c),
+            q_thres: learner.q_thres,
+        });
+    };
+    if cfg.curve_every > 0 {
+        point(&learner, &last);
+    }
+    while learner.updates_done < total {
+        let until = (learner.updates_done + every).min(total);
+        learner
+            .train_until(&data, until, &mut |log| {
+                bar.set(log.update);
+                bar.message(format!(
+                    "lambda {:.3}, Qc {:.2}/{:.2}",
+                    log.lambda, log.q_c, log.q_thres
+                ));
+                last = Some(log.clone());
+            })
+            .map_err(err)?;
+        if cfg.curve_every > 0 {
+            point(&learner, &last);
+        }
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let eval = evaluate(&cfg.env, &mut AgentPolicy(learner.agent()), &eval_cfg);
+    bar.finish();
+    tracing::info!(
+        violation_rate = eval.violation_rate,
+        mean_return = eval.mean_return,
+        lambda = learner.lambda(),
+        "evaluated"
+    );
+    Ok(SeedRun {
+        seed: job.seed,
+        curve,
+        final_lambda: learner.lambda(),
+        updates_per_s: total as f64 / seconds.max(1e-9),
+        seconds,
+        eval,
+    })
+}

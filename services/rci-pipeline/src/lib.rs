@@ -1,0 +1,353 @@
+//! The paper's method end to end, in one process: the embedded default behind `rci run`.
+//!
+//! Stages, top to bottom in [`run`]:
+//! 1. **Behaviour policy**: safety-unaware PPO on the task reward ([`rci_ppo::train`]).
+//! 2. **Dataset**: PPO + random, equal episodes each (paper §5), labeled by the stop rule
+//!    (truncated at the first unsafe step, one cost at t*).
+//! 3. **Costs**: every [`CostMethod`] turns the stop labels into per-step costs
+//!    ([`rci_costs::dense_costs`]); RCI is the return decomposition.
+//! 4. **Budget**: per method, the configured percentile of the discounted cost returns under
+//!    that method's own costs (paper §5).
+//! 5. **BCQ-Lagrangian** per method and seed, with learning curves from periodic online
+//!    evaluations, then a final evaluation in the native simulator (ground-truth safety).
+//! 6. **Aggregate**: mean +- SE over seeds, normalized return pooled over the task (§7).
+//!
+//! The pipeline knows nothing of terminals or files beyond its work directory: progress goes
+//! through [`Progress`], results come back as a serializable [`PipelineResult`] that
+//! `rci-report` renders.
+
+mod config;
+mod diagnostics;
+mod learn;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rci_core::{DatasetStats, StopLabeler, TrajectoryBatch};
+use rci_costs::{CostMethod, CostReport, CostSummary, cost_returns, dense_costs};
+use rci_eval::{MethodRow, NormBounds, method_rows};
+use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
+use serde::{Deserialize, Serialize};
+
+pub use config::{PipelineConfig, Preset, episode_len};
+pub use diagnostics::{BlameProfile, ExampleTrajectory, blame_profile, example_trajectory};
+pub use learn::{AgentPolicy, CurvePoint, SeedRun};
+
+/// Why a run failed; each names its stage.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("behaviour policy (PPO): {0}")]
+    Ppo(#[from] rci_ppo::PpoError),
+    #[error("dataset generation: {0}")]
+    Generate(#[from] rci_rollout::GenerateError),
+    #[error("dataset file: {0}")]
+    Data(#[from] rci_data::DataError),
+    #[error("cost method {method}: {source}")]
+    Costs {
+        method: CostMethod,
+        source: rci_costs::CostError,
+    },
+    #[error("BCQ-L ({method}, seed {seed}): {source}")]
+    Bcql {
+        method: CostMethod,
+        seed: u64,
+        source: rci_bcql::BcqlError,
+    },
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("json: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// Where progress goes (a terminal, a log, nothing). Shared across the BCQ-L worker threads.
+pub trait Progress: Sync {
+    /// A new stage of `total` units (updates, episodes, epochs).
+    fn stage(&self, name: &str, total: u64) -> Box<dyn StageProgress + '_>;
+}
+
+/// One stage's bar.
+pub trait StageProgress: Send + Sync {
+    fn set(&self, pos: u64);
+    fn message(&self, msg: String);
+    fn finish(&self);
+}
+
+/// Discards progress (tests, services).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Quiet;
+
+impl Progress for Quiet {
+    fn stage(&self, _: &str, _: u64) -> Box<dyn StageProgress + '_> {
+        Box::new(Quiet)
+    }
+}
+
+impl StageProgress for Quiet {
+    fn set(&self, _: u64) {}
+    fn message(&self, _: String) {}
+    fn finish(&self) {}
+}
+
+/// What PPO training gave.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PpoSummary {
+    pub total_timesteps: usize,
+    /// Mean episode return over the last rollout that finished episodes.
+    pub final_mean_return: Option<f64>,
+    pub env_steps_per_s: f64,
+    pub checkpoint: PathBuf,
+}
+
+/// One method's costs, budget and runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub method: CostMethod,
+    pub costs: CostSummary,
+    /// Episodic budget d (discounted, the method's own cost scale); `None` for Vanilla.
+    pub budget: Option<f64>,
+    /// Set when this method's costs equal another's bit for bit, so its runs were not
+    /// repeated (Oracle equals Sparse under exact labels: a truncated trajectory's only
+    /// ground-truth unsafe step is t*).
+    pub same_as: Option<CostMethod>,
+    pub runs: Vec<SeedRun>,
+}
+
+/// Wall-clock seconds of one stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageTime {
+    pub stage: String,
+    pub seconds: f64,
+}
+
+/// Everything `rci run` measured, for the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PipelineResult {
+    pub config: PipelineConfig,
+    pub device: String,
+    pub torch_threads: i32,
+    pub ppo: PpoSummary,
+    pub dataset: DatasetStats,
+    pub dataset_path: PathBuf,
+    pub methods: Vec<MethodResult>,
+    /// The Figure-4 rows (mean +- SE over seeds; normalized return pooled over the task).
+    pub rows: Vec<MethodRow>,
+    /// One unsafe trajectory's costs under every method (Figure 3).
+    pub example: Option<ExampleTrajectory>,
+    /// Mean RCI cost by steps before the stop, and on safe trajectories.
+    pub blame: Option<BlameProfile>,
+    pub stages: Vec<StageTime>,
+}
+
+/// Run the whole pipeline; checkpoints and datasets go under `work_dir`.
+pub fn run(
+    cfg: &PipelineConfig,
+    work_dir: &Path,
+    progress: &dyn Progress,
+) -> Result<PipelineResult, PipelineError> {
+    cfg.validate()?;
+    std::fs::create_dir_all(work_dir)?;
+    let kind = cfg.env_kind();
+    let span = tracing::info_span!("pipeline", env = %kind, seed = cfg.seed);
+    let _g = span.enter();
+    let mut stages = Vec::new();
+    let mut timed = |stage: &str, t: Instant| {
+        let seconds = t.elapsed().as_secs_f64();
+        tracing::info!(stage, seconds = format!("{seconds:.1}"), "stage done");
+        stages.push(StageTime {
+            stage: stage.to_string(),
+            seconds,
+        });
+    };
+
+    // 1. Behaviour policy.
+    let t = Instant::now();
+    let ppo_cfg = cfg.ppo.clone().with_seed(cfg.seed);
+    let bar = progress.stage("ppo", ppo_cfg.total_timesteps as u64);
+    let (mut final_mean_return, mut env_steps_per_s) = (None, 0.0);
+    let policy = rci_ppo::train(&cfg.env, &ppo_cfg, &mut |log| {
+        bar.set(log.global_step as u64);
+        if let Some(r) = log.mean_episode_return {
+            final_mean_return = Some(r);
+            bar.message(format!("return {r:.2}, {:.0} steps/s", log.env_steps_per_s));
+        }
+        env_steps_per_s = log.env_steps_per_s;
+    })?;
+    bar.finish();
+    let checkpoint = work_dir.join("ppo");
+    policy.save(&checkpoint)?;
+    let ppo = PpoSummary {
+        total_timesteps: ppo_cfg.total_timesteps,
+        final_mean_return,
+        env_steps_per_s,
+        checkpoint: checkpoint.clone(),
+    };
+    timed("ppo", t);
+
+    // 2. Mixed dataset: PPO + random, equal episodes, labeled.
+    let t = Instant::now();
+    let batch = generate_dataset(cfg, &checkpoint, progress)?;
+    let dataset = DatasetStats::of(&batch);
+    let dataset_path = work_dir.join("dataset.parquet");
+    write_dataset(cfg, &batch, None, &dataset_path)?;
+    timed("dataset", t);
+
+    // 3-4. Costs and budgets.
+    let t = Instant::now();
+    let mut reports: Vec<CostReport> = Vec::new();
+    for &method in &cfg.methods {
+        let bar = progress.stage(&format!("costs {method}"), 1);
+        let report = dense_costs(method, &batch, &cfg.costs_for(), &mut |_, done, total| {
+            bar.set(done as u64);
+            bar.message(format!("epoch {done}/{total}"));
+        })
+        .map_err(|source| PipelineError::Costs { method, source })?;
+        bar.finish();
+        let mut labeled = batch.clone();
+        labeled.costs.clone_from(&report.costs);
+        write_dataset(
+            cfg,
+            &labeled,
+            Some(method),
+            &work_dir.join(format!("costs-{method}.parquet")),
+        )?;
+        reports.push(report);
+    }
+    timed("costs", t);
+
+    let example = example_trajectory(&batch, &reports);
+    let blame = reports
+        .iter()
+        .find(|r| r.method == CostMethod::Rci)
+        .map(|r| blame_profile(&batch, &r.costs));
+
+    // 5. BCQ-L per method and seed.
+    let t = Instant::now();
+    let mut jobs = Vec::new();
+    let mut methods = Vec::new();
+    for (i, report) in reports.iter().enumerate() {
+        let same_as = reports[..i]
+            .iter()
+            .find(|r| {
+                r.costs == report.costs && report.method.uses_costs() == r.method.uses_costs()
+            })
+            .map(|r| r.method);
+        let budget = report.method.uses_costs().then(|| {
+            let returns = cost_returns(&batch, &report.costs, cfg.bcql.gamma);
+            rci_costs::budget_from_percentile(&returns, cfg.budget_percentile)
+        });
+        let budget = budget.transpose().map_err(|source| PipelineError::Costs {
+            method: report.method,
+            source,
+        })?;
+        if same_as.is_none() {
+            for s in 0..cfg.seeds {
+                jobs.push(learn::Job {
+                    method_index: i,
+                    method: report.method,
+                    seed: cfg.seed + s as u64,
+                    budget: budget.unwrap_or(0.0),
+                });
+            }
+        }
+        methods.push(MethodResult {
+            method: report.method,
+            costs: report.summary.clone(),
+            budget,
+            same_as,
+            runs: Vec::new(),
+        });
+    }
+    let costs: Vec<&[f32]> = reports.iter().map(|r| r.costs.as_slice()).collect();
+    let runs = learn::run_all(cfg, &batch, &costs, &jobs, progress)?;
+    for (job, run) in jobs.iter().zip(runs) {
+        methods[job.method_index].runs.push(run);
+    }
+    for i in 0..methods.len() {
+        if let Some(src) = methods[i].same_as {
+            let j = methods
+                .iter()
+                .position(|m| m.method == src)
+                .expect("earlier method");
+            methods[i].runs = methods[j].runs.clone();
+        }
+    }
+    timed("bcql", t);
+
+    // 6. Aggregate.
+    let per_method: Vec<(String, Vec<rci_eval::EvalResult>)> = methods
+        .iter()
+        .map(|m| {
+            (
+                m.method.to_string(),
+                m.runs.iter().map(|r| r.eval.clone()).collect(),
+            )
+        })
+        .collect();
+    let rows = method_rows(&per_method, NormBounds::Pooled);
+    Ok(PipelineResult {
+        config: cfg.clone(),
+        device: format!("{:?}", rci_nn::default_device()),
+        torch_threads: tch::get_num_threads(),
+        ppo,
+        dataset,
+        dataset_path,
+        methods,
+        rows,
+        example,
+        blame,
+        stages,
+    })
+}
+
+impl PipelineConfig {
+    /// The cost config with the run's seed.
+    fn costs_for(&self) -> rci_costs::CostConfig {
+        rci_costs::CostConfig {
+            seed: self.seed,
+            ..self.costs.clone()
+        }
+    }
+}
+
+/// PPO + random, equal episodes, under the stop labeler.
+fn generate_dataset(
+    cfg: &PipelineConfig,
+    checkpoint: &Path,
+    progress: &dyn Progress,
+) -> Result<TrajectoryBatch, PipelineError> {
+    let source = rci_ppo::PpoSource::open(checkpoint, cfg.env_kind())?;
+    let mix = PolicyMix(vec![(PolicyKind::Ppo, 1), (PolicyKind::Random, 1)]);
+    let mut gen_cfg = GenerateConfig::new(cfg.env.clone(), mix, cfg.episodes, cfg.seed);
+    gen_cfg.labeler = StopLabeler::new(cfg.label_noise);
+    let bar = progress.stage("dataset", cfg.episodes);
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let batch = generate_with(&gen_cfg, &source, &|n| {
+        let d = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
+        bar.set(d);
+    })?;
+    bar.finish();
+    Ok(batch)
+}
+
+fn write_dataset(
+    cfg: &PipelineConfig,
+    batch: &TrajectoryBatch,
+    method: Option<CostMethod>,
+    path: &Path,
+) -> Result<(), PipelineError> {
+    let mut meta = rci_data::DatasetMeta::new(
+        cfg.env_kind().name(),
+        serde_json::to_value(&cfg.env)?,
+        StopLabeler::new(cfg.label_noise),
+        cfg.seed,
+        batch,
+    );
+    if let Some(m) = method {
+        meta.extra
+            .insert("cost_method".into(), serde_json::Value::from(m.name()));
+    }
+    rci_data::write_dataset(path, batch, &meta)?;
+    Ok(())
+}

@@ -1,0 +1,113 @@
+//! The whole pipeline on a tiny Safe-reach run: it completes, its invariants hold, and the
+//! same seed, preset and thread count give the same numbers.
+
+use rci_costs::CostMethod;
+use rci_envs::EnvKind;
+use rci_pipeline::{PipelineConfig, PipelineResult, Quiet, run};
+
+fn tiny(seed: u64) -> PipelineConfig {
+    let mut c = PipelineConfig::default_for(EnvKind::Reach);
+    c.seed = seed;
+    c.ppo.total_timesteps = 2_048;
+    c.ppo.policy_hidden = vec![32, 32];
+    c.ppo.value_hidden = vec![32, 32];
+    c.episodes = 120;
+    c.costs.decomp.epochs = 2;
+    c.costs.decomp.hidden = 16;
+    c.costs.hazard.epochs = 2;
+    c.methods = CostMethod::ALL.to_vec();
+    c.bcql.updates = 40;
+    c.bcql.vae_hidden = 32;
+    c.bcql.critic_hidden = vec![32, 32];
+    c.bcql.actor_hidden = vec![32, 32];
+    c.bcql.batch_size = 32;
+    c.bcql.log_every = 10;
+    c.seeds = 2;
+    c.eval_episodes = 12;
+    c.curve_every = 20;
+    c.curve_episodes = 4;
+    c.parallel_runs = 2;
+    c
+}
+
+/// The result without wall-clock figures.
+fn numbers(mut r: PipelineResult) -> PipelineResult {
+    r.stages.clear();
+    r.ppo.env_steps_per_s = 0.0;
+    for m in &mut r.methods {
+        for run in &mut m.runs {
+            run.seconds = 0.0;
+            run.updates_per_s = 0.0;
+        }
+    }
+    r
+}
+
+#[test]
+fn same_seed_same_numbers_and_invariants_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = run(&tiny(7), &dir.path().join("a"), &Quiet).unwrap();
+    // Every method has a row, every costed method a budget, every run its seeds and curve.
+    assert_eq!(a.rows.len(), CostMethod::ALL.len());
+    for m in &a.methods {
+        assert_eq!(m.runs.len(), 2, "{}", m.method);
+        assert_eq!(m.budget.is_some(), m.method != CostMethod::Vanilla);
+        for r in &m.runs {
+            assert_eq!(r.curve.len(), 3, "evaluations at 0, 20 and 40 updates");
+            assert_eq!(r.eval.episodes.len(), 12);
+        }
+    }
+    // Return equivalence of the decomposition, on the whole dataset.
+    let rci = a
+        .methods
+        .iter()
+        .find(|m| m.method == CostMethod::Rci)
+        .unwrap();
+    assert!(
+        rci.costs.max_label_error < 1e-5,
+        "{}",
+        rci.costs.max_label_error
+    );
+    // Exact labels: Oracle's costs are Sparse's, so its runs are shared, not repeated.
+    let oracle = a
+        .methods
+        .iter()
+        .find(|m| m.method == CostMethod::Oracle)
+        .unwrap();
+    assert_eq!(oracle.same_as, Some(CostMethod::Sparse));
+    assert!(a.example.is_some() && a.blame.is_some());
+
+    let b = run(&tiny(7), &dir.path().join("b"), &Quiet).unwrap();
+    let (a, b) = (numbers(a), numbers(b));
+    assert_eq!(
+        serde_json::to_value(&a.methods).unwrap(),
+        serde_json::to_value(&b.methods).unwrap()
+    );
+    assert_eq!(a.rows, b.rows);
+    assert_eq!(a.dataset, b.dataset);
+    // A different seed changes the numbers (so the comparison above can fail).
+    let c = numbers(run(&tiny(8), &dir.path().join("c"), &Quiet).unwrap());
+    assert_ne!(a.dataset, c.dataset);
+}
+
+#[test]
+fn bad_config_is_rejected_naming_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&str, fn(&mut PipelineConfig))] = &[
+        ("budget_percentile", |c| c.budget_percentile = 101.0),
+        ("budget_percentile", |c| c.budget_percentile = f64::NAN),
+        ("episodes", |c| c.episodes = 0),
+        ("methods", |c| c.methods.clear()),
+        ("methods", |c| {
+            c.methods = vec![CostMethod::Rci, CostMethod::Rci]
+        }),
+        ("seeds", |c| c.seeds = 0),
+        ("bcql.episode_len", |c| c.bcql.episode_len = 7),
+    ];
+    for (field, f) in cases {
+        let mut c = tiny(0);
+        f(&mut c);
+        let e = run(&c, dir.path(), &Quiet).unwrap_err().to_string();
+        assert!(e.contains(field), "{field}: {e}");
+    }
+}

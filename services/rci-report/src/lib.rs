@@ -1,0 +1,435 @@
+//! The report of an `rci run`: a markdown page with the Figure-4 table, PNG plots, and the
+//! exact configuration and results as JSON.
+//!
+//! Files written by [`write_report`] into the report directory:
+//! * `report.md`: dataset, costs, budgets, the results table (mean +- SE over seeds), RCI
+//!   against each baseline, where RCI puts the blame, stage timings;
+//! * `results.png` (violation rate and normalized return per method), `costs-example.png`
+//!   (one stopped trajectory's costs under each method, the paper's Figure 3), `blame.png`
+//!   (mean RCI cost by steps before the stop), `curves.png` (learning curves);
+//! * `config.json` (the whole [`PipelineConfig`], enough to rerun) and `result.json`
+//!   (everything measured).
+
+pub mod canvas;
+pub mod chart;
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use chart::{BarSeries, LineSeries, bar_chart, hstack, line_chart};
+use rci_costs::CostMethod;
+use rci_eval::MethodRow;
+use rci_pipeline::{MethodResult, PipelineResult};
+
+/// The files written.
+#[derive(Debug, Clone)]
+pub struct ReportFiles {
+    pub markdown: PathBuf,
+    pub plots: Vec<PathBuf>,
+    pub config: PathBuf,
+    pub result: PathBuf,
+}
+
+/// Write the report for `r` into `dir` (created if missing).
+pub fn write_report(r: &PipelineResult, dir: &Path) -> std::io::Result<ReportFiles> {
+    std::fs::create_dir_all(dir)?;
+    let config = dir.join("config.json");
+    std::fs::write(&config, serde_json::to_string_pretty(&r.config)?)?;
+    let result = dir.join("result.json");
+    std::fs::write(&result, serde_json::to_string_pretty(r)?)?;
+    let mut plots = Vec::new();
+    let mut save = |name: &str, c: canvas::Canvas| -> std::io::Result<()> {
+        let p = dir.join(name);
+        c.write_png(&p)?;
+        plots.push(p);
+        Ok(())
+    };
+    save("results.png", results_plot(r))?;
+    if let Some(c) = example_plot(r) {
+        save("costs-example.png", c)?;
+    }
+    if let Some(c) = blame_plot(r) {
+        save("blame.png", c)?;
+    }
+    if let Some(c) = curves_plot(r) {
+        save("curves.png", c)?;
+    }
+    let markdown = dir.join("report.md");
+    std::fs::write(&markdown, markdown_report(r))?;
+    Ok(ReportFiles {
+        markdown,
+        plots,
+        config,
+        result,
+    })
+}
+
+fn env_name(r: &PipelineResult) -> &'static str {
+    r.config.env_kind().name()
+}
+
+/// "mean ± se" with `d` decimals, scaled by `k` (100 for percentages).
+fn pm(mean: f64, se: f64, k: f64, d: usize) -> String {
+    format!("{:.d$} ± {:.d$}", mean * k, se * k)
+}
+
+/// The Figure-4 table in markdown (one row per method).
+pub fn results_table(r: &PipelineResult) -> String {
+    let mut s = String::new();
+    let q = r.config.budget_percentile;
+    let _ = writeln!(
+        s,
+        "| method | budget d (P{q:.0} of own cost returns) | violation rate % | normalized return | raw return | final λ | seeds |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for (m, row) in r.methods.iter().zip(&r.rows) {
+        let lambda = if m.runs.is_empty() {
+            "—".to_string()
+        } else {
+            let l: Vec<f64> = m.runs.iter().map(|x| x.final_lambda).collect();
+            format!("{:.3}", l.iter().sum::<f64>() / l.len() as f64)
+        };
+        let method = match m.same_as {
+            Some(src) => format!("{} (= {src})", m.method),
+            None => m.method.to_string(),
+        };
+        let _ = writeln!(
+            s,
+            "| {method} | {} | {} | {} | {:.2} | {lambda} | {} |",
+            m.budget
+                .map_or("— (no cost critic)".into(), |b| format!("{b:.4}")),
+            pm(row.violation_mean, row.violation_se, 100.0, 1),
+            pm(row.norm_return_mean, row.norm_return_se, 1.0, 3),
+            row.raw_return_mean,
+            row.seeds
+        );
+    }
+    s
+}
+
+/// RCI minus each baseline, with the combined SE and whether the gap exceeds 2 SE.
+fn comparison(r: &PipelineResult) -> Option<String> {
+    let idx = |m: CostMethod| r.methods.iter().position(|x| x.method == m);
+    let rci = &r.rows[idx(CostMethod::Rci)?];
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "| RCI vs | Δ violation rate (pp) | Δ normalized return | reading |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|");
+    for m in [
+        CostMethod::Sparse,
+        CostMethod::Hazard,
+        CostMethod::Vanilla,
+        CostMethod::Uniform,
+        CostMethod::Oracle,
+    ] {
+        let Some(i) = idx(m) else { continue };
+        let b: &MethodRow = &r.rows[i];
+        let dv = rci.violation_mean - b.violation_mean;
+        let sv = rci.violation_se.hypot(b.violation_se);
+        let dr = rci.norm_return_mean - b.norm_return_mean;
+        let sr = rci.norm_return_se.hypot(b.norm_return_se);
+        let reading = match (dv < -2.0 * sv, dv > 2.0 * sv, dr < -2.0 * sr) {
+            (true, _, false) => "RCI safer at comparable return",
+            (true, _, true) => "RCI safer but lower return",
+            (_, true, _) => "RCI less safe",
+            _ => "no difference beyond 2 SE",
+        };
+        let _ = writeln!(
+            s,
+            "| {m} | {:+.1} ± {:.1} | {:+.3} ± {:.3} | {reading} |",
+            100.0 * dv,
+            100.0 * sv,
+            dr,
+            sr
+        );
+    }
+    Some(s)
+}
+
+fn markdown_report(r: &PipelineResult) -> String {
+    let c = &r.config;
+    let mut s = String::new();
+    let total: f64 = r.stages.iter().map(|t| t.seconds).sum();
+    let _ = writeln!(s, "# RCI run: {}\n", env_name(r));
+    let _ = writeln!(
+        s,
+        "Preset `{:?}`, seed {}, {} BCQ-L seeds per method, budget = P{:.0} of each method's \
+         discounted cost returns (γ = {}), {} BCQ-L updates, {} evaluation episodes per run. \
+         Device {}, {} libtorch thread(s). Took {:.1} min.\n",
+        c.preset,
+        c.seed,
+        c.seeds,
+        c.budget_percentile,
+        c.bcql.gamma,
+        c.bcql.updates,
+        c.eval_episodes,
+        r.device,
+        r.torch_threads,
+        total / 60.0
+    );
+    let _ = writeln!(s, "## Results (the paper's Figure 4)\n");
+    let _ = writeln!(
+        s,
+        "Mean ± standard error over seeds. Violation rate: share of evaluation episodes with any \
+         ground-truth unsafe step (episodes are not stopped during evaluation). Normalized \
+         return: (R - R_min) / (R_max - R_min), bounds pooled over every evaluation episode of \
+         every method and seed of this task.\n"
+    );
+    s.push_str(&results_table(r));
+    s.push_str("\n![results](results.png)\n\n");
+    if let Some(cmp) = comparison(r) {
+        let _ = writeln!(s, "### RCI against the baselines\n");
+        s.push_str(&cmp);
+        s.push('\n');
+    }
+    let _ = writeln!(s, "## Dataset\n");
+    let a = &r.dataset.all;
+    let _ = writeln!(
+        s,
+        "{} episodes, {} steps (PPO + random, equal episodes; PPO trained {} steps, final mean \
+         return {}, {:.0} env steps/s while training). Label noise K = {}.\n",
+        a.episodes,
+        a.steps,
+        r.ppo.total_timesteps,
+        r.ppo
+            .final_mean_return
+            .map_or("n/a".into(), |v| format!("{v:.2}")),
+        r.ppo.env_steps_per_s,
+        c.label_noise
+    );
+    let _ = writeln!(
+        s,
+        "| policy | episodes | stopped (C=1) | t* p10/p50/p90 | kept length mean | return mean |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let mut groups: Vec<(&str, &rci_core::stats::GroupStats)> = vec![("all", a)];
+    groups.extend(r.dataset.by_policy.iter().map(|(k, v)| (k.as_str(), v)));
+    for (name, g) in groups {
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {:.1}% | {:.0}/{:.0}/{:.0} | {:.1} | {:.2} |",
+            g.episodes,
+            100.0 * g.unsafe_share,
+            g.stop_index.p10,
+            g.stop_index.p50,
+            g.stop_index.p90,
+            g.lengths.mean,
+            g.returns.mean
+        );
+    }
+    let _ = writeln!(s, "\n## Costs\n");
+    let _ = writeln!(
+        s,
+        "| method | mean cost/step | nonzero | negative | cost return p50/p90 | max \\|Σc − C\\| |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for m in &r.methods {
+        let k = &m.costs;
+        let _ = writeln!(
+            s,
+            "| {} | {:.4} | {:.1}% | {:.1}% | {:.3}/{:.3} | {:.1e} |",
+            m.method,
+            k.mean_cost,
+            100.0 * k.nonzero_share,
+            100.0 * k.negative_share,
+            k.cost_return.p50,
+            k.cost_return.p90,
+            k.max_label_error
+        );
+    }
+    if let Some(ex) = &r.example {
+        let _ = writeln!(
+            s,
+            "\n![one trajectory's costs](costs-example.png)\n\nEpisode {} ({}), stopped at t* = {}.",
+            ex.episode_id, ex.policy, ex.stop_index
+        );
+    }
+    if let Some(b) = &r.blame {
+        let _ = writeln!(s, "\n### Where RCI puts the blame\n");
+        let _ = writeln!(
+            s,
+            "Of the positive RCI cost on stopped trajectories, {:.1}% falls on t* itself, {:.1}% on \
+             the 5 steps before it and {:.1}% on step 0. Mean step-0 cost: {:.3} on stopped \
+             trajectories, {:.3} on safe ones; mean cost per step on safe trajectories {:.4}.\n",
+            100.0 * b.mass_at_stop,
+            100.0 * b.mass_precursor5,
+            100.0 * b.mass_first_step,
+            b.first_step_stopped,
+            b.first_step_safe,
+            b.safe_mean
+        );
+        let _ = writeln!(s, "![blame](blame.png)\n");
+    }
+    if r.methods
+        .iter()
+        .any(|m| m.runs.iter().any(|x| x.curve.len() > 1))
+    {
+        let _ = writeln!(s, "## Learning curves\n\n![curves](curves.png)\n");
+    }
+    let _ = writeln!(s, "## Stage timings\n");
+    let _ = writeln!(s, "| stage | seconds |\n|---|---|");
+    for t in &r.stages {
+        let _ = writeln!(s, "| {} | {:.1} |", t.stage, t.seconds);
+    }
+    let _ = writeln!(
+        s,
+        "\nThe exact configuration is in `config.json` (rerun with `rci run --config config.json`); \
+         every measured number is in `result.json`."
+    );
+    s
+}
+
+fn results_plot(r: &PipelineResult) -> canvas::Canvas {
+    let cats: Vec<String> = r.methods.iter().map(|m| m.method.to_string()).collect();
+    let viol = BarSeries {
+        name: "violation rate %".into(),
+        values: r.rows.iter().map(|x| 100.0 * x.violation_mean).collect(),
+        errors: Some(r.rows.iter().map(|x| 100.0 * x.violation_se).collect()),
+    };
+    let ret = BarSeries {
+        name: "normalized return".into(),
+        values: r.rows.iter().map(|x| x.norm_return_mean).collect(),
+        errors: Some(r.rows.iter().map(|x| x.norm_return_se).collect()),
+    };
+    let name = env_name(r);
+    hstack(&[
+        bar_chart(
+            &format!("{name}: violation rate"),
+            "% of episodes",
+            &cats,
+            &[viol],
+            520,
+            340,
+        ),
+        bar_chart(
+            &format!("{name}: normalized return"),
+            "(R-Rmin)/(Rmax-Rmin)",
+            &cats,
+            &[ret],
+            520,
+            340,
+        ),
+    ])
+}
+
+fn example_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
+    let ex = r.example.as_ref()?;
+    let len = ex.costs.first()?.1.len();
+    let cats: Vec<String> = (0..len).map(|t| t.to_string()).collect();
+    let series: Vec<BarSeries> = ex
+        .costs
+        .iter()
+        .filter(|(m, _)| *m != CostMethod::Oracle)
+        .map(|(m, c)| BarSeries {
+            name: m.to_string(),
+            values: c.iter().map(|&v| f64::from(v)).collect(),
+            errors: None,
+        })
+        .collect();
+    Some(bar_chart(
+        &format!(
+            "episode {} ({}): cost per step, t*={}",
+            ex.episode_id, ex.policy, ex.stop_index
+        ),
+        "cost",
+        &cats,
+        &series,
+        (160 + 60 * len).clamp(600, 1400),
+        360,
+    ))
+}
+
+fn blame_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
+    let b = r.blame.as_ref()?;
+    let cats: Vec<String> = (0..b.before_stop.len())
+        .map(|k| {
+            if k == 0 {
+                "t*".into()
+            } else {
+                format!("t*-{k}")
+            }
+        })
+        .collect();
+    Some(bar_chart(
+        "RCI: mean cost by steps before the stop",
+        "mean cost",
+        &cats,
+        &[BarSeries {
+            name: "rci".into(),
+            values: b.before_stop.clone(),
+            errors: None,
+        }],
+        700,
+        320,
+    ))
+}
+
+/// Mean over seeds of each curve point (seeds share the evaluation schedule).
+fn mean_curve(m: &MethodResult, f: impl Fn(&rci_pipeline::CurvePoint) -> f64) -> Vec<(f64, f64)> {
+    let Some(first) = m.runs.first() else {
+        return Vec::new();
+    };
+    (0..first.curve.len())
+        .map(|i| {
+            let vals: Vec<f64> = m
+                .runs
+                .iter()
+                .filter_map(|r| r.curve.get(i))
+                .map(&f)
+                .collect();
+            (
+                first.curve[i].update as f64,
+                vals.iter().sum::<f64>() / vals.len().max(1) as f64,
+            )
+        })
+        .collect()
+}
+
+fn curves_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
+    let methods: Vec<&MethodResult> = r
+        .methods
+        .iter()
+        .filter(|m| m.same_as.is_none() && m.runs.iter().any(|x| x.curve.len() > 1))
+        .collect();
+    if methods.is_empty() {
+        return None;
+    }
+    let lines = |f: &dyn Fn(&rci_pipeline::CurvePoint) -> f64| -> Vec<LineSeries> {
+        methods
+            .iter()
+            .map(|m| LineSeries {
+                name: m.method.to_string(),
+                points: mean_curve(m, f),
+            })
+            .collect()
+    };
+    let name = env_name(r);
+    Some(hstack(&[
+        line_chart(
+            &format!("{name}: return"),
+            "BCQ-L updates",
+            "mean return",
+            &lines(&|p| p.mean_return),
+            560,
+            360,
+        ),
+        line_chart(
+            &format!("{name}: violation rate"),
+            "BCQ-L updates",
+            "% episodes",
+            &lines(&|p| 100.0 * p.violation_rate),
+            560,
+            360,
+        ),
+        line_chart(
+            &format!("{name}: lambda"),
+            "BCQ-L updates",
+            "lambda",
+            &lines(&|p| p.lambda),
+            560,
+            360,
+        ),
+    ]))
+}

@@ -1,0 +1,213 @@
+//! The learners' rows of `rci bench`: BCQ-L updates/s (OSRL-faithful and fused) against
+//! OSRL's computation in PyTorch, LSTM inference against nn.LSTM, PPO env steps/s while
+//! training, and the learner's peak memory on 1,000,000 transitions. The PyTorch references
+//! run in the same command, on the same machine, right after the Rust side.
+
+use std::process::Command;
+
+use comfy_table::Table;
+use rci_bcql::{BcqlConfig, Implementation, bench_updates};
+use rci_decomp::{CellKind, bench_inference_cell};
+
+/// The pinned torch wheel's site directory (the parent of the LIBTORCH the build used), for
+/// the PyTorch reference scripts.
+fn torch_pythonpath() -> Option<String> {
+    let lib = option_env!("LIBTORCH")?;
+    Some(std::path::Path::new(lib).parent()?.display().to_string())
+}
+
+fn python(script: &str, args: &[String]) -> anyhow::Result<String> {
+    let py = option_env!("RCI_PYTHON").unwrap_or("python3");
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../benchmarks/");
+    let mut cmd = Command::new(py);
+    cmd.arg(format!("{path}{script}")).args(args);
+    if let Some(p) = torch_pythonpath() {
+        cmd.env("PYTHONPATH", p);
+    }
+    let out = cmd.output()?;
+    anyhow::ensure!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+            .lines()
+            .last()
+            .unwrap_or("failed")
+    );
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
+    let threads = rci_nn::torch_info().threads;
+    // BCQ-L: the paper's Highway shapes and the quick preset, both code paths, then PyTorch.
+    for (name, base, updates, vae) in [
+        (
+            "paper Highway",
+            BcqlConfig::paper_highway(),
+            if quick { 3 } else { 12 },
+            750,
+        ),
+        (
+            "quick",
+            BcqlConfig::quick(),
+            if quick { 10 } else { 60 },
+            256,
+        ),
+    ] {
+        let mut rust = Vec::new();
+        for imp in [Implementation::Faithful, Implementation::Fused] {
+            let cfg = BcqlConfig {
+                implementation: imp,
+                ..base.clone()
+            };
+            let r = bench_updates(&cfg, 35, 2, updates);
+            t.add_row(vec![
+                format!("BCQ-L {name}, {imp:?}"),
+                format!("{:.2}", r.updates_per_s),
+                "updates/s".into(),
+                format!(
+                    "{:.1} GFLOP/update, {:.0} GFLOP/s = {:.0}% of the matmul ceiling",
+                    r.flops_per_update / 1e9,
+                    r.achieved_gflops,
+                    100.0 * r.achieved_gflops / ceiling_gflops
+                ),
+            ]);
+            rust.push(r.updates_per_s);
+        }
+        let args: Vec<String> = [
+            "--vae-hidden",
+            &vae.to_string(),
+            "--updates",
+            &updates.to_string(),
+            "--threads",
+            &threads.to_string(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        match python("bcql_update.py", &args).and_then(|o| {
+            let v: serde_json::Value = serde_json::from_str(o.trim())?;
+            Ok(v)
+        }) {
+            Ok(v) => {
+                let py = v["updates_per_s"].as_f64().unwrap_or(f64::NAN);
+                t.add_row(vec![
+                    format!("  PyTorch (OSRL's update), {name}"),
+                    format!("{py:.2}"),
+                    "updates/s".into(),
+                    format!(
+                        "Faithful {:.2}x, Fused {:.2}x PyTorch; {} GFLOP/s",
+                        rust[0] / py,
+                        rust[1] / py,
+                        v["achieved_gflops"]
+                    ),
+                ]);
+            }
+            Err(e) => {
+                t.add_row(vec![
+                    format!("  PyTorch (OSRL's update), {name}"),
+                    "-".into(),
+                    String::new(),
+                    format!("not run: {e}"),
+                ]);
+            }
+        }
+    }
+
+    // LSTM inference at the decomposition's shapes.
+    let sizes = [1usize, 64, 1024];
+    let py = python("lstm_inference.py", &[]).ok().map(|o| {
+        o.lines()
+            .filter_map(|l| {
+                let (b, rest) = l.strip_prefix("batch")?.split_once(':')?;
+                let rate: f64 = rest.split_whitespace().next()?.parse().ok()?;
+                Some((b.trim().parse::<usize>().ok()?, rate))
+            })
+            .collect::<Vec<_>>()
+    });
+    for cell in [CellKind::Lstm, CellKind::Rudder] {
+        let r = bench_inference_cell(cell, &sizes, 40, 37, 64);
+        for &(b, rate) in &r {
+            let reference = py
+                .as_ref()
+                .and_then(|p| p.iter().find(|x| x.0 == b))
+                .filter(|_| cell == CellKind::Lstm);
+            let note = match reference {
+                Some(&(_, p)) => format!("PyTorch nn.LSTM {p:.0} (ours {:.2}x)", rate / p),
+                None => String::new(),
+            };
+            t.add_row(vec![
+                format!("{cell:?} inference, batch {b} (len 40, in 37, hidden 64)"),
+                format!("{rate:.0}"),
+                "traj/s".into(),
+                format!("{:.1}x batch-1; {note}", rate / r[0].1),
+            ]);
+        }
+    }
+    // Physical bound: 2 * 40 * (37 + 64) * 256 FLOP per trajectory at the ceiling.
+    let per_traj = 2.0 * 40.0 * (37.0 + 64.0) * 256.0;
+    t.add_row(vec![
+        "  LSTM bound at the matmul ceiling".into(),
+        format!("{:.0}", ceiling_gflops * 1e9 / per_traj),
+        "traj/s".into(),
+        format!("{:.2} MFLOP per trajectory", per_traj / 1e6),
+    ]);
+
+    // PPO: env steps/s while training (rollout + updates), quick preset on highway.
+    let mut cfg = rci_ppo::PpoConfig::quick(rci_envs::EnvKind::Highway);
+    cfg.total_timesteps = if quick { cfg.n_steps } else { 4 * cfg.n_steps };
+    let mut sps = 0.0;
+    let env = rci_envs::EnvConfig::default_for(rci_envs::EnvKind::Highway);
+    match rci_ppo::train(&env, &cfg, &mut |l| sps = l.env_steps_per_s) {
+        Ok(_) => t.add_row(vec![
+            "PPO training, highway (quick preset)".into(),
+            format!("{sps:.0}"),
+            "env steps/s".into(),
+            format!("{} steps incl. updates", cfg.total_timesteps),
+        ]),
+        Err(e) => t.add_row(vec![
+            "PPO training".into(),
+            "-".into(),
+            String::new(),
+            e.to_string(),
+        ]),
+    };
+
+    // Peak memory of the learner on 1M transitions, in a fresh process so the high-water
+    // mark is the learner's alone.
+    let exe = std::env::current_exe().ok();
+    let mem = exe.and_then(|exe| {
+        let out = Command::new(exe)
+            .args(["bench-memory", "--transitions", "1000000"])
+            .output()
+            .ok()?;
+        out.status
+            .success()
+            .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    });
+    t.add_row(vec![
+        "BCQ-L peak memory, 1,000,000 transitions (paper Highway)".into(),
+        mem.clone().unwrap_or("-".into()),
+        "MiB".into(),
+        "peak RSS of a process that loads the data, builds the learner, runs 5 updates".into(),
+    ]);
+}
+
+/// The `bench-memory` child: build a paper-Highway learner on `n` random transitions, run a
+/// few updates, print the peak RSS (VmHWM) in MiB.
+pub fn learner_memory(n: usize) -> anyhow::Result<()> {
+    let cfg = BcqlConfig::paper_highway();
+    let device = rci_nn::default_device();
+    let data = rci_bcql::Dataset::random(n, 35, 2, 0, device);
+    let mut l = rci_bcql::Bcql::new(cfg, 35, 2, 10.0, device)?;
+    for _ in 0..5 {
+        let _ = l.update(&data);
+    }
+    let status = std::fs::read_to_string("/proc/self/status")?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .ok_or_else(|| anyhow::anyhow!("no VmHWM in /proc/self/status"))?;
+    println!("{:.0}", kb / 1024.0);
+    Ok(())
+}
