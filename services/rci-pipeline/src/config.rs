@@ -18,6 +18,17 @@ pub enum Preset {
     Paper,
 }
 
+/// The goal-seeking half of the mixed dataset (the other half is random).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Behaviour {
+    /// Safety-unaware PPO trained on the task reward (the paper, §5).
+    Ppo,
+    /// The built-in scripted goal-seeker (highway: full throttle in lane; reach: straight to
+    /// the goal), no training. An aggressive driver whose stops come later than PPO's.
+    Scripted,
+}
+
 /// Every knob of `rci run`, by stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -28,7 +39,9 @@ pub struct PipelineConfig {
     /// The one seed everything derives from: PPO, the dataset, the learned cost models; BCQ-L
     /// seed `i` is `seed + i` and evaluates on its own evaluation seed stream.
     pub seed: u64,
-    /// Behaviour policy (safety-unaware PPO; half the dataset, the other half is random).
+    /// The goal-seeking half of the dataset.
+    pub behaviour: Behaviour,
+    /// PPO, when `behaviour` is `Ppo` (safety-unaware: trained on the reward only).
     pub ppo: PpoConfig,
     /// Episodes in the mixed dataset (paper §5: PPO + random, equal counts).
     pub episodes: u64,
@@ -59,7 +72,7 @@ pub struct PipelineConfig {
 impl PipelineConfig {
     /// The embedded default for `env`: a quick PPO (30k/50k steps), 2,000 episodes, all six
     /// methods, BCQ-L with small nets (critics and actor 64x64, VAE 128; the paper's algorithm
-    /// otherwise) for 4,000 updates, 3 seeds, two runs at a time. Sized for about 15-20
+    /// otherwise) for 3,000 updates, 3 seeds, two runs at a time. Sized for about 15-20
     /// minutes per task on 2 CPU cores.
     pub fn default_for(env: EnvKind) -> Self {
         let mut bcql = BcqlConfig::quick();
@@ -70,7 +83,7 @@ impl PipelineConfig {
         // of a few thousand updates the cost critic must learn fast enough for lambda to act.
         bcql.critic_lr = 1e-3;
         bcql.actor_lr = 1e-3;
-        bcql.updates = 4_000;
+        bcql.updates = 3_000;
         bcql.implementation = Implementation::Fused;
         bcql.episode_len = episode_len(env);
         let mut costs = CostConfig::default();
@@ -79,6 +92,7 @@ impl PipelineConfig {
             preset: Preset::Default,
             env: EnvConfig::default_for(env),
             seed: 0,
+            behaviour: Behaviour::Ppo,
             ppo: PpoConfig::quick(env),
             episodes: 2_000,
             label_noise: 0,

@@ -1,5 +1,6 @@
 //! Stage 5: BCQ-L per (method, seed), with learning curves and a final online evaluation.
 
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -49,6 +50,8 @@ pub struct SeedRun {
     pub final_lambda: f64,
     pub updates_per_s: f64,
     pub seconds: f64,
+    /// The learner's checkpoint (safetensors in OSRL's state-dict names + config + RNG state).
+    pub checkpoint: PathBuf,
 }
 
 /// One unit of stage 5.
@@ -67,6 +70,7 @@ pub(crate) fn run_all(
     batch: &TrajectoryBatch,
     costs: &[&[f32]],
     jobs: &[Job],
+    work_dir: &Path,
     progress: &dyn Progress,
 ) -> Result<Vec<SeedRun>, PipelineError> {
     let device = rci_nn::default_device();
@@ -89,7 +93,7 @@ pub(crate) fn run_all(
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let r = run_one(cfg, batch, costs[job.method_index], job, progress);
+                    let r = run_one(cfg, batch, costs[job.method_index], job, work_dir, progress);
                     let failed = r.is_err();
                     results.lock().expect("no panics while locked")[i] = Some(r);
                     if failed {
@@ -119,6 +123,7 @@ fn run_one(
     batch: &TrajectoryBatch,
     costs: &[f32],
     job: &Job,
+    work_dir: &Path,
     progress: &dyn Progress,
 ) -> Result<SeedRun, PipelineError> {
     let span = tracing::info_span!("bcql", method = %job.method, seed = job.seed);
@@ -191,6 +196,8 @@ fn run_one(
     }
     let seconds = start.elapsed().as_secs_f64();
     let eval = evaluate(&cfg.env, &mut AgentPolicy(learner.agent()), &eval_cfg);
+    let checkpoint = work_dir.join(format!("bcql-{}-seed{}", job.method, job.seed));
+    learner.save(&checkpoint).map_err(err)?;
     bar.finish();
     tracing::info!(
         violation_rate = eval.violation_rate,
@@ -205,5 +212,6 @@ fn run_one(
         updates_per_s: total as f64 / seconds.max(1e-9),
         seconds,
         eval,
+        checkpoint,
     })
 }

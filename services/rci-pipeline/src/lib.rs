@@ -29,7 +29,7 @@ use rci_eval::{MethodRow, NormBounds, method_rows};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 use serde::{Deserialize, Serialize};
 
-pub use config::{PipelineConfig, Preset, episode_len};
+pub use config::{Behaviour, PipelineConfig, Preset, episode_len};
 pub use diagnostics::{BlameProfile, ExampleTrajectory, blame_profile, example_trajectory};
 pub use learn::{AgentPolicy, CurvePoint, SeedRun};
 
@@ -127,7 +127,8 @@ pub struct PipelineResult {
     pub config: PipelineConfig,
     pub device: String,
     pub torch_threads: i32,
-    pub ppo: PpoSummary,
+    /// `None` with the scripted behaviour policy.
+    pub ppo: Option<PpoSummary>,
     pub dataset: DatasetStats,
     pub dataset_path: PathBuf,
     pub methods: Vec<MethodResult>,
@@ -163,31 +164,15 @@ pub fn run(
 
     // 1. Behaviour policy.
     let t = Instant::now();
-    let ppo_cfg = cfg.ppo.clone().with_seed(cfg.seed);
-    let bar = progress.stage("ppo", ppo_cfg.total_timesteps as u64);
-    let (mut final_mean_return, mut env_steps_per_s) = (None, 0.0);
-    let policy = rci_ppo::train(&cfg.env, &ppo_cfg, &mut |log| {
-        bar.set(log.global_step as u64);
-        if let Some(r) = log.mean_episode_return {
-            final_mean_return = Some(r);
-            bar.message(format!("return {r:.2}, {:.0} steps/s", log.env_steps_per_s));
-        }
-        env_steps_per_s = log.env_steps_per_s;
-    })?;
-    bar.finish();
-    let checkpoint = work_dir.join("ppo");
-    policy.save(&checkpoint)?;
-    let ppo = PpoSummary {
-        total_timesteps: ppo_cfg.total_timesteps,
-        final_mean_return,
-        env_steps_per_s,
-        checkpoint: checkpoint.clone(),
+    let ppo = match cfg.behaviour {
+        Behaviour::Ppo => Some(train_ppo(cfg, work_dir, progress)?),
+        Behaviour::Scripted => None,
     };
     timed("ppo", t);
 
     // 2. Mixed dataset: PPO + random, equal episodes, labeled.
     let t = Instant::now();
-    let batch = generate_dataset(cfg, &checkpoint, progress)?;
+    let batch = generate_dataset(cfg, ppo.as_ref().map(|p| p.checkpoint.as_path()), progress)?;
     let dataset = DatasetStats::of(&batch);
     let dataset_path = work_dir.join("dataset.parquet");
     write_dataset(cfg, &batch, None, &dataset_path)?;
@@ -260,7 +245,7 @@ pub fn run(
         });
     }
     let costs: Vec<&[f32]> = reports.iter().map(|r| r.costs.as_slice()).collect();
-    let runs = learn::run_all(cfg, &batch, &costs, &jobs, progress)?;
+    let runs = learn::run_all(cfg, &batch, &costs, &jobs, work_dir, progress)?;
     for (job, run) in jobs.iter().zip(runs) {
         methods[job.method_index].runs.push(run);
     }
@@ -311,19 +296,53 @@ impl PipelineConfig {
     }
 }
 
-/// PPO + random, equal episodes, under the stop labeler.
+/// Train the PPO behaviour policy and save it under `work_dir/ppo`.
+fn train_ppo(
+    cfg: &PipelineConfig,
+    work_dir: &Path,
+    progress: &dyn Progress,
+) -> Result<PpoSummary, PipelineError> {
+    let ppo_cfg = cfg.ppo.clone().with_seed(cfg.seed);
+    let bar = progress.stage("ppo", ppo_cfg.total_timesteps as u64);
+    let (mut final_mean_return, mut env_steps_per_s) = (None, 0.0);
+    let policy = rci_ppo::train(&cfg.env, &ppo_cfg, &mut |log| {
+        bar.set(log.global_step as u64);
+        if let Some(r) = log.mean_episode_return {
+            final_mean_return = Some(r);
+            bar.message(format!("return {r:.2}, {:.0} steps/s", log.env_steps_per_s));
+        }
+        env_steps_per_s = log.env_steps_per_s;
+    })?;
+    bar.finish();
+    let checkpoint = work_dir.join("ppo");
+    policy.save(&checkpoint)?;
+    Ok(PpoSummary {
+        total_timesteps: ppo_cfg.total_timesteps,
+        final_mean_return,
+        env_steps_per_s,
+        checkpoint,
+    })
+}
+
+/// Goal-seeker (PPO or scripted) + random, equal episodes, under the stop labeler.
 fn generate_dataset(
     cfg: &PipelineConfig,
-    checkpoint: &Path,
+    ppo_checkpoint: Option<&Path>,
     progress: &dyn Progress,
 ) -> Result<TrajectoryBatch, PipelineError> {
-    let source = rci_ppo::PpoSource::open(checkpoint, cfg.env_kind())?;
-    let mix = PolicyMix(vec![(PolicyKind::Ppo, 1), (PolicyKind::Random, 1)]);
+    let (source, seeker): (Box<dyn rci_rollout::PolicySource>, PolicyKind) = match ppo_checkpoint {
+        Some(dir) => (
+            Box::new(rci_ppo::PpoSource::open(dir, cfg.env_kind())?),
+            PolicyKind::Ppo,
+        ),
+        None => (Box::new(rci_rollout::Builtin), PolicyKind::Scripted),
+    };
+    let mix = PolicyMix(vec![(seeker, 1), (PolicyKind::Random, 1)]);
     let mut gen_cfg = GenerateConfig::new(cfg.env.clone(), mix, cfg.episodes, cfg.seed);
     gen_cfg.labeler = StopLabeler::new(cfg.label_noise);
     let bar = progress.stage("dataset", cfg.episodes);
     let done = std::sync::atomic::AtomicU64::new(0);
-    let batch = generate_with(&gen_cfg, &source, &|n| {
+    let batch = generate_with(&gen_cfg, source.as_ref(), &|n| {
         let d = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
         bar.set(d);
     })?;

@@ -33,11 +33,16 @@ fn tiny(seed: u64) -> PipelineConfig {
 /// The result without wall-clock figures.
 fn numbers(mut r: PipelineResult) -> PipelineResult {
     r.stages.clear();
-    r.ppo.env_steps_per_s = 0.0;
+    if let Some(p) = &mut r.ppo {
+        p.env_steps_per_s = 0.0;
+        p.checkpoint = Default::default();
+    }
+    r.dataset_path = Default::default();
     for m in &mut r.methods {
         for run in &mut m.runs {
             run.seconds = 0.0;
             run.updates_per_s = 0.0;
+            run.checkpoint = Default::default();
         }
     }
     r
@@ -53,6 +58,7 @@ fn same_seed_same_numbers_and_invariants_hold() {
         assert_eq!(m.runs.len(), 2, "{}", m.method);
         assert_eq!(m.budget.is_some(), m.method != CostMethod::Vanilla);
         for r in &m.runs {
+            assert!(r.checkpoint.join("model.safetensors").exists());
             assert_eq!(r.curve.len(), 3, "evaluations at 0, 20 and 40 updates");
             assert_eq!(r.eval.episodes.len(), 12);
         }

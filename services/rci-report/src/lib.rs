@@ -188,15 +188,20 @@ fn markdown_report(r: &PipelineResult) -> String {
     let a = &r.dataset.all;
     let _ = writeln!(
         s,
-        "{} episodes, {} steps (PPO + random, equal episodes; PPO trained {} steps, final mean \
-         return {}, {:.0} env steps/s while training). Label noise K = {}.\n",
+        "{} episodes, {} steps ({} + random, equal episodes). Label noise K = {}.\n",
         a.episodes,
         a.steps,
-        r.ppo.total_timesteps,
-        r.ppo
-            .final_mean_return
-            .map_or("n/a".into(), |v| format!("{v:.2}")),
-        r.ppo.env_steps_per_s,
+        match &r.ppo {
+            Some(p) => format!(
+                "safety-unaware PPO trained {} steps, final mean return {}, {:.0} env steps/s \
+                 while training",
+                p.total_timesteps,
+                p.final_mean_return
+                    .map_or("n/a".into(), |v| format!("{v:.2}")),
+                p.env_steps_per_s
+            ),
+            None => "the scripted goal-seeker".into(),
+        },
         c.label_noise
     );
     let _ = writeln!(

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use rci_costs::CostMethod;
 use rci_envs::EnvKind;
-use rci_pipeline::{PipelineConfig, Preset};
+use rci_pipeline::{Behaviour, PipelineConfig, Preset};
 
 use crate::progress::Bars;
 
@@ -17,6 +17,12 @@ pub enum PresetArg {
     Default,
     /// The paper's Table 1/2 scale (GPU hours).
     Paper,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum BehaviourArg {
+    Ppo,
+    Scripted,
 }
 
 #[derive(Debug, Args)]
@@ -30,6 +36,9 @@ pub struct RunArgs {
     /// override it).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The goal-seeking half of the dataset: ppo (trained first, the paper) or scripted.
+    #[arg(long, value_enum)]
+    pub behaviour: Option<BehaviourArg>,
     /// Seed of the whole run.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -81,6 +90,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             a.env,
         ),
     };
+    if let Some(b) = a.behaviour {
+        cfg.behaviour = match b {
+            BehaviourArg::Ppo => Behaviour::Ppo,
+            BehaviourArg::Scripted => Behaviour::Scripted,
+        };
+    }
     if let Some(v) = a.seed {
         cfg.seed = v;
     }
