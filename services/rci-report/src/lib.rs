@@ -227,6 +227,12 @@ fn markdown_report(r: &PipelineResult) -> String {
     let _ = writeln!(s, "\n## Costs\n");
     let _ = writeln!(
         s,
+        "The last column checks return equivalence (Σ_t c_t = C(τ) per trajectory): 0 up to \
+         rounding for sparse, uniform, oracle and rci by construction; vanilla and hazard are \
+         not meant to satisfy it.\n"
+    );
+    let _ = writeln!(
+        s,
         "| method | mean cost/step | nonzero | negative | cost return p50/p90 | max \\|Σc − C\\| |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|");
