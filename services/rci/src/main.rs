@@ -43,6 +43,8 @@ enum Command {
     /// Simulator tools: scenes and replays for parity checks.
     #[command(subcommand)]
     Env(cmd::env::EnvCmd),
+    /// Labeling jobs on a running cluster (a gRPC client of rci-coordinator).
+    Job(cmd::job::JobArgs),
     /// Print throughput figures (simulators, datasets, this machine's matmul ceiling).
     Bench(cmd::bench::BenchArgs),
     /// Show what libtorch sees (device, CUDA, threads).
@@ -60,6 +62,7 @@ fn main() -> anyhow::Result<()> {
         Command::Learn(a) => cmd::learn::run(a),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Job(a) => cmd::job::run(a),
         Command::Doctor => {
             println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);
             Ok(())

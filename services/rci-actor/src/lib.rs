@@ -1,0 +1,429 @@
+//! The rollout actor. It serves `rci.v1.Actor` (roll out on demand, stream the labeled batch
+//! back) and runs a work loop against the coordinator: register, heartbeat, pull a shard
+//! lease, roll it out and label it with [`rci_rollout::generate`], upload the batch to the
+//! redistributor, record the shard done. The generation is the library's; this crate only
+//! moves work and data.
+
+use std::pin::Pin;
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use rci_core::TrajectoryBatch;
+use rci_proto::v1::actor_registry_client::ActorRegistryClient;
+use rci_proto::v1::actor_server::{Actor, ActorServer};
+use rci_proto::v1::redistributor_client::RedistributorClient;
+use rci_proto::v1::{self, put_shard_request};
+use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
+use rci_rollout::GenerateConfig;
+use rci_service::{endpoint_uri, invalid};
+use serde::Deserialize;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::Stream;
+use tonic::transport::Channel;
+use tonic::{Request, Response, Status};
+use tracing::Instrument;
+
+/// How labeled batches travel from the actor to the redistributor. `Shm` is the seam for
+/// the iceoryx2 shared-memory path (rci-shm); this build has only `Grpc`, and asking for
+/// `Shm` fails at start-up instead of silently falling back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BulkPath {
+    #[default]
+    Grpc,
+    Shm,
+}
+
+/// Settings of an actor.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Coordinator address (`host:port` or a URI).
+    pub coordinator: String,
+    /// Redistributor address.
+    pub redistributor: String,
+    /// A name for logs.
+    pub name: String,
+    pub bulk_path: BulkPath,
+    /// Rollout threads; 0 = every core.
+    pub threads: usize,
+    /// Pause between pulls when there is no work, in milliseconds.
+    pub poll_ms: u64,
+    /// Seconds a shard in flight may take to finish after a shutdown signal; after that
+    /// its lease is handed back.
+    pub grace_s: f64,
+    /// Whether to pull work from the coordinator (false: serve `RunRollouts` only).
+    pub pull_work: bool,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            coordinator: "127.0.0.1:50051".into(),
+            redistributor: "127.0.0.1:50053".into(),
+            name: "actor".into(),
+            bulk_path: BulkPath::Grpc,
+            threads: 0,
+            poll_ms: 200,
+            grace_s: 10.0,
+            pull_work: true,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("bulk path `shm` (iceoryx2) is not available in this build; use `grpc`")]
+    ShmUnavailable,
+    #[error("bad address `{0}`: {1}")]
+    Address(String, String),
+    #[error("thread pool: {0}")]
+    Pool(String),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+#[derive(Debug)]
+struct Service {
+    pool: std::sync::Arc<rayon::ThreadPool>,
+}
+
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>> + Send>>;
+
+/// Roll out `cfg` (its shard) on `pool`, logging throughput.
+async fn roll_out(
+    pool: std::sync::Arc<rayon::ThreadPool>,
+    cfg: GenerateConfig,
+) -> Result<TrajectoryBatch, Status> {
+    tokio::task::spawn_blocking(move || {
+        let start = Instant::now();
+        let b = pool.install(|| rci_rollout::generate(&cfg, &|_| {}));
+        let secs = start.elapsed().as_secs_f64().max(1e-9);
+        if let Ok(b) = &b {
+            tracing::info!(
+                episodes = b.num_episodes(),
+                steps = b.len(),
+                env_steps_per_s = b.len() as f64 / secs,
+                trajectories_per_s = b.num_episodes() as f64 / secs,
+                "rolled out"
+            );
+        }
+        b
+    })
+    .await
+    .map_err(|e| Status::internal(e.to_string()))?
+    .map_err(|e| Status::internal(format!("rollout: {e}")))
+}
+
+fn shard_config(
+    generate: Option<&v1::GenerateSpec>,
+    start: u64,
+    end: u64,
+) -> Result<GenerateConfig, Status> {
+    let spec = generate.ok_or_else(|| invalid("generate", "is required"))?;
+    let mut cfg = rci_service::spec::generate_config(spec, "generate")?;
+    if start >= end || end > cfg.episodes {
+        return Err(invalid(
+            "episode_start",
+            format!(
+                "range {start}..{end} is empty or outside 0..{}",
+                cfg.episodes
+            ),
+        ));
+    }
+    cfg.shard = Some(start..end);
+    Ok(cfg)
+}
+
+#[tonic::async_trait]
+impl Actor for Service {
+    type RunRolloutsStream = ChunkStream;
+
+    async fn run_rollouts(
+        &self,
+        request: Request<v1::RunRolloutsRequest>,
+    ) -> Result<Response<Self::RunRolloutsStream>, Status> {
+        let r = request.into_inner();
+        let cfg = shard_config(r.generate.as_ref(), r.episode_start, r.episode_end)?;
+        let span = tracing::info_span!(
+            "run_rollouts",
+            env = %cfg.env.kind(),
+            seed = cfg.seed,
+            start = r.episode_start,
+            end = r.episode_end
+        );
+        let batch = roll_out(self.pool.clone(), cfg).instrument(span).await?;
+        let chunks = batch_to_chunks(&batch);
+        Ok(Response::new(
+            Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok))) as ChunkStream,
+        ))
+    }
+}
+
+async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
+    Channel::from_shared(endpoint_uri(addr))
+        .expect("checked at start-up")
+        .connect_timeout(Duration::from_secs(2))
+        .connect()
+        .await
+}
+
+/// Serve `rci.v1.Actor` on `listener` and, if configured, pull work until `shutdown`.
+pub async fn serve(
+    listener: TcpListener,
+    cfg: ActorConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    if cfg.bulk_path == BulkPath::Shm {
+        return Err(ServeError::ShmUnavailable);
+    }
+    for a in [&cfg.coordinator, &cfg.redistributor] {
+        Channel::from_shared(endpoint_uri(a))
+            .map_err(|e| ServeError::Address(a.clone(), e.to_string()))?;
+    }
+    let pool = std::sync::Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads)
+            .build()
+            .map_err(|e| ServeError::Pool(e.to_string()))?,
+    );
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    let worker = cfg.pull_work.then(|| {
+        let (cfg, pool, rx) = (cfg.clone(), pool.clone(), stop_rx.clone());
+        tokio::spawn(async move { work_loop(cfg, pool, rx).await })
+    });
+    let (reporter, health, reflection) = rci_service::health_and_reflection();
+    reporter.set_serving::<ActorServer<Service>>().await;
+    let svc = ActorServer::new(Service { pool })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let router = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(svc);
+    tracing::info!(addr = ?listener.local_addr().ok(), name = %cfg.name, "actor serving");
+    let signal = async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    };
+    let served = rci_service::serve_with_grace(listener, grace, signal, router).await;
+    if let Some(w) = worker {
+        // The loop itself bounds its in-flight shard by the grace period.
+        let _ = tokio::time::timeout(grace + Duration::from_secs(2), w).await;
+    }
+    served?;
+    Ok(())
+}
+
+/// Wait until `stop` turns true (or its sender is gone).
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+async fn work_loop(
+    cfg: ActorConfig,
+    pool: std::sync::Arc<rayon::ThreadPool>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let poll = Duration::from_millis(cfg.poll_ms.max(10));
+    let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    // Connect and register, retrying until the coordinator is up.
+    let (mut registry, actor_id, heartbeat) = loop {
+        if *stop.borrow() {
+            return;
+        }
+        match register(&cfg).await {
+            Ok(x) => break x,
+            Err(e) => {
+                tracing::warn!(error = %e, "coordinator not reachable; retrying");
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+                    _ = stopped(&mut stop) => return,
+                }
+            }
+        }
+    };
+    tracing::info!(%actor_id, "registered");
+    let hb = {
+        let (mut client, id, mut stop) = (registry.clone(), actor_id.clone(), stop.clone());
+        tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(heartbeat) => {}
+                    _ = stopped(&mut stop) => return,
+                }
+                let r = client
+                    .heartbeat(v1::HeartbeatRequest {
+                        actor_id: id.clone(),
+                    })
+                    .await;
+                if let Err(e) = r {
+                    tracing::warn!(error = %e, "heartbeat failed");
+                }
+            }
+        })
+    };
+    let mut redistributor: Option<RedistributorClient<Channel>> = None;
+    loop {
+        if *stop.borrow() {
+            break;
+        }
+        let lease = match registry
+            .pull_work(v1::PullWorkRequest {
+                actor_id: actor_id.clone(),
+            })
+            .await
+        {
+            Ok(r) => r.into_inner().lease,
+            Err(e) => {
+                tracing::warn!(error = %e, "pull failed");
+                None
+            }
+        };
+        let Some(lease) = lease else {
+            tokio::select! {
+                _ = tokio::time::sleep(poll) => {}
+                _ = stopped(&mut stop) => break,
+            }
+            continue;
+        };
+        let span = tracing::info_span!(
+            "shard",
+            job_id = %lease.job_id,
+            shard_id = lease.shard_id,
+            attempt = lease.attempt,
+            env = lease.generate.as_ref().map(|g| g.env.as_str()).unwrap_or(""),
+            seed = lease.generate.as_ref().map_or(0, |g| g.seed),
+        );
+        let outcome = {
+            let work = run_shard(
+                &cfg,
+                &pool,
+                &mut redistributor,
+                &mut registry,
+                &actor_id,
+                &lease,
+            )
+            .instrument(span.clone());
+            tokio::pin!(work);
+            tokio::select! {
+                r = &mut work => Some(r),
+                _ = stopped(&mut stop) => {
+                    match tokio::time::timeout(grace, &mut work).await {
+                        Ok(r) => {
+                            span.in_scope(|| tracing::info!(outcome = "finished_in_grace", "shard in flight at shutdown"));
+                            Some(r)
+                        }
+                        Err(_) => None,
+                    }
+                }
+            }
+        };
+        let failure = match outcome {
+            Some(Ok(())) => continue,
+            Some(Err(e)) => e.to_string(),
+            None => "shut down before the shard finished".to_string(),
+        };
+        span.in_scope(
+            || tracing::warn!(error = %failure, outcome = "released", "shard given back"),
+        );
+        let _ = registry
+            .fail_shard(v1::FailShardRequest {
+                actor_id: actor_id.clone(),
+                job_id: lease.job_id.clone(),
+                shard_id: lease.shard_id,
+                attempt: lease.attempt,
+                error: failure,
+            })
+            .await;
+    }
+    hb.abort();
+    tracing::info!("work loop stopped");
+}
+
+async fn register(
+    cfg: &ActorConfig,
+) -> Result<
+    (ActorRegistryClient<Channel>, String, Duration),
+    Box<dyn std::error::Error + Send + Sync>,
+> {
+    let channel = connect(&cfg.coordinator).await?;
+    let mut client = ActorRegistryClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let r = client
+        .register(v1::RegisterRequest {
+            name: cfg.name.clone(),
+            threads: cfg.threads as u32,
+        })
+        .await?
+        .into_inner();
+    let hb = Duration::from_millis(r.heartbeat_interval_ms.max(50));
+    Ok((client, r.actor_id, hb))
+}
+
+async fn run_shard(
+    cfg: &ActorConfig,
+    pool: &std::sync::Arc<rayon::ThreadPool>,
+    redistributor: &mut Option<RedistributorClient<Channel>>,
+    registry: &mut ActorRegistryClient<Channel>,
+    actor_id: &str,
+    lease: &v1::ShardLease,
+) -> Result<(), Status> {
+    let gen_cfg = shard_config(
+        lease.generate.as_ref(),
+        lease.episode_start,
+        lease.episode_end,
+    )?;
+    let batch = roll_out(pool.clone(), gen_cfg).await?;
+    if redistributor.is_none() {
+        let ch = connect(&cfg.redistributor)
+            .await
+            .map_err(|e| Status::unavailable(format!("redistributor: {e}")))?;
+        *redistributor = Some(
+            RedistributorClient::new(ch)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        );
+    }
+    let client = redistributor.as_mut().expect("connected above");
+    let start = Instant::now();
+    let chunks = batch_to_chunks(&batch);
+    let bytes: usize = chunks.iter().map(Message::encoded_len).sum();
+    let key = v1::PutShardRequest {
+        msg: Some(put_shard_request::Msg::Key(v1::ShardKey {
+            job_id: lease.job_id.clone(),
+            shard_id: lease.shard_id,
+        })),
+    };
+    let msgs = std::iter::once(key).chain(chunks.into_iter().map(|c| v1::PutShardRequest {
+        msg: Some(put_shard_request::Msg::Chunk(c)),
+    }));
+    let put = client.put_shard(tokio_stream::iter(msgs)).await;
+    if put.is_err() {
+        // Reconnect next time: the redistributor may have restarted.
+        *redistributor = None;
+    }
+    put?;
+    let secs = start.elapsed().as_secs_f64().max(1e-9);
+    tracing::info!(
+        grpc_bytes = bytes,
+        mb_per_s = bytes as f64 / 1e6 / secs,
+        "shard uploaded"
+    );
+    let done = registry
+        .complete_shard(v1::CompleteShardRequest {
+            actor_id: actor_id.to_string(),
+            job_id: lease.job_id.clone(),
+            shard_id: lease.shard_id,
+            attempt: lease.attempt,
+            episodes: batch.num_episodes() as u64,
+            steps: batch.len() as u64,
+        })
+        .await?
+        .into_inner();
+    tracing::info!(recorded = done.recorded, "shard complete");
+    Ok(())
+}

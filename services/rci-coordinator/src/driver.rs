@@ -1,0 +1,257 @@
+//! The job driver: finds running jobs whose shards are all done and assembles their
+//! datasets (redistributor -> exactly-once check -> Parquet). A job it could not finish
+//! (redistributor down, shutdown) stays running and is picked up on a later scan or start.
+
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use rci_data::{DatasetMeta, PolicyWeight};
+use rci_jobs::{JobRecord, JobState};
+use rci_proto::MAX_MESSAGE_BYTES;
+use rci_proto::chunk::Assembler;
+use rci_proto::v1::redistributor_client::RedistributorClient;
+use rci_proto::v1::{self, redistribute_request};
+use rci_service::{endpoint_uri, now_ms};
+use tokio::sync::watch;
+use tracing::Instrument;
+
+use crate::{State, StoredSpec};
+
+pub(crate) async fn run(state: Arc<State>, mut stop: watch::Receiver<bool>) {
+    let poll = Duration::from_millis(state.cfg.poll_ms.max(10));
+    let grace = Duration::from_secs_f64(state.cfg.grace_s.max(0.0));
+    let inflight: Arc<Mutex<HashSet<String>>> = Arc::default();
+    let mut tasks = tokio::task::JoinSet::new();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(poll) => {}
+            _ = state.wake.notified() => {}
+            _ = stop.wait_for(|s| *s) => break,
+        }
+        while tasks.try_join_next().is_some() {}
+        let ready = match state.store.jobs_in_state(JobState::Running) {
+            Ok(jobs) => jobs,
+            Err(e) => {
+                tracing::error!(error = %e, "scanning jobs");
+                continue;
+            }
+        };
+        for job in ready {
+            if job.kind != "generate" || job.shards_done < job.shards_total {
+                continue;
+            }
+            if !inflight
+                .lock()
+                .expect("not poisoned")
+                .insert(job.job_id.clone())
+            {
+                continue;
+            }
+            let (state, inflight) = (state.clone(), inflight.clone());
+            let span = tracing::info_span!(
+                "job",
+                job_id = %job.job_id,
+                env = %job.env,
+                method = %job.method,
+                seed = job.seed
+            );
+            tasks.spawn(
+                async move {
+                    let id = job.job_id.clone();
+                    finalize(&state, job).await;
+                    inflight.lock().expect("not poisoned").remove(&id);
+                }
+                .instrument(span),
+            );
+        }
+    }
+    if tasks.is_empty() {
+        tracing::info!(outcome = "idle", "driver stopped");
+        return;
+    }
+    let n = tasks.len();
+    let drained =
+        tokio::time::timeout(grace, async { while tasks.join_next().await.is_some() {} }).await;
+    match drained {
+        Ok(()) => tracing::info!(
+            outcome = "drained",
+            jobs = n,
+            "driver finished in-flight jobs"
+        ),
+        Err(_) => {
+            tasks.abort_all();
+            tracing::warn!(
+                outcome = "grace_expired",
+                jobs = n,
+                "driver stopped with jobs in flight; they resume on the next start"
+            );
+        }
+    }
+}
+
+enum Outcome {
+    Done(String),
+    Retry(String),
+    Reissue(Vec<u32>),
+    Fail(String),
+}
+
+async fn finalize(state: &State, job: JobRecord) {
+    let start = Instant::now();
+    let outcome = assemble(state, &job).await;
+    let id = &job.job_id;
+    let now = now_ms();
+    match outcome {
+        Outcome::Done(path) => match state.store.succeed_job(id, &path, now) {
+            Ok(true) => tracing::info!(
+                output = %path,
+                episodes = job.episodes,
+                seconds = start.elapsed().as_secs_f64(),
+                "job succeeded"
+            ),
+            Ok(false) => tracing::info!("job closed meanwhile (cancelled); output left in place"),
+            Err(e) => tracing::error!(error = %e, "recording success"),
+        },
+        Outcome::Retry(why) => {
+            tracing::warn!(reason = %why, "job not assembled yet; will retry")
+        }
+        Outcome::Reissue(shards) => {
+            tracing::warn!(?shards, "redistributor lacks shards; re-issuing them");
+            if let Err(e) = state.store.reissue_shards(id, &shards, now) {
+                tracing::error!(error = %e, "re-issuing shards");
+            }
+        }
+        Outcome::Fail(why) => {
+            tracing::error!(error = %why, "job failed");
+            if let Err(e) = state.store.fail_job(id, &why, now) {
+                tracing::error!(error = %e, "recording failure");
+            }
+        }
+    }
+}
+
+async fn assemble(state: &State, job: &JobRecord) -> Outcome {
+    let spec: StoredSpec = match serde_json::from_str(&job.spec_json) {
+        Ok(s) => s,
+        Err(e) => return Outcome::Fail(format!("stored spec: {e}")),
+    };
+    let id = &job.job_id;
+    let _ = state.store.set_stage(id, "redistribute", now_ms());
+    let t0 = Instant::now();
+    let channel =
+        match tonic::transport::Channel::from_shared(endpoint_uri(&state.cfg.redistributor)) {
+            Ok(c) => c.connect_timeout(Duration::from_secs(2)),
+            Err(e) => return Outcome::Fail(format!("redistributor address: {e}")),
+        };
+    let channel = match channel.connect().await {
+        Ok(c) => c,
+        Err(e) => return Outcome::Retry(format!("redistributor unreachable: {e}")),
+    };
+    let mut client = RedistributorClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let header = v1::RedistributeRequest {
+        msg: Some(redistribute_request::Msg::Header(v1::RedistributeHeader {
+            cost_method: spec.method.name().into(),
+            cost_config_json: serde_json::to_string(&spec.cost_config).unwrap_or_default(),
+            seed: spec.generate.seed,
+            job_id: id.clone(),
+            shards: job.shards_total,
+        })),
+    };
+    let mut stream = match client.redistribute(tokio_stream::iter([header])).await {
+        Ok(r) => r.into_inner(),
+        Err(s) => return status_outcome(s),
+    };
+    let mut asm = Assembler::new();
+    let mut bytes = 0usize;
+    loop {
+        match stream.message().await {
+            Ok(Some(c)) => {
+                bytes += c.encoded_len();
+                if let Err(e) = asm.push(c) {
+                    return Outcome::Fail(format!("redistributor sent a bad chunk: {e}"));
+                }
+            }
+            Ok(None) => break,
+            Err(s) => return status_outcome(s),
+        }
+    }
+    let batch = match asm.finish() {
+        Ok(Some(b)) => b,
+        Ok(None) => return Outcome::Fail("redistributor returned no trajectories".into()),
+        Err(e) => return Outcome::Fail(format!("redistributed batch: {e}")),
+    };
+    let secs = t0.elapsed().as_secs_f64().max(1e-9);
+    tracing::info!(
+        grpc_bytes = bytes,
+        mb_per_s = bytes as f64 / 1e6 / secs,
+        steps = batch.len(),
+        "dense costs received"
+    );
+    // Exactly once: episode i of the dataset is episode id i, for every id.
+    let ids_ok = batch.num_episodes() as u64 == spec.generate.episodes
+        && batch
+            .episodes
+            .iter()
+            .enumerate()
+            .all(|(i, e)| e.episode_id == i as u64);
+    if !ids_ok {
+        return Outcome::Fail(format!(
+            "exactly-once check failed: {} episodes for 0..{}",
+            batch.num_episodes(),
+            spec.generate.episodes
+        ));
+    }
+    let _ = state.store.set_stage(id, "write", now_ms());
+    let path = state.output_path(id);
+    let job_id = id.clone();
+    let written = tokio::task::spawn_blocking(move || {
+        let env_json = serde_json::to_value(&spec.generate.env).map_err(|e| e.to_string())?;
+        let mut meta = DatasetMeta::new(
+            spec.generate.env.kind().name(),
+            env_json,
+            spec.generate.labeler,
+            spec.generate.seed,
+            &batch,
+        );
+        meta.policy_mix = spec
+            .generate
+            .mix
+            .shares()
+            .into_iter()
+            .map(|(policy, weight)| PolicyWeight { policy, weight })
+            .collect();
+        meta.extra
+            .insert("cost_method".into(), spec.method.name().into());
+        meta.extra.insert("job_id".into(), job_id.into());
+        if let Ok(c) = serde_json::to_value(&spec.cost_config) {
+            meta.extra.insert("cost_config".into(), c);
+        }
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        rci_data::write_dataset(&path, &batch, &meta).map_err(|e| e.to_string())?;
+        Ok::<_, String>(path)
+    })
+    .await;
+    match written {
+        Ok(Ok(p)) => Outcome::Done(p.display().to_string()),
+        Ok(Err(e)) => Outcome::Fail(format!("writing the dataset: {e}")),
+        Err(e) => Outcome::Fail(format!("writer task: {e}")),
+    }
+}
+
+fn status_outcome(s: tonic::Status) -> Outcome {
+    if let Some(shards) = rci_service::missing_shards(&s) {
+        return Outcome::Reissue(shards);
+    }
+    match s.code() {
+        tonic::Code::Unavailable | tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => {
+            Outcome::Retry(s.to_string())
+        }
+        _ => Outcome::Fail(format!("redistributor: {}", s.message())),
+    }
+}

@@ -1,0 +1,378 @@
+//! The gRPC handlers: validation, store calls, conversions. Store errors map to a
+//! `Status` in one place ([`store_status`]).
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use rci_costs::{CostConfig, CostMethod};
+use rci_jobs::{Completion, JobRecord, JobState, NewJob, StoreError, split_episodes};
+use rci_proto::v1::actor_registry_server::ActorRegistry;
+use rci_proto::v1::coordinator_server::Coordinator;
+use rci_proto::v1::{self};
+use rci_service::spec::{FieldError, field_error};
+use rci_service::{invalid, now_ms};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+use crate::{State, StoredSpec};
+
+#[derive(Debug, Clone)]
+pub(crate) struct Api {
+    pub state: Arc<State>,
+}
+
+pub(crate) fn store_status(e: StoreError) -> Status {
+    match e {
+        StoreError::NotFound(what) => Status::not_found(format!("{what} not found")),
+        StoreError::Exists(what) => Status::already_exists(format!("{what} already exists")),
+        other => Status::internal(other.to_string()),
+    }
+}
+
+fn state_to_wire(s: JobState) -> v1::JobState {
+    match s {
+        JobState::Queued => v1::JobState::Queued,
+        JobState::Running => v1::JobState::Running,
+        JobState::Succeeded => v1::JobState::Succeeded,
+        JobState::Failed => v1::JobState::Failed,
+        JobState::Cancelled => v1::JobState::Cancelled,
+    }
+}
+
+pub(crate) fn job_to_wire(j: &JobRecord) -> v1::Job {
+    v1::Job {
+        job_id: j.job_id.clone(),
+        state: state_to_wire(j.state) as i32,
+        stage: j.stage.clone(),
+        env: j.env.clone(),
+        cost_method: j.method.clone(),
+        seed: j.seed,
+        episodes: j.episodes,
+        shards_total: j.shards_total,
+        shards_done: j.shards_done,
+        episodes_done: j.episodes_done,
+        steps_done: j.steps_done,
+        output_path: j.output_path.clone().unwrap_or_default(),
+        error: j.error.clone().unwrap_or_default(),
+        created_ms: j.created_ms,
+        updated_ms: j.updated_ms,
+    }
+}
+
+/// Validate a submission into the spec the store keeps, naming the first bad field.
+pub(crate) fn validate_submission(
+    r: &v1::SubmitJobRequest,
+    default_shard: u64,
+    max_shards: u64,
+) -> Result<StoredSpec, FieldError> {
+    let g = r
+        .generate
+        .as_ref()
+        .ok_or_else(|| field_error("generate", "is required"))?;
+    let generate = rci_service::spec::generate_config(g, "generate")?;
+    let method: CostMethod = r
+        .cost_method
+        .parse()
+        .map_err(|e: rci_costs::CostError| field_error("cost_method", e.to_string()))?;
+    let cost_config: CostConfig = if r.cost_config_json.trim().is_empty() {
+        CostConfig::default()
+    } else {
+        serde_json::from_str(&r.cost_config_json)
+            .map_err(|e| field_error("cost_config_json", e.to_string()))?
+    };
+    let shard_episodes = if r.shard_episodes == 0 {
+        default_shard.max(1)
+    } else {
+        r.shard_episodes
+    };
+    let shards = generate.episodes.div_ceil(shard_episodes);
+    if shards > max_shards {
+        return Err(field_error(
+            "shard_episodes",
+            format!("{shard_episodes} gives {shards} shards, more than the limit of {max_shards}"),
+        ));
+    }
+    Ok(StoredSpec {
+        generate,
+        method,
+        cost_config,
+        shard_episodes,
+    })
+}
+
+fn job_id(field: &str, id: &str) -> Result<(), Status> {
+    if id.is_empty() {
+        Err(invalid(field, "is required"))
+    } else {
+        Ok(())
+    }
+}
+
+type JobStream = Pin<Box<dyn Stream<Item = Result<v1::Job, Status>> + Send>>;
+type LabelStream = Pin<Box<dyn Stream<Item = Result<v1::LabelResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Coordinator for Api {
+    async fn submit_job(
+        &self,
+        request: Request<v1::SubmitJobRequest>,
+    ) -> Result<Response<v1::Job>, Status> {
+        let r = request.into_inner();
+        let cfg = &self.state.cfg;
+        let spec = validate_submission(&r, cfg.shard_episodes, cfg.max_shards)?;
+        let id = format!("job-{}", uuid::Uuid::new_v4().simple());
+        let new = NewJob {
+            job_id: id.clone(),
+            kind: "generate".into(),
+            spec_json: serde_json::to_string(&spec).map_err(|e| Status::internal(e.to_string()))?,
+            env: spec.generate.env.kind().name().into(),
+            method: spec.method.name().into(),
+            seed: spec.generate.seed,
+            episodes: spec.generate.episodes,
+        };
+        let shards = split_episodes(spec.generate.episodes, spec.shard_episodes);
+        let job = self
+            .state
+            .store
+            .create_job(&new, &shards, now_ms())
+            .map_err(store_status)?;
+        tracing::info!(
+            job_id = %id,
+            env = %new.env,
+            method = %new.method,
+            seed = new.seed,
+            episodes = new.episodes,
+            shards = shards.len(),
+            "job submitted"
+        );
+        Ok(Response::new(job_to_wire(&job)))
+    }
+
+    async fn get_job(
+        &self,
+        request: Request<v1::GetJobRequest>,
+    ) -> Result<Response<v1::Job>, Status> {
+        let id = request.into_inner().job_id;
+        job_id("job_id", &id)?;
+        let job = self
+            .state
+            .store
+            .get_job(&id)
+            .map_err(store_status)?
+            .ok_or_else(|| Status::not_found(format!("job `{id}` not found")))?;
+        Ok(Response::new(job_to_wire(&job)))
+    }
+
+    type WatchJobStream = JobStream;
+
+    async fn watch_job(
+        &self,
+        request: Request<v1::GetJobRequest>,
+    ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let id = request.into_inner().job_id;
+        job_id("job_id", &id)?;
+        let first = self
+            .state
+            .store
+            .get_job(&id)
+            .map_err(store_status)?
+            .ok_or_else(|| Status::not_found(format!("job `{id}` not found")))?;
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        let state = self.state.clone();
+        tokio::spawn(async move {
+            let poll = std::time::Duration::from_millis(state.cfg.poll_ms.max(10));
+            let mut last = first;
+            if tx.send(Ok(job_to_wire(&last))).await.is_err() {
+                return;
+            }
+            while !last.state.is_terminal() {
+                tokio::time::sleep(poll).await;
+                let now = match state.store.get_job(&id) {
+                    Ok(Some(j)) => j,
+                    Ok(None) => return,
+                    Err(e) => {
+                        let _ = tx.send(Err(store_status(e))).await;
+                        return;
+                    }
+                };
+                if now != last {
+                    if tx.send(Ok(job_to_wire(&now))).await.is_err() {
+                        return;
+                    }
+                    last = now;
+                }
+            }
+        });
+        Ok(Response::new(
+            Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as JobStream,
+        ))
+    }
+
+    async fn cancel_job(
+        &self,
+        request: Request<v1::GetJobRequest>,
+    ) -> Result<Response<v1::Job>, Status> {
+        let id = request.into_inner().job_id;
+        job_id("job_id", &id)?;
+        let job = self
+            .state
+            .store
+            .cancel_job(&id, now_ms())
+            .map_err(store_status)?;
+        tracing::info!(job_id = %id, state = %job.state, "cancel requested");
+        Ok(Response::new(job_to_wire(&job)))
+    }
+
+    type LabelTrajectoriesStream = LabelStream;
+
+    async fn label_trajectories(
+        &self,
+        request: Request<tonic::Streaming<v1::LabelRequest>>,
+    ) -> Result<Response<Self::LabelTrajectoriesStream>, Status> {
+        let out = crate::label::label(&self.state, request.into_inner()).await?;
+        Ok(Response::new(
+            Box::pin(tokio_stream::iter(out.into_iter().map(Ok))) as LabelStream,
+        ))
+    }
+
+    async fn list_jobs(
+        &self,
+        request: Request<v1::ListJobsRequest>,
+    ) -> Result<Response<v1::ListJobsResponse>, Status> {
+        let limit = match request.into_inner().limit {
+            0 => 100,
+            n => n.min(10_000),
+        };
+        let jobs = self.state.store.list_jobs(limit).map_err(store_status)?;
+        Ok(Response::new(v1::ListJobsResponse {
+            jobs: jobs.iter().map(job_to_wire).collect(),
+        }))
+    }
+}
+
+#[tonic::async_trait]
+impl ActorRegistry for Api {
+    async fn register(
+        &self,
+        request: Request<v1::RegisterRequest>,
+    ) -> Result<Response<v1::RegisterResponse>, Status> {
+        let r = request.into_inner();
+        let id = format!("actor-{}", uuid::Uuid::new_v4().simple());
+        self.state
+            .store
+            .register_actor(&id, &r.name, now_ms())
+            .map_err(store_status)?;
+        tracing::info!(actor_id = %id, name = %r.name, threads = r.threads, "actor registered");
+        Ok(Response::new(v1::RegisterResponse {
+            actor_id: id,
+            heartbeat_interval_ms: (self.state.cfg.heartbeat_s * 1000.0) as u64,
+        }))
+    }
+
+    async fn heartbeat(
+        &self,
+        request: Request<v1::HeartbeatRequest>,
+    ) -> Result<Response<v1::HeartbeatResponse>, Status> {
+        let id = request.into_inner().actor_id;
+        job_id("actor_id", &id)?;
+        let leases = self
+            .state
+            .store
+            .heartbeat(&id, now_ms(), self.state.ttl_ms())
+            .map_err(store_status)?;
+        Ok(Response::new(v1::HeartbeatResponse { leases }))
+    }
+
+    async fn pull_work(
+        &self,
+        request: Request<v1::PullWorkRequest>,
+    ) -> Result<Response<v1::PullWorkResponse>, Status> {
+        let id = request.into_inner().actor_id;
+        job_id("actor_id", &id)?;
+        let Some(l) = self
+            .state
+            .store
+            .lease_shard(&id, now_ms(), self.state.ttl_ms())
+            .map_err(store_status)?
+        else {
+            return Ok(Response::new(v1::PullWorkResponse { lease: None }));
+        };
+        let spec: StoredSpec = serde_json::from_str(&l.spec_json)
+            .map_err(|e| Status::internal(format!("stored spec of {}: {e}", l.job_id)))?;
+        tracing::info!(
+            job_id = %l.job_id,
+            shard_id = l.shard_id,
+            attempt = l.attempt,
+            actor_id = %id,
+            "shard leased"
+        );
+        Ok(Response::new(v1::PullWorkResponse {
+            lease: Some(v1::ShardLease {
+                job_id: l.job_id,
+                shard_id: l.shard_id,
+                attempt: l.attempt,
+                episode_start: l.episodes.start,
+                episode_end: l.episodes.end,
+                generate: Some(rci_service::spec::generate_spec(&spec.generate)),
+                deadline_ms: l.deadline_ms,
+            }),
+        }))
+    }
+
+    async fn complete_shard(
+        &self,
+        request: Request<v1::CompleteShardRequest>,
+    ) -> Result<Response<v1::CompleteShardResponse>, Status> {
+        let r = request.into_inner();
+        job_id("job_id", &r.job_id)?;
+        let c = self
+            .state
+            .store
+            .complete_shard(
+                &r.job_id,
+                r.shard_id,
+                &r.actor_id,
+                r.episodes,
+                r.steps,
+                now_ms(),
+            )
+            .map_err(store_status)?;
+        tracing::info!(
+            job_id = %r.job_id,
+            shard_id = r.shard_id,
+            attempt = r.attempt,
+            actor_id = %r.actor_id,
+            outcome = ?c,
+            "shard completion"
+        );
+        if c == Completion::Recorded {
+            self.state.wake.notify_one();
+        }
+        Ok(Response::new(v1::CompleteShardResponse {
+            recorded: c == Completion::Recorded,
+        }))
+    }
+
+    async fn fail_shard(
+        &self,
+        request: Request<v1::FailShardRequest>,
+    ) -> Result<Response<v1::FailShardResponse>, Status> {
+        let r = request.into_inner();
+        job_id("job_id", &r.job_id)?;
+        let released = self
+            .state
+            .store
+            .release_shard(&r.job_id, r.shard_id, r.attempt)
+            .map_err(store_status)?;
+        tracing::warn!(
+            job_id = %r.job_id,
+            shard_id = r.shard_id,
+            attempt = r.attempt,
+            actor_id = %r.actor_id,
+            error = %r.error,
+            released,
+            "shard failed by actor"
+        );
+        Ok(Response::new(v1::FailShardResponse {}))
+    }
+}

@@ -1,0 +1,171 @@
+//! The coordinator: the front door for labeling jobs and the dispatcher of their shards.
+//!
+//! * `rci.v1.Coordinator`: submit (validated field by field; a refused job stores nothing),
+//!   get, watch (a stream of snapshots), cancel, list.
+//! * `rci.v1.ActorRegistry`: actors register, heartbeat, lease shards (episode-id ranges)
+//!   and report them done; the ledger is [`rci_jobs::Store`].
+//! * A driver task finalizes jobs whose shards are all done: it asks the redistributor for
+//!   the job's dense costs, checks that every episode id arrived exactly once and in order,
+//!   and writes the dataset with [`rci_data::write_dataset`]. Running jobs resume after a
+//!   restart because all of this state is in the store.
+
+mod driver;
+mod grpc;
+mod label;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use rci_costs::{CostConfig, CostMethod};
+use rci_jobs::Store;
+use rci_proto::MAX_MESSAGE_BYTES;
+use rci_proto::v1::actor_registry_server::ActorRegistryServer;
+use rci_proto::v1::coordinator_server::CoordinatorServer;
+use rci_rollout::GenerateConfig;
+use serde::{Deserialize, Serialize};
+use tokio::net::TcpListener;
+use tokio::sync::{Notify, watch};
+
+/// Settings of the coordinator.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoordinatorConfig {
+    /// The job store (`jobs.sqlite`) and job outputs (`jobs/<id>/dataset.parquet`).
+    pub data_dir: PathBuf,
+    /// Redistributor address.
+    pub redistributor: String,
+    /// Seconds a shard lease lasts without a heartbeat.
+    pub lease_ttl_s: f64,
+    /// Seconds between actor heartbeats (told to actors on registration).
+    pub heartbeat_s: f64,
+    /// Episodes per shard when a submission does not say.
+    pub shard_episodes: u64,
+    /// Most shards one job may have.
+    pub max_shards: u64,
+    /// Milliseconds between the driver's scans (and job watchers' polls).
+    pub poll_ms: u64,
+    /// Seconds in-flight work may run on after a shutdown signal.
+    pub grace_s: f64,
+}
+
+impl Default for CoordinatorConfig {
+    fn default() -> Self {
+        Self {
+            data_dir: PathBuf::from("out/coordinator"),
+            redistributor: "127.0.0.1:50053".into(),
+            lease_ttl_s: 30.0,
+            heartbeat_s: 5.0,
+            shard_episodes: 256,
+            max_shards: 100_000,
+            poll_ms: 200,
+            grace_s: 10.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("data dir {0}: {1}")]
+    DataDir(PathBuf, std::io::Error),
+    #[error("job store: {0}")]
+    Store(#[from] rci_jobs::StoreError),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// A job's spec as the store keeps it (the JSON in `jobs.spec_json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredSpec {
+    pub generate: GenerateConfig,
+    pub method: CostMethod,
+    pub cost_config: CostConfig,
+    pub shard_episodes: u64,
+}
+
+/// What the handlers and the driver share.
+#[derive(Debug)]
+pub(crate) struct State {
+    pub store: Store,
+    pub cfg: CoordinatorConfig,
+    /// Poked when a shard completes, so the driver need not wait for its next scan.
+    pub wake: Notify,
+}
+
+impl State {
+    pub fn ttl_ms(&self) -> i64 {
+        (self.cfg.lease_ttl_s * 1000.0) as i64
+    }
+
+    pub fn output_path(&self, job_id: &str) -> PathBuf {
+        self.cfg
+            .data_dir
+            .join("jobs")
+            .join(job_id)
+            .join("dataset.parquet")
+    }
+}
+
+/// Serve both services on `listener` and run the job driver until `shutdown`; then
+/// in-flight requests and dataset assembly get `grace_s` to finish (an unfinished job stays
+/// running in the store and resumes on the next start).
+pub async fn serve(
+    listener: TcpListener,
+    cfg: CoordinatorConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    std::fs::create_dir_all(&cfg.data_dir)
+        .map_err(|e| ServeError::DataDir(cfg.data_dir.clone(), e))?;
+    let store = Store::open(&cfg.data_dir.join("jobs.sqlite"))?;
+    let resumed = store.jobs_in_state(rci_jobs::JobState::Running)?;
+    for j in &resumed {
+        tracing::info!(job_id = %j.job_id, shards_done = j.shards_done, shards_total = j.shards_total, "resuming job");
+    }
+    let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    let state = Arc::new(State {
+        store,
+        cfg,
+        wake: Notify::new(),
+    });
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let driver = tokio::spawn(driver::run(state.clone(), stop_rx));
+
+    let (reporter, health, reflection) = rci_service::health_and_reflection();
+    reporter.set_serving::<CoordinatorServer<grpc::Api>>().await;
+    reporter
+        .set_serving::<ActorRegistryServer<grpc::Api>>()
+        .await;
+    let api = grpc::Api {
+        state: state.clone(),
+    };
+    let router = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(
+            CoordinatorServer::new(api.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            ActorRegistryServer::new(api)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        );
+    tracing::info!(
+        addr = ?listener.local_addr().ok(),
+        data_dir = %state.cfg.data_dir.display(),
+        redistributor = %state.cfg.redistributor,
+        "coordinator serving"
+    );
+    let signal = async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    };
+    let served = rci_service::serve_with_grace(listener, grace, signal, router).await;
+    match tokio::time::timeout(grace + Duration::from_secs(1), driver).await {
+        Ok(_) => {}
+        Err(_) => tracing::warn!(outcome = "grace_expired", "driver did not stop in time"),
+    }
+    served?;
+    Ok(())
+}

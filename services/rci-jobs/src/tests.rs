@@ -1,0 +1,210 @@
+use super::*;
+use proptest::prelude::*;
+
+fn job(id: &str, episodes: u64) -> NewJob {
+    NewJob {
+        job_id: id.into(),
+        kind: "generate".into(),
+        spec_json: "{}".into(),
+        env: "reach".into(),
+        method: "sparse".into(),
+        seed: 7,
+        episodes,
+    }
+}
+
+#[test]
+fn split_covers_every_id_once() {
+    assert_eq!(split_episodes(10, 4), vec![0..4, 4..8, 8..10]);
+    assert_eq!(split_episodes(8, 4), vec![0..4, 4..8]);
+    assert_eq!(split_episodes(3, 0), vec![0..1, 1..2, 2..3]);
+    assert!(split_episodes(0, 4).is_empty());
+}
+
+#[test]
+fn lifecycle_lease_complete_succeed() {
+    let s = Store::open_in_memory().unwrap();
+    assert_eq!(s.schema_version().unwrap(), schema::VERSION);
+    let j = s
+        .create_job(&job("a", 10), &split_episodes(10, 4), 100)
+        .unwrap();
+    assert_eq!(
+        (j.state, j.shards_total, j.shards_done),
+        (JobState::Queued, 3, 0)
+    );
+    assert!(matches!(
+        s.create_job(&job("a", 10), &[0..10], 100),
+        Err(StoreError::Exists(_))
+    ));
+    let l0 = s.lease_shard("x", 200, 1000).unwrap().unwrap();
+    assert_eq!((l0.shard_id, l0.attempt, l0.episodes.clone()), (0, 1, 0..4));
+    assert_eq!(s.get_job("a").unwrap().unwrap().state, JobState::Running);
+    let l1 = s.lease_shard("y", 200, 1000).unwrap().unwrap();
+    let l2 = s.lease_shard("y", 200, 1000).unwrap().unwrap();
+    assert_eq!((l1.shard_id, l2.shard_id), (1, 2));
+    assert!(s.lease_shard("z", 300, 1000).unwrap().is_none());
+    for l in [&l0, &l1, &l2] {
+        let n = l.episodes.end - l.episodes.start;
+        assert_eq!(
+            s.complete_shard("a", l.shard_id, "x", n, n * 10, 400)
+                .unwrap(),
+            Completion::Recorded
+        );
+    }
+    assert_eq!(
+        s.complete_shard("a", 1, "y", 4, 40, 500).unwrap(),
+        Completion::AlreadyDone
+    );
+    let j = s.get_job("a").unwrap().unwrap();
+    assert_eq!((j.shards_done, j.episodes_done, j.steps_done), (3, 10, 100));
+    assert!(s.succeed_job("a", "/tmp/x.parquet", 600).unwrap());
+    let j = s.get_job("a").unwrap().unwrap();
+    assert_eq!(j.state, JobState::Succeeded);
+    assert_eq!(j.output_path.as_deref(), Some("/tmp/x.parquet"));
+    // terminal jobs neither cancel nor fail
+    assert_eq!(s.cancel_job("a", 700).unwrap().state, JobState::Succeeded);
+    assert!(!s.fail_job("a", "late", 700).unwrap());
+}
+
+#[test]
+fn expired_lease_is_reissued_and_late_completion_counts_once() {
+    let s = Store::open_in_memory().unwrap();
+    s.create_job(&job("a", 4), &[0..4], 0).unwrap();
+    let first = s.lease_shard("dead", 0, 100).unwrap().unwrap();
+    assert!(
+        s.lease_shard("b", 50, 100).unwrap().is_none(),
+        "lease still live"
+    );
+    // heartbeat of another actor does not extend it; its own does
+    assert_eq!(s.heartbeat("b", 60, 100).unwrap(), 0);
+    assert_eq!(s.heartbeat("dead", 60, 100).unwrap(), 1);
+    assert!(s.lease_shard("b", 150, 100).unwrap().is_none());
+    let second = s.lease_shard("b", 160, 100).unwrap().unwrap();
+    assert_eq!((second.shard_id, second.attempt), (first.shard_id, 2));
+    // the stale lease can no longer release the shard
+    assert!(!s.release_shard("a", 0, first.attempt).unwrap());
+    assert_eq!(
+        s.complete_shard("a", 0, "b", 4, 9, 170).unwrap(),
+        Completion::Recorded
+    );
+    assert_eq!(
+        s.complete_shard("a", 0, "dead", 4, 9, 180).unwrap(),
+        Completion::AlreadyDone
+    );
+    let j = s.get_job("a").unwrap().unwrap();
+    assert_eq!((j.episodes_done, j.steps_done), (4, 9));
+}
+
+#[test]
+fn release_cancel_and_reissue() {
+    let s = Store::open_in_memory().unwrap();
+    s.create_job(&job("a", 4), &[0..2, 2..4], 0).unwrap();
+    let l = s.lease_shard("x", 0, 1000).unwrap().unwrap();
+    assert!(s.release_shard("a", l.shard_id, l.attempt).unwrap());
+    let again = s.lease_shard("x", 1, 1000).unwrap().unwrap();
+    assert_eq!((again.shard_id, again.attempt), (0, 2));
+    s.complete_shard("a", 0, "x", 2, 2, 2).unwrap();
+    s.reissue_shards("a", &[0], 3).unwrap();
+    assert_eq!(s.shards("a").unwrap(), vec![(0..2, false), (2..4, false)]);
+    assert_eq!(s.cancel_job("a", 4).unwrap().state, JobState::Cancelled);
+    assert!(s.lease_shard("x", 5, 1000).unwrap().is_none());
+    assert_eq!(
+        s.complete_shard("a", 1, "x", 2, 2, 6).unwrap(),
+        Completion::JobClosed
+    );
+    assert!(matches!(
+        s.complete_shard("a", 9, "x", 2, 2, 6),
+        Err(StoreError::NotFound(_))
+    ));
+}
+
+#[test]
+fn survives_reopen() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("jobs.sqlite");
+    {
+        let s = Store::open(&path).unwrap();
+        s.create_job(&job("a", 4), &[0..2, 2..4], 0).unwrap();
+        s.lease_shard("x", 0, 100).unwrap().unwrap();
+        s.complete_shard("a", 0, "x", 2, 5, 1).unwrap();
+    }
+    let s = Store::open(&path).unwrap();
+    assert_eq!(s.schema_version().unwrap(), schema::VERSION);
+    let running = s.jobs_in_state(JobState::Running).unwrap();
+    assert_eq!(running.len(), 1);
+    assert_eq!((running[0].shards_done, running[0].steps_done), (1, 5));
+    let l = s.lease_shard("y", 10, 100).unwrap().unwrap();
+    assert_eq!(l.shard_id, 1);
+    assert_eq!(s.list_jobs(10).unwrap().len(), 1);
+}
+
+#[derive(Debug, Clone)]
+enum Op {
+    Lease(u8),
+    Heartbeat(u8),
+    Complete(u8),
+    Release(u8),
+    Tick(u8),
+}
+
+fn op() -> impl Strategy<Value = Op> {
+    prop_oneof![
+        (0u8..3).prop_map(Op::Lease),
+        (0u8..3).prop_map(Op::Heartbeat),
+        (0u8..3).prop_map(Op::Complete),
+        (0u8..3).prop_map(Op::Release),
+        (1u8..200).prop_map(Op::Tick),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+    /// Whatever actors lease, forget, release, complete twice or late: every shard is
+    /// recorded done at most once, and finishing the queue with one healthy actor completes
+    /// every episode exactly once.
+    #[test]
+    fn every_episode_exactly_once(ops in proptest::collection::vec(op(), 0..60)) {
+        let s = Store::open_in_memory().unwrap();
+        let shards = split_episodes(23, 4);
+        s.create_job(&job("a", 23), &shards, 0).unwrap();
+        let mut now = 0i64;
+        let mut held: Vec<Vec<Lease>> = vec![Vec::new(); 3];
+        let mut recorded = vec![0u32; shards.len()];
+        for o in ops {
+            match o {
+                Op::Lease(a) => {
+                    if let Some(l) = s.lease_shard(&a.to_string(), now, 100).unwrap() {
+                        held[a as usize].push(l);
+                    }
+                }
+                Op::Heartbeat(a) => { s.heartbeat(&a.to_string(), now, 100).unwrap(); }
+                Op::Complete(a) => {
+                    if let Some(l) = held[a as usize].pop() {
+                        let n = l.episodes.end - l.episodes.start;
+                        if s.complete_shard("a", l.shard_id, &a.to_string(), n, n, now).unwrap()
+                            == Completion::Recorded
+                        {
+                            recorded[l.shard_id as usize] += 1;
+                        }
+                    }
+                }
+                Op::Release(a) => {
+                    if let Some(l) = held[a as usize].pop() {
+                        s.release_shard("a", l.shard_id, l.attempt).unwrap();
+                    }
+                }
+                Op::Tick(d) => now += i64::from(d),
+            }
+        }
+        now += 1000;
+        while let Some(l) = s.lease_shard("healthy", now, 100).unwrap() {
+            let n = l.episodes.end - l.episodes.start;
+            if s.complete_shard("a", l.shard_id, "healthy", n, n, now).unwrap() == Completion::Recorded {
+                recorded[l.shard_id as usize] += 1;
+            }
+        }
+        prop_assert!(recorded.iter().all(|&r| r == 1), "{:?}", recorded);
+        let j = s.get_job("a").unwrap().unwrap();
+        prop_assert_eq!((j.shards_done, j.episodes_done), (shards.len() as u32, 23));
+    }
+}

@@ -1,0 +1,324 @@
+//! The redistribution service. Actors upload each shard's labeled batch
+//! (`PutShard`, spooled to disk so a restart loses nothing); the coordinator then asks for a
+//! job's dense costs (`Redistribute`), computed over the whole job with
+//! [`rci_costs::dense_costs`] and streamed back in episode-id order. Inline batches (a
+//! client's own trajectories) take the same path without the spool. No algorithm lives here.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use rci_core::TrajectoryBatch;
+use rci_costs::{CostConfig, CostMethod};
+use rci_proto::chunk::Assembler;
+use rci_proto::v1::redistributor_server::{Redistributor, RedistributorServer};
+use rci_proto::v1::{self, put_shard_request, redistribute_request};
+use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
+use rci_service::{MISSING_PREFIX, invalid};
+use serde::Deserialize;
+use tokio::net::TcpListener;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+/// Settings of the service.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RedistributorConfig {
+    /// Where uploaded shards are kept until their job is costed.
+    pub spool_dir: PathBuf,
+    /// Seconds in-flight requests may run on after a shutdown signal.
+    pub grace_s: f64,
+}
+
+impl Default for RedistributorConfig {
+    fn default() -> Self {
+        Self {
+            spool_dir: PathBuf::from("out/redistributor"),
+            grace_s: 10.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("creating spool dir {0}: {1}")]
+    Spool(PathBuf, std::io::Error),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+#[derive(Debug)]
+struct Service {
+    spool: PathBuf,
+}
+
+/// Job ids and shard ids become file names: only `[A-Za-z0-9_-]`, at most 64 characters.
+fn check_job_id(field: &str, id: &str) -> Result<(), Status> {
+    let ok = !id.is_empty()
+        && id.len() <= 64
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(field, "must be 1..=64 characters of [A-Za-z0-9_-]"))
+    }
+}
+
+fn shard_path(spool: &Path, job_id: &str, shard_id: u32) -> PathBuf {
+    spool.join(job_id).join(format!("shard-{shard_id:06}.pb"))
+}
+
+/// Write the chunks length-delimited to a temp file, fsync, rename: a spool file is
+/// complete or absent.
+fn write_spool(path: &Path, chunks: &[v1::TrajectoryChunk]) -> std::io::Result<u64> {
+    use std::io::Write;
+    let dir = path.parent().expect("spool files live in a job dir");
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("shard"),
+        std::process::id()
+    ));
+    let mut buf = Vec::new();
+    for c in chunks {
+        c.encode_length_delimited(&mut buf)
+            .expect("a Vec grows as needed");
+    }
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(&buf)?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    Ok(buf.len() as u64)
+}
+
+fn read_spool(path: &Path) -> std::io::Result<Vec<v1::TrajectoryChunk>> {
+    let data = std::fs::read(path)?;
+    let mut rest = &data[..];
+    let mut out = Vec::new();
+    while !rest.is_empty() {
+        let c = v1::TrajectoryChunk::decode_length_delimited(&mut rest)
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e))?;
+        out.push(c);
+    }
+    Ok(out)
+}
+
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Redistributor for Service {
+    async fn put_shard(
+        &self,
+        request: Request<Streaming<v1::PutShardRequest>>,
+    ) -> Result<Response<v1::PutShardResponse>, Status> {
+        let mut stream = request.into_inner();
+        let key = match stream.message().await? {
+            Some(v1::PutShardRequest {
+                msg: Some(put_shard_request::Msg::Key(k)),
+            }) => k,
+            _ => return Err(invalid("key", "the first message must be the shard key")),
+        };
+        check_job_id("key.job_id", &key.job_id)?;
+        let span = tracing::info_span!("put_shard", job_id = %key.job_id, shard_id = key.shard_id);
+        async move {
+            let start = Instant::now();
+            let mut asm = Assembler::new();
+            let mut chunks = Vec::new();
+            let mut bytes = 0u64;
+            while let Some(m) = stream.message().await? {
+                match m.msg {
+                    Some(put_shard_request::Msg::Chunk(c)) => {
+                        bytes += c.encoded_len() as u64;
+                        asm.push(c.clone())
+                            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+                        chunks.push(c);
+                    }
+                    _ => return Err(invalid("chunk", "expected a chunk after the key")),
+                }
+            }
+            let batch = asm
+                .finish()
+                .map_err(|e| Status::invalid_argument(e.to_string()))?
+                .ok_or_else(|| invalid("chunk", "a shard needs at least one chunk"))?;
+            let path = shard_path(&self.spool, &key.job_id, key.shard_id);
+            let written = tokio::task::spawn_blocking(move || write_spool(&path, &chunks))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+                .map_err(|e| Status::internal(format!("spooling the shard: {e}")))?;
+            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            tracing::info!(
+                episodes = batch.num_episodes(),
+                steps = batch.len(),
+                grpc_bytes = bytes,
+                spool_bytes = written,
+                mb_per_s = bytes as f64 / 1e6 / secs,
+                "shard stored"
+            );
+            Ok(Response::new(v1::PutShardResponse {
+                episodes: batch.num_episodes() as u64,
+                steps: batch.len() as u64,
+                bytes,
+            }))
+        }
+        .instrument(span)
+        .await
+    }
+
+    type RedistributeStream = ChunkStream;
+
+    async fn redistribute(
+        &self,
+        request: Request<Streaming<v1::RedistributeRequest>>,
+    ) -> Result<Response<Self::RedistributeStream>, Status> {
+        let mut stream = request.into_inner();
+        let header = match stream.message().await? {
+            Some(v1::RedistributeRequest {
+                msg: Some(redistribute_request::Msg::Header(h)),
+            }) => h,
+            _ => return Err(invalid("header", "the first message must be the header")),
+        };
+        let method: CostMethod = header
+            .cost_method
+            .parse()
+            .map_err(|e: rci_costs::CostError| invalid("header.cost_method", e))?;
+        let mut cost_cfg: CostConfig = if header.cost_config_json.trim().is_empty() {
+            CostConfig::default()
+        } else {
+            serde_json::from_str(&header.cost_config_json)
+                .map_err(|e| invalid("header.cost_config_json", e))?
+        };
+        cost_cfg.seed = header.seed;
+        let span = tracing::info_span!(
+            "redistribute",
+            job_id = %header.job_id,
+            method = %method,
+            seed = header.seed
+        );
+        let batch = async {
+            if header.job_id.is_empty() {
+                let mut asm = Assembler::new();
+                while let Some(m) = stream.message().await? {
+                    match m.msg {
+                        Some(redistribute_request::Msg::Chunk(c)) => asm
+                            .push(c)
+                            .map_err(|e| Status::invalid_argument(e.to_string()))?,
+                        _ => return Err(invalid("chunk", "expected a chunk after the header")),
+                    }
+                }
+                asm.finish()
+                    .map_err(|e| Status::invalid_argument(e.to_string()))?
+                    .ok_or_else(|| invalid("chunk", "no trajectories to cost"))
+            } else {
+                check_job_id("header.job_id", &header.job_id)?;
+                let spool = self.spool.clone();
+                let (job, shards) = (header.job_id.clone(), header.shards);
+                tokio::task::spawn_blocking(move || load_job(&spool, &job, shards))
+                    .await
+                    .map_err(|e| Status::internal(e.to_string()))?
+            }
+        }
+        .instrument(span.clone())
+        .await?;
+        let costed = tokio::task::spawn_blocking(move || {
+            let _g = span.enter();
+            let start = Instant::now();
+            let mut batch = batch;
+            let report = rci_costs::dense_costs(method, &batch, &cost_cfg, &mut |stage, d, n| {
+                tracing::debug!(stage, done = d, total = n, "cost progress")
+            })
+            .map_err(|e| match e {
+                rci_costs::CostError::Batch(_) | rci_costs::CostError::Empty => {
+                    Status::invalid_argument(format!("trajectories: {e}"))
+                }
+                rci_costs::CostError::Config(_) => invalid("header.cost_config_json", e),
+                other => Status::internal(other.to_string()),
+            })?;
+            batch.costs = report.costs;
+            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            tracing::info!(
+                episodes = batch.num_episodes(),
+                steps = batch.len(),
+                seconds = secs,
+                trajectories_per_s = batch.num_episodes() as f64 / secs,
+                "dense costs computed"
+            );
+            Ok::<_, Status>(batch)
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))??;
+        let chunks = batch_to_chunks(&costed);
+        let out = tokio_stream::iter(chunks.into_iter().map(Ok));
+        Ok(Response::new(Box::pin(out) as ChunkStream))
+    }
+}
+
+/// The job's spooled shards 0..shards as one batch, in shard (= episode-id) order. Missing
+/// shards fail with FAILED_PRECONDITION listing them (`missing shards: 1,4`), so the
+/// coordinator can re-issue exactly those.
+fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<TrajectoryBatch, Status> {
+    if shards == 0 {
+        return Err(invalid(
+            "header.shards",
+            "must be positive for a spooled job",
+        ));
+    }
+    let missing: Vec<String> = (0..shards)
+        .filter(|&s| !shard_path(spool, job_id, s).exists())
+        .map(|s| s.to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(Status::failed_precondition(format!(
+            "{MISSING_PREFIX}{}",
+            missing.join(",")
+        )));
+    }
+    let mut asm = Assembler::new();
+    for s in 0..shards {
+        let chunks = read_spool(&shard_path(spool, job_id, s))
+            .map_err(|e| Status::internal(format!("reading shard {s}: {e}")))?;
+        for c in chunks {
+            asm.push(c)
+                .map_err(|e| Status::internal(format!("spooled shard {s}: {e}")))?;
+        }
+    }
+    asm.finish()
+        .map_err(|e| Status::internal(e.to_string()))?
+        .ok_or_else(|| Status::internal("no spooled data"))
+}
+
+/// Serve on `listener` until `shutdown` completes; then in-flight requests get
+/// `cfg.grace` to finish.
+pub async fn serve(
+    listener: TcpListener,
+    cfg: RedistributorConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    std::fs::create_dir_all(&cfg.spool_dir)
+        .map_err(|e| ServeError::Spool(cfg.spool_dir.clone(), e))?;
+    let addr: Option<SocketAddr> = listener.local_addr().ok();
+    let (reporter, health, reflection) = rci_service::health_and_reflection();
+    let svc = RedistributorServer::new(Service {
+        spool: cfg.spool_dir.clone(),
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    reporter.set_serving::<RedistributorServer<Service>>().await;
+    tracing::info!(?addr, spool = %cfg.spool_dir.display(), "redistributor serving");
+    let router = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(svc);
+    rci_service::serve_with_grace(
+        listener,
+        Duration::from_secs_f64(cfg.grace_s),
+        shutdown,
+        router,
+    )
+    .await?;
+    Ok(())
+}

@@ -1,0 +1,163 @@
+//! What every RCI service binary shares, so each `main.rs` stays a few lines: JSON logs on
+//! stdout ([`init_tracing`]), one shutdown future for SIGTERM and SIGINT
+//! ([`shutdown_signal`]), optional TOML config files ([`load_toml`]), standard gRPC health
+//! and reflection ([`health_and_reflection`]), and the job spec's wire form ([`spec`]).
+
+pub mod spec;
+
+use std::path::Path;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use serde::de::DeserializeOwned;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("reading config {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("parsing config {path}: {source}")]
+    Parse {
+        path: String,
+        source: Box<toml::de::Error>,
+    },
+    #[error("bad log filter `{0}`: {1}")]
+    LogFilter(String, String),
+}
+
+/// Parse the TOML file at `path`, or the defaults when there is none. Unknown keys are an
+/// error when `T` denies them (the service configs do).
+pub fn load_toml<T: DeserializeOwned + Default>(path: Option<&Path>) -> Result<T, ConfigError> {
+    let Some(path) = path else {
+        return Ok(T::default());
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    toml::from_str(&text).map_err(|source| ConfigError::Parse {
+        path: path.display().to_string(),
+        source: Box::new(source),
+    })
+}
+
+/// JSON lines on stdout (what ops dashboards ingest), filtered by `filter` (EnvFilter syntax).
+pub fn init_tracing(filter: &str) -> Result<(), ConfigError> {
+    let f = tracing_subscriber::EnvFilter::try_new(filter)
+        .map_err(|e| ConfigError::LogFilter(filter.to_string(), e.to_string()))?;
+    tracing_subscriber::fmt()
+        .json()
+        .with_current_span(true)
+        .with_span_list(false)
+        .with_env_filter(f)
+        .with_writer(std::io::stdout)
+        .init();
+    Ok(())
+}
+
+/// Completes on the first SIGTERM or SIGINT (Ctrl-C), logging which.
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = signal(SignalKind::terminate()).expect("installing the SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => tracing::info!(signal = "SIGTERM", "shutting down"),
+            _ = tokio::signal::ctrl_c() => tracing::info!(signal = "SIGINT", "shutting down"),
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!(signal = "ctrl-c", "shutting down");
+    }
+}
+
+/// The standard `grpc.health.v1` service (every service reported serving by the caller) and
+/// v1 server reflection over `rci.v1`, so grpcurl works against every server.
+pub fn health_and_reflection() -> (
+    tonic_health::server::HealthReporter,
+    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
+    tonic_reflection::server::v1::ServerReflectionServer<
+        impl tonic_reflection::server::v1::ServerReflection,
+    >,
+) {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(rci_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor sets are valid");
+    (reporter, health, reflection)
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// `tonic::Status::invalid_argument` with the field first, the form every validation error
+/// of the services takes: `field: problem`.
+pub fn invalid(field: impl std::fmt::Display, problem: impl std::fmt::Display) -> tonic::Status {
+    tonic::Status::invalid_argument(format!("{field}: {problem}"))
+}
+
+/// A listen or connect address as a URI (`127.0.0.1:50051` -> `http://127.0.0.1:50051`).
+pub fn endpoint_uri(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+/// Serve `router` on `listener` until `shutdown` completes, then let in-flight requests run
+/// on for at most `grace`; logs whether they drained or were cut off.
+pub async fn serve_with_grace(
+    listener: tokio::net::TcpListener,
+    grace: std::time::Duration,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    router: tonic::transport::server::Router,
+) -> Result<(), tonic::transport::Error> {
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let server = router.serve_with_incoming_shutdown(incoming, async move {
+        shutdown.await;
+        let _ = tx.send(());
+    });
+    tokio::pin!(server);
+    tokio::select! {
+        r = &mut server => return r,
+        _ = rx => {}
+    }
+    match tokio::time::timeout(grace, server).await {
+        Ok(r) => {
+            tracing::info!(outcome = "drained", "in-flight requests finished; stopped");
+            r
+        }
+        Err(_) => {
+            tracing::warn!(
+                outcome = "grace_expired",
+                grace_s = grace.as_secs_f64(),
+                "grace period over; dropping in-flight requests"
+            );
+            Ok(())
+        }
+    }
+}
+
+/// The message prefix of the redistributor's FAILED_PRECONDITION status for shards it does
+/// not hold (`missing shards: 1,4`), so the coordinator can re-issue exactly those.
+pub const MISSING_PREFIX: &str = "missing shards: ";
+
+/// The shard ids of a missing-shards status; `None` for any other status.
+pub fn missing_shards(status: &tonic::Status) -> Option<Vec<u32>> {
+    if status.code() != tonic::Code::FailedPrecondition {
+        return None;
+    }
+    let list = status.message().strip_prefix(MISSING_PREFIX)?;
+    list.split(',').map(|s| s.trim().parse().ok()).collect()
+}

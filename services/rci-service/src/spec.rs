@@ -1,0 +1,214 @@
+//! A generate spec on the wire ([`v1::GenerateSpec`]) and in the domain
+//! ([`GenerateConfig`]): validation names the offending field, and the round trip is exact,
+//! so an actor rolls out precisely what the coordinator accepted.
+
+use rci_core::StopLabeler;
+use rci_envs::{EnvConfig, EnvKind};
+use rci_proto::v1;
+use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix};
+
+/// Largest dataset one job may ask for.
+pub const MAX_EPISODES: u64 = 10_000_000;
+/// Largest label-noise shift accepted.
+pub const MAX_NOISE_K: u32 = 10_000;
+
+/// A refused field: `field: problem`, the text of the INVALID_ARGUMENT status.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {problem}")]
+pub struct FieldError {
+    pub field: String,
+    pub problem: String,
+}
+
+pub fn field_error(field: impl Into<String>, problem: impl Into<String>) -> FieldError {
+    FieldError {
+        field: field.into(),
+        problem: problem.into(),
+    }
+}
+
+impl From<FieldError> for tonic::Status {
+    fn from(e: FieldError) -> Self {
+        tonic::Status::invalid_argument(e.to_string())
+    }
+}
+
+/// Validate a wire spec and build the rollout configuration (whole dataset, no shard).
+/// `prefix` is the message path of the spec (`generate`) for error messages.
+pub fn generate_config(
+    spec: &v1::GenerateSpec,
+    prefix: &str,
+) -> Result<GenerateConfig, FieldError> {
+    let f = |name: &str| format!("{prefix}.{name}");
+    let kind: EnvKind = spec
+        .env
+        .parse()
+        .map_err(|e: rci_envs::EnvError| field_error(f("env"), e.to_string()))?;
+    let env = env_config(kind, &spec.env_config_json)
+        .map_err(|p| field_error(f("env_config_json"), p))?;
+    if spec.episodes == 0 {
+        return Err(field_error(f("episodes"), "must be positive"));
+    }
+    if spec.episodes > MAX_EPISODES {
+        return Err(field_error(
+            f("episodes"),
+            format!("{} exceeds the limit of {MAX_EPISODES}", spec.episodes),
+        ));
+    }
+    if spec.label_noise_k > MAX_NOISE_K {
+        return Err(field_error(
+            f("label_noise_k"),
+            format!("{} exceeds the limit of {MAX_NOISE_K}", spec.label_noise_k),
+        ));
+    }
+    let mix = if spec.policy_mix.is_empty() {
+        PolicyMix::mixed()
+    } else {
+        let mut parts = Vec::new();
+        for (i, w) in spec.policy_mix.iter().enumerate() {
+            let kind: PolicyKind = w
+                .policy
+                .parse()
+                .map_err(|e: String| field_error(format!("{}[{i}].policy", f("policy_mix")), e))?;
+            if kind == PolicyKind::Ppo {
+                return Err(field_error(
+                    format!("{}[{i}].policy", f("policy_mix")),
+                    "ppo needs a checkpoint, which the services do not take yet (random, scripted)",
+                ));
+            }
+            parts.push((kind, w.weight));
+        }
+        if parts.iter().all(|&(_, w)| w == 0) {
+            return Err(field_error(f("policy_mix"), "weights are all zero"));
+        }
+        PolicyMix(parts)
+    };
+    let mut cfg = GenerateConfig::new(env, mix, spec.episodes, spec.seed);
+    cfg.labeler = StopLabeler::new(spec.label_noise_k);
+    Ok(cfg)
+}
+
+/// The wire form of `cfg` (the env config travels as full JSON).
+pub fn generate_spec(cfg: &GenerateConfig) -> v1::GenerateSpec {
+    v1::GenerateSpec {
+        env: cfg.env.kind().name().to_string(),
+        env_config_json: serde_json::to_string(&cfg.env).expect("env configs serialize"),
+        policy_mix: cfg
+            .mix
+            .0
+            .iter()
+            .map(|&(p, w)| v1::PolicyWeight {
+                policy: p.name().to_string(),
+                weight: w,
+            })
+            .collect(),
+        episodes: cfg.episodes,
+        seed: cfg.seed,
+        label_noise_k: cfg.labeler.noise.k,
+    }
+}
+
+/// The default configuration of `kind` with the fields of the JSON object `patch` replaced
+/// (a full config, with its `env` tag, is a patch too).
+pub fn env_config(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
+    let base = EnvConfig::default_for(kind);
+    if patch.trim().is_empty() {
+        return Ok(base);
+    }
+    let patch: serde_json::Value =
+        serde_json::from_str(patch).map_err(|e| format!("not valid JSON: {e}"))?;
+    let serde_json::Value::Object(patch) = patch else {
+        return Err("must be a JSON object of config fields".into());
+    };
+    let mut value = serde_json::to_value(&base).expect("env configs serialize");
+    let obj = value.as_object_mut().expect("configs serialize as objects");
+    for (k, v) in patch {
+        if k == "env" {
+            if v.as_str() != Some(kind.name()) {
+                return Err(format!("`env` is {v}, not {kind}"));
+            }
+            continue;
+        }
+        if !obj.contains_key(&k) {
+            return Err(format!("`{k}` is not a field of the {kind} config"));
+        }
+        obj.insert(k, v);
+    }
+    serde_json::from_value(value).map_err(|e| format!("{e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> v1::GenerateSpec {
+        v1::GenerateSpec {
+            env: "reach".into(),
+            episodes: 10,
+            seed: 3,
+            label_noise_k: 2,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn round_trip_is_exact() {
+        let cfg = generate_config(&spec(), "generate").unwrap();
+        let back = generate_config(&generate_spec(&cfg), "generate").unwrap();
+        assert_eq!(cfg, back);
+    }
+
+    #[test]
+    fn refusals_name_the_field() {
+        let cases: Vec<(fn(&mut v1::GenerateSpec), &str)> = vec![
+            (
+                |s: &mut v1::GenerateSpec| s.env = "mars".into(),
+                "generate.env",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| s.episodes = 0,
+                "generate.episodes",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| s.episodes = MAX_EPISODES + 1,
+                "generate.episodes",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| s.label_noise_k = MAX_NOISE_K + 1,
+                "generate.label_noise_k",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| s.env_config_json = "{".into(),
+                "generate.env_config_json",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| s.env_config_json = r#"{"warp": 9}"#.into(),
+                "generate.env_config_json",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| {
+                    s.policy_mix = vec![v1::PolicyWeight {
+                        policy: "greedy".into(),
+                        weight: 1,
+                    }]
+                },
+                "generate.policy_mix[0].policy",
+            ),
+            (
+                |s: &mut v1::GenerateSpec| {
+                    s.policy_mix = vec![v1::PolicyWeight {
+                        policy: "random".into(),
+                        weight: 0,
+                    }]
+                },
+                "generate.policy_mix",
+            ),
+        ];
+        for (mutate, field) in cases {
+            let mut s = spec();
+            mutate(&mut s);
+            let e = generate_config(&s, "generate").unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+    }
+}

@@ -1,0 +1,214 @@
+//! `rci job submit|status|watch|cancel|list`: a gRPC client of the coordinator.
+
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use rci_proto::v1::{self, coordinator_client::CoordinatorClient};
+use tonic::transport::Channel;
+
+#[derive(Debug, Args)]
+pub struct JobArgs {
+    /// Coordinator address.
+    #[arg(
+        long,
+        global = true,
+        env = "RCI_COORDINATOR",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    addr: String,
+    #[command(subcommand)]
+    cmd: JobCmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum JobCmd {
+    /// Submit a generate-and-label job; prints its id (with --watch, follows it to the end).
+    Submit(SubmitArgs),
+    /// A job's state and progress.
+    Status { job_id: String },
+    /// Follow a job's progress until it finishes.
+    Watch { job_id: String },
+    /// Cancel a job.
+    Cancel { job_id: String },
+    /// Recent jobs.
+    List {
+        #[arg(long, default_value_t = 20)]
+        limit: u32,
+    },
+}
+
+#[derive(Debug, Args)]
+struct SubmitArgs {
+    /// highway | reach
+    #[arg(long)]
+    env: String,
+    /// random | scripted | mixed
+    #[arg(long, default_value = "mixed")]
+    policy: String,
+    #[arg(long)]
+    episodes: u64,
+    /// vanilla | sparse | uniform | oracle | hazard | rci
+    #[arg(long, default_value = "sparse")]
+    method: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Stop-label noise k (t* moves by up to k steps).
+    #[arg(long, default_value_t = 0)]
+    label_noise: u32,
+    /// Episodes per shard (0 = the coordinator's default).
+    #[arg(long, default_value_t = 0)]
+    shard_episodes: u64,
+    /// JSON object of env config fields to override.
+    #[arg(long)]
+    env_config: Option<String>,
+    /// JSON of the cost methods' config (rci_costs::CostConfig).
+    #[arg(long)]
+    cost_config: Option<String>,
+    /// Follow the job until it finishes.
+    #[arg(long)]
+    watch: bool,
+}
+
+pub fn run(a: JobArgs) -> anyhow::Result<()> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?
+        .block_on(run_async(a))
+}
+
+async fn run_async(a: JobArgs) -> anyhow::Result<()> {
+    let uri = rci_service::endpoint_uri(&a.addr);
+    let channel = Channel::from_shared(uri.clone())
+        .with_context(|| format!("bad --addr {}", a.addr))?
+        .connect_timeout(Duration::from_secs(5))
+        .connect()
+        .await
+        .with_context(|| format!("connecting to the coordinator at {uri}"))?;
+    let mut c = CoordinatorClient::new(channel);
+    match a.cmd {
+        JobCmd::Submit(s) => {
+            let policy_mix = match s.policy.as_str() {
+                "mixed" => Vec::new(),
+                p => vec![v1::PolicyWeight {
+                    policy: p.to_string(),
+                    weight: 1,
+                }],
+            };
+            let job = c
+                .submit_job(v1::SubmitJobRequest {
+                    generate: Some(v1::GenerateSpec {
+                        env: s.env,
+                        env_config_json: s.env_config.unwrap_or_default(),
+                        policy_mix,
+                        episodes: s.episodes,
+                        seed: s.seed,
+                        label_noise_k: s.label_noise,
+                    }),
+                    cost_method: s.method,
+                    cost_config_json: s.cost_config.unwrap_or_default(),
+                    shard_episodes: s.shard_episodes,
+                })
+                .await
+                .map_err(status_error)?
+                .into_inner();
+            println!("{}", job.job_id);
+            if s.watch {
+                watch(&mut c, job.job_id).await?;
+            }
+        }
+        JobCmd::Status { job_id } => {
+            let j = c
+                .get_job(v1::GetJobRequest { job_id })
+                .await
+                .map_err(status_error)?
+                .into_inner();
+            print_job(&j);
+        }
+        JobCmd::Watch { job_id } => watch(&mut c, job_id).await?,
+        JobCmd::Cancel { job_id } => {
+            let j = c
+                .cancel_job(v1::GetJobRequest { job_id })
+                .await
+                .map_err(status_error)?
+                .into_inner();
+            print_job(&j);
+        }
+        JobCmd::List { limit } => {
+            let jobs = c
+                .list_jobs(v1::ListJobsRequest { limit })
+                .await
+                .map_err(status_error)?
+                .into_inner()
+                .jobs;
+            let mut t = comfy_table::Table::new();
+            t.set_header([
+                "job", "state", "stage", "env", "method", "seed", "episodes", "shards",
+            ]);
+            for j in &jobs {
+                t.add_row(vec![
+                    j.job_id.clone(),
+                    state_name(j),
+                    j.stage.clone(),
+                    j.env.clone(),
+                    j.cost_method.clone(),
+                    j.seed.to_string(),
+                    format!("{}/{}", j.episodes_done, j.episodes),
+                    format!("{}/{}", j.shards_done, j.shards_total),
+                ]);
+            }
+            println!("{t}");
+        }
+    }
+    Ok(())
+}
+
+async fn watch(c: &mut CoordinatorClient<Channel>, job_id: String) -> anyhow::Result<()> {
+    let mut stream = c
+        .watch_job(v1::GetJobRequest { job_id })
+        .await
+        .map_err(status_error)?
+        .into_inner();
+    let mut last = None;
+    while let Some(j) = stream.message().await.map_err(status_error)? {
+        print_job(&j);
+        last = Some(j);
+    }
+    match last {
+        Some(j) if j.state() == v1::JobState::Succeeded => Ok(()),
+        Some(j) => anyhow::bail!("job {} ended {}: {}", j.job_id, state_name(&j), j.error),
+        None => anyhow::bail!("the coordinator sent no snapshot"),
+    }
+}
+
+fn state_name(j: &v1::Job) -> String {
+    j.state()
+        .as_str_name()
+        .trim_start_matches("JOB_STATE_")
+        .to_ascii_lowercase()
+}
+
+fn print_job(j: &v1::Job) {
+    let mut line = format!(
+        "{} {} stage={} episodes={}/{} shards={}/{} steps={}",
+        j.job_id,
+        state_name(j),
+        j.stage,
+        j.episodes_done,
+        j.episodes,
+        j.shards_done,
+        j.shards_total,
+        j.steps_done
+    );
+    if !j.output_path.is_empty() {
+        line += &format!(" output={}", j.output_path);
+    }
+    if !j.error.is_empty() {
+        line += &format!(" error={:?}", j.error);
+    }
+    println!("{line}");
+}
+
+fn status_error(s: tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("{:?}: {}", s.code(), s.message())
+}

@@ -1,0 +1,211 @@
+//! Malformed input, table-driven: each request fails with INVALID_ARGUMENT naming the
+//! field, nothing is stored, and the services keep serving.
+
+use rci_e2e::*;
+use rci_proto::v1;
+use rci_proto::v1::redistributor_client::RedistributorClient;
+use tonic::Code;
+
+fn submission(f: impl FnOnce(&mut v1::SubmitJobRequest)) -> v1::SubmitJobRequest {
+    let mut r = v1::SubmitJobRequest {
+        generate: Some(reach_spec(8, 1, 0)),
+        cost_method: "sparse".into(),
+        ..Default::default()
+    };
+    f(&mut r);
+    r
+}
+
+fn spec_with(f: impl FnOnce(&mut v1::GenerateSpec)) -> v1::SubmitJobRequest {
+    submission(|r| f(r.generate.as_mut().unwrap()))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_submissions_and_chunks_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+
+    let cases: Vec<(v1::SubmitJobRequest, &str)> = vec![
+        (submission(|r| r.generate = None), "generate"),
+        (spec_with(|g| g.env = "mars".into()), "generate.env"),
+        (spec_with(|g| g.env = String::new()), "generate.env"),
+        (spec_with(|g| g.episodes = 0), "generate.episodes"),
+        (spec_with(|g| g.episodes = u64::MAX), "generate.episodes"),
+        (
+            spec_with(|g| g.label_noise_k = u32::MAX),
+            "generate.label_noise_k",
+        ),
+        (
+            spec_with(|g| g.env_config_json = "[1, 2]".into()),
+            "generate.env_config_json",
+        ),
+        (
+            spec_with(|g| g.env_config_json = r#"{"env": "highway"}"#.into()),
+            "generate.env_config_json",
+        ),
+        (
+            spec_with(|g| {
+                g.policy_mix = vec![v1::PolicyWeight {
+                    policy: "oracle-driver".into(),
+                    weight: 1,
+                }]
+            }),
+            "generate.policy_mix[0].policy",
+        ),
+        (
+            spec_with(|g| {
+                g.policy_mix = vec![v1::PolicyWeight {
+                    policy: "ppo".into(),
+                    weight: 1,
+                }]
+            }),
+            "generate.policy_mix[0].policy",
+        ),
+        (
+            submission(|r| r.cost_method = "magic".into()),
+            "cost_method",
+        ),
+        (submission(|r| r.cost_method = String::new()), "cost_method"),
+        (
+            submission(|r| r.cost_config_json = "{nope".into()),
+            "cost_config_json",
+        ),
+        (
+            submission(|r| r.cost_config_json = r#"{"unknown_knob": 1}"#.into()),
+            "cost_config_json",
+        ),
+        (
+            submission(|r| {
+                r.generate.as_mut().unwrap().episodes = 1_000_000;
+                r.shard_episodes = 1;
+            }),
+            "shard_episodes",
+        ),
+    ];
+    for (req, field) in cases {
+        let e = c.submit_job(req.clone()).await.expect_err(field);
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(
+            e.message().starts_with(&format!("{field}: ")),
+            "expected the message to name `{field}`: {}",
+            e.message()
+        );
+    }
+    for bad_id in ["", "no-such-job"] {
+        let e = c
+            .get_job(v1::GetJobRequest {
+                job_id: bad_id.into(),
+            })
+            .await
+            .unwrap_err();
+        assert!(matches!(e.code(), Code::InvalidArgument | Code::NotFound));
+    }
+    let listed = c.list_jobs(v1::ListJobsRequest::default()).await.unwrap();
+    assert!(
+        listed.into_inner().jobs.is_empty(),
+        "a refused job was stored"
+    );
+
+    // Malformed trajectory chunks to the redistributor: refused, and nothing spooled.
+    let good = {
+        let cfg = rci_service::spec::generate_config(&reach_spec(2, 1, 0), "g").unwrap();
+        rci_proto::batch_to_chunks(&rci_rollout::generate(&cfg, &|_| {}).unwrap()).remove(0)
+    };
+    type Mutation = Box<dyn Fn(&mut v1::TrajectoryChunk)>;
+    let chunk_cases: Vec<(Mutation, &str)> = vec![
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.rewards[0] = f32::NAN),
+            "chunk[0].rewards",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.observations[3] = f32::INFINITY),
+            "chunk[0].observations",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.obs_dim += 1),
+            "chunk[0].observations",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.act_dim = 0),
+            "chunk[0].act_dim",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| {
+                c.actions.pop();
+            }),
+            "chunk[0].actions",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.episode_lengths.clear()),
+            "chunk[0].episode_lengths",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.episodes.clear()),
+            "chunk[0].episodes",
+        ),
+        (
+            Box::new(|c: &mut v1::TrajectoryChunk| c.episode_lengths[0] = 0),
+            "chunk[0].episode_lengths[0]",
+        ),
+    ];
+    let mut r = RedistributorClient::new(channel(&red).await);
+    let put = |job_id: &str, chunk: Option<v1::TrajectoryChunk>| {
+        let key = v1::PutShardRequest {
+            msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
+                job_id: job_id.into(),
+                shard_id: 0,
+            })),
+        };
+        let chunk = chunk.map(|c| v1::PutShardRequest {
+            msg: Some(v1::put_shard_request::Msg::Chunk(c)),
+        });
+        tokio_stream::iter(std::iter::once(key).chain(chunk))
+    };
+    for (mutate, field) in chunk_cases {
+        let mut chunk = good.clone();
+        mutate(&mut chunk);
+        let e = r.put_shard(put("bad-job", Some(chunk))).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(e.message().starts_with(field), "{field}: {}", e.message());
+    }
+    for (job_id, chunk, field) in [
+        ("bad-job", None, "chunk"),
+        ("../escape", Some(good.clone()), "key.job_id"),
+        ("", Some(good.clone()), "key.job_id"),
+    ] {
+        let e = r.put_shard(put(job_id, chunk)).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().starts_with(field), "{field}: {}", e.message());
+    }
+    assert!(
+        !dir.path().join("spool").join("bad-job").exists(),
+        "a refused shard was spooled"
+    );
+    // Unknown cost method on Redistribute.
+    let header = v1::RedistributeRequest {
+        msg: Some(v1::redistribute_request::Msg::Header(
+            v1::RedistributeHeader {
+                cost_method: "telepathy".into(),
+                ..Default::default()
+            },
+        )),
+    };
+    let e = r
+        .redistribute(tokio_stream::iter([header]))
+        .await
+        .unwrap_err();
+    assert!(
+        e.message().starts_with("header.cost_method"),
+        "{}",
+        e.message()
+    );
+
+    // Both still serve: a good shard is stored and a good job accepted.
+    r.put_shard(put("good-job", Some(good))).await.unwrap();
+    let ok = c.submit_job(submission(|_| {})).await.unwrap().into_inner();
+    assert_eq!(ok.state(), v1::JobState::Queued);
+    coord.stop().await;
+    red.stop().await;
+}

@@ -1,0 +1,250 @@
+//! The services end to end: jobs submitted over gRPC produce exactly the dataset the
+//! embedded library path produces, a dead actor's lease is re-issued without losing or
+//! duplicating an episode, a restarted coordinator resumes its jobs, and malformed input is
+//! refused with INVALID_ARGUMENT naming the field while nothing is stored.
+
+use std::time::Duration;
+
+use rci_core::TrajectoryBatch;
+use rci_e2e::*;
+use rci_proto::v1::actor_registry_client::ActorRegistryClient;
+use rci_proto::v1::redistributor_client::RedistributorClient;
+use rci_proto::v1::{self, JobState};
+
+/// What the embedded path (`rci_rollout::generate` + `rci_costs::dense_costs`) makes of the
+/// same spec.
+fn embedded(spec: &v1::GenerateSpec, method: &str) -> TrajectoryBatch {
+    let cfg = rci_service::spec::generate_config(spec, "generate").unwrap();
+    let mut batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let cost_cfg = rci_costs::CostConfig {
+        seed: spec.seed,
+        ..Default::default()
+    };
+    let report = rci_costs::dense_costs(
+        method.parse().unwrap(),
+        &batch,
+        &cost_cfg,
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    batch.costs = report.costs;
+    batch
+}
+
+fn read(job: &v1::Job) -> TrajectoryBatch {
+    assert_eq!(job.state(), JobState::Succeeded, "{job:?}");
+    let (batch, meta) = rci_data::read_dataset(std::path::Path::new(&job.output_path)).unwrap();
+    assert_eq!(meta.extra["job_id"], job.job_id.as_str());
+    assert_eq!(meta.extra["cost_method"], job.cost_method.as_str());
+    batch
+}
+
+async fn submit(
+    client: &mut rci_proto::v1::coordinator_client::CoordinatorClient<tonic::transport::Channel>,
+    spec: v1::GenerateSpec,
+    method: &str,
+) -> v1::Job {
+    client
+        .submit_job(v1::SubmitJobRequest {
+            generate: Some(spec),
+            cost_method: method.into(),
+            ..Default::default()
+        })
+        .await
+        .expect("submit")
+        .into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn generate_and_label_matches_the_embedded_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let a1 = actor("a1", &coord, &red).await;
+    let a2 = actor("a2", &coord, &red).await;
+    let mut c = coordinator_client(&coord).await;
+
+    for (spec, method) in [
+        (reach_spec(64, 11, 0), "sparse"),
+        (reach_spec(64, 12, 3), "uniform"),
+    ] {
+        let job = submit(&mut c, spec.clone(), method).await;
+        assert_eq!(job.shards_total, 4);
+        let done = wait_job(&mut c, &job.job_id, Duration::from_secs(60)).await;
+        assert_eq!((done.episodes_done, done.shards_done), (64, 4));
+        let got = read(&done);
+        assert_eq!(got.len() as u64, done.steps_done);
+        let want = embedded(&spec, method);
+        assert!(
+            got == want,
+            "dataset over gRPC differs from the embedded path ({method})"
+        );
+    }
+    let listed = c
+        .list_jobs(v1::ListJobsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.jobs.len(), 2);
+
+    // Every server answers the standard health check.
+    for s in [&red, &coord, &a1, &a2] {
+        let mut h = tonic_health::pb::health_client::HealthClient::new(channel(s).await);
+        let r = h
+            .check(tonic_health::pb::HealthCheckRequest::default())
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            r.status(),
+            tonic_health::pb::health_check_response::ServingStatus::Serving
+        );
+    }
+    for s in [a1, a2, coord, red] {
+        s.stop().await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_dead_actors_shard_is_reissued_and_counted_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 1.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let spec = reach_spec(48, 5, 2);
+    let job = submit(&mut c, spec.clone(), "sparse").await;
+
+    // An actor registers, leases the first shard and dies without a word.
+    let mut rogue = ActorRegistryClient::new(channel(&coord).await);
+    let id = rogue
+        .register(v1::RegisterRequest {
+            name: "doomed".into(),
+            threads: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .actor_id;
+    let lease = rogue
+        .pull_work(v1::PullWorkRequest {
+            actor_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .expect("a shard");
+    assert_eq!((lease.shard_id, lease.attempt), (0, 1));
+
+    let healthy = actor("healthy", &coord, &red).await;
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(60)).await;
+    assert_eq!((done.episodes_done, done.shards_done), (48, 3));
+    let got = read(&done);
+    let ids: Vec<u64> = got.episodes.iter().map(|e| e.episode_id).collect();
+    assert_eq!(
+        ids,
+        (0..48).collect::<Vec<_>>(),
+        "every episode exactly once"
+    );
+    assert!(got == embedded(&spec, "sparse"));
+
+    // The dead actor's late completion changes nothing.
+    let late = rogue
+        .complete_shard(v1::CompleteShardRequest {
+            actor_id: id,
+            job_id: job.job_id.clone(),
+            shard_id: 0,
+            attempt: 1,
+            episodes: 16,
+            steps: 999,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!late.recorded);
+    let after = c
+        .get_job(v1::GetJobRequest {
+            job_id: job.job_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(after.steps_done, done.steps_done);
+    for s in [healthy, coord, red] {
+        s.stop().await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_restarted_coordinator_resumes_its_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let data = dir.path().join("coord");
+    let coord = coordinator(data.clone(), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let spec = reach_spec(40, 9, 0);
+    let job = submit(&mut c, spec.clone(), "uniform").await;
+    // Half the work happens before the restart: lease and finish shard 0 by hand.
+    let mut reg = ActorRegistryClient::new(channel(&coord).await);
+    let mut redc = RedistributorClient::new(channel(&red).await);
+    let id = reg
+        .register(v1::RegisterRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .actor_id;
+    let lease = reg
+        .pull_work(v1::PullWorkRequest {
+            actor_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    let mut cfg =
+        rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
+    cfg.shard = Some(lease.episode_start..lease.episode_end);
+    let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let msgs =
+        std::iter::once(v1::PutShardRequest {
+            msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
+                job_id: job.job_id.clone(),
+                shard_id: lease.shard_id,
+            })),
+        })
+        .chain(rci_proto::batch_to_chunks(&part).into_iter().map(|c| {
+            v1::PutShardRequest {
+                msg: Some(v1::put_shard_request::Msg::Chunk(c)),
+            }
+        }));
+    redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
+    reg.complete_shard(v1::CompleteShardRequest {
+        actor_id: id,
+        job_id: job.job_id.clone(),
+        shard_id: lease.shard_id,
+        attempt: lease.attempt,
+        episodes: part.num_episodes() as u64,
+        steps: part.len() as u64,
+    })
+    .await
+    .unwrap();
+    coord.stop().await;
+
+    let coord = coordinator(data, &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let before = c
+        .get_job(v1::GetJobRequest {
+            job_id: job.job_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((before.state(), before.shards_done), (JobState::Running, 1));
+    let a = actor("after-restart", &coord, &red).await;
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(60)).await;
+    assert!(read(&done) == embedded(&spec, "uniform"));
+    for s in [a, coord, red] {
+        s.stop().await;
+    }
+}
