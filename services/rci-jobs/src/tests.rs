@@ -1,3 +1,5 @@
+#![allow(clippy::single_range_in_vec_init)] // shard lists of one range are the point here
+
 use super::*;
 use proptest::prelude::*;
 

@@ -279,7 +279,8 @@ mod tests {
     #[test]
     fn rejects_bad_chunks_naming_the_field() {
         let good = batch_to_chunks(&batch(&[6, 4], 3)).remove(0);
-        let cases: Vec<(Box<dyn Fn(&mut v1::TrajectoryChunk)>, &str)> = vec![
+        type Mutation = Box<dyn Fn(&mut v1::TrajectoryChunk)>;
+        let cases: Vec<(Mutation, &str)> = vec![
             (
                 Box::new(|c: &mut v1::TrajectoryChunk| c.obs_dim = 0),
                 "chunk[0].obs_dim",

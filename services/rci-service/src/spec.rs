@@ -160,7 +160,8 @@ mod tests {
 
     #[test]
     fn refusals_name_the_field() {
-        let cases: Vec<(fn(&mut v1::GenerateSpec), &str)> = vec![
+        type Mutation = fn(&mut v1::GenerateSpec);
+        let cases: Vec<(Mutation, &str)> = vec![
             (
                 |s: &mut v1::GenerateSpec| s.env = "mars".into(),
                 "generate.env",

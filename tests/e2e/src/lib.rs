@@ -57,10 +57,8 @@ where
     }
 }
 
-fn signal(rx: oneshot::Receiver<()>) -> impl std::future::Future<Output = ()> + Send + 'static {
-    async move {
-        let _ = rx.await;
-    }
+async fn signal(rx: oneshot::Receiver<()>) {
+    let _ = rx.await;
 }
 
 pub async fn redistributor(spool: PathBuf) -> Server {

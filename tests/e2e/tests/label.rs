@@ -22,15 +22,15 @@ fn trajectory(len: usize, first_unsafe: Option<u32>, k: usize) -> v1::UserTrajec
             .collect(),
         rewards: (0..len).map(|t| 1.0 - t as f32 * 0.05).collect(),
         first_unsafe,
-        terminated: k % 3 == 0,
+        terminated: k.is_multiple_of(3),
     }
 }
 
 fn trajectories() -> Vec<v1::UserTrajectory> {
-    (0..12)
+    (0..12usize)
         .map(|k| {
             let len = 5 + k * 2;
-            let unsafe_at = (k % 2 == 0).then_some((k as u32 * 3) % len as u32);
+            let unsafe_at = k.is_multiple_of(2).then_some((k as u32 * 3) % len as u32);
             trajectory(len, unsafe_at, k)
         })
         .collect()
