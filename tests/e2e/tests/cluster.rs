@@ -100,8 +100,50 @@ async fn generate_and_label_matches_the_embedded_path() {
             tonic_health::pb::health_check_response::ServingStatus::Serving
         );
     }
+    // ... and reflection lists its services (what grpcurl needs).
+    for (s, want) in [
+        (&coord, "rci.v1.Coordinator"),
+        (&coord, "rci.v1.ActorRegistry"),
+        (&a1, "rci.v1.Actor"),
+        (&red, "rci.v1.Redistributor"),
+    ] {
+        let names = reflected_services(s).await;
+        assert!(names.iter().any(|n| n == want), "{want} not in {names:?}");
+        assert!(
+            names.iter().any(|n| n == "grpc.health.v1.Health"),
+            "{names:?}"
+        );
+    }
     for s in [a1, a2, coord, red] {
         s.stop().await;
+    }
+}
+
+async fn reflected_services(s: &Server) -> Vec<String> {
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    let mut client = ServerReflectionClient::new(channel(s).await);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut stream = client
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let resp = stream
+        .message()
+        .await
+        .unwrap()
+        .expect("a reflection response");
+    match resp.message_response {
+        Some(MessageResponse::ListServicesResponse(l)) => {
+            l.service.into_iter().map(|s| s.name).collect()
+        }
+        other => panic!("unexpected reflection answer {other:?}"),
     }
 }
 
