@@ -3,7 +3,16 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity
+.PHONY: setup run test bench lint parity image cluster-up cluster-down
+
+image: setup
+	bash deploy/build-image.sh
+
+cluster-up: setup
+	bash deploy/cluster.sh up
+
+cluster-down:
+	bash deploy/cluster.sh down
 
 setup:
 	@bash scripts/setup.sh
@@ -12,6 +21,8 @@ run: setup
 	$(CARGO) run --release -p rci -- run $(RUN_ARGS)
 
 test: setup
+	@if docker info >/dev/null 2>&1; then RCI_IMAGE_PROFILE=dev bash deploy/build-image.sh; \
+	else echo "no Docker engine answers: the compose cluster test will be skipped"; fi
 	$(CARGO) test --workspace --all-targets
 	$(CARGO) test --workspace --doc
 

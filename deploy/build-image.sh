@@ -9,19 +9,31 @@ cd "$(dirname "$0")/.."
 
 read -r -a BINS <<< "${RCI_IMAGE_BINS:-rci rci-coordinator rci-actor rci-redistributor rci-learner}"
 TAG=${RCI_IMAGE:-rci:local}
+# release (default) or dev: `make test` uses the dev binaries it builds anyway.
+PROFILE=${RCI_IMAGE_PROFILE:-release}
 STAGE=${RCI_IMAGE_STAGE:-$HOME/.cache/rci/image-stage}
 
 bash scripts/setup.sh
+# Only the services this checkout has.
+present=()
+for b in "${BINS[@]}"; do [ -d "services/$b" ] && present+=("$b"); done
+BINS=("${present[@]}")
 pkgs=()
 for b in "${BINS[@]}"; do pkgs+=(-p "$b"); done
-cargo build --release "${pkgs[@]}"
 target=${CARGO_TARGET_DIR:-target}
+if [ "$PROFILE" = dev ]; then
+  cargo build "${pkgs[@]}"
+  out="$target/debug"
+else
+  cargo build --release "${pkgs[@]}"
+  out="$target/release"
+fi
 
 rm -rf "$STAGE"
 mkdir -p "$STAGE/rootfs/usr/local/bin" "$STAGE/rootfs/tmp" "$STAGE/rootfs/data" "$STAGE/rootfs/etc"
 chmod 1777 "$STAGE/rootfs/tmp"
 for b in "${BINS[@]}"; do
-  cp "$target/release/$b" "$STAGE/rootfs/usr/local/bin/"
+  cp "$out/$b" "$STAGE/rootfs/usr/local/bin/"
 done
 # The merged-/usr symlinks of a Debian userland (/lib -> usr/lib, ...), so both spellings of
 # a library path resolve.
@@ -33,7 +45,7 @@ for l in /lib64 /lib /bin /sbin; do
 done
 # Every library any binary loads, at its real path; plus the dynamic loader.
 for b in "${BINS[@]}"; do
-  ldd "$target/release/$b" | awk '$3 ~ /^\// {print $3} $1 ~ /^\// {print $1}'
+  ldd "$out/$b" | awk '$3 ~ /^\// {print $3} $1 ~ /^\// {print $1}'
 done | sort -u | while read -r lib; do
   real=$(realpath "$lib")
   cp --parents "$real" "$STAGE/rootfs/"

@@ -31,6 +31,9 @@ services:
       RCI_LISTEN: 0.0.0.0:50051
       RCI_DATA_DIR: /data
       RCI_REDISTRIBUTOR: http://redistributor:50053
+      # A killed actor's shard is re-issued after this long without a heartbeat.
+      RCI_LEASE_TTL_S: "10"
+      RCI_HEARTBEAT_S: "2"
     volumes:
       - iceoryx2:/tmp/iceoryx2
       - jobs:/data

@@ -43,10 +43,14 @@ enum Command {
     /// Simulator tools: scenes and replays for parity checks.
     #[command(subcommand)]
     Env(cmd::env::EnvCmd),
+    /// Labeling jobs on a running cluster (a gRPC client of rci-coordinator).
+    Job(cmd::job::JobArgs),
     /// Print throughput figures (simulators, datasets, this machine's matmul ceiling).
     Bench(cmd::bench::BenchArgs),
     /// Show what libtorch sees (device, CUDA, threads).
     Doctor,
+    /// grpc.health.v1 check of a running service (exit 0 when SERVING).
+    Health(cmd::health::HealthArgs),
     /// (internal, for `rci bench`) peak memory of a BCQ-L learner on N transitions.
     #[command(hide = true)]
     BenchMemory {
@@ -67,6 +71,8 @@ fn main() -> anyhow::Result<()> {
         Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
         Command::BenchMemory { transitions } => cmd::bench_learners::learner_memory(transitions),
+        Command::Job(a) => cmd::job::run(a),
+        Command::Health(a) => cmd::health::run(a),
         Command::Doctor => {
             println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);
             Ok(())

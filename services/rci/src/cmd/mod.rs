@@ -3,6 +3,8 @@ pub mod bench_learners;
 pub mod costs;
 pub mod dataset;
 pub mod env;
+pub mod health;
+pub mod job;
 pub mod learn;
 pub mod policy;
 pub mod run;
