@@ -7,8 +7,14 @@ use prost::Message;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../proto");
-    let files = ["trajectory", "coordinator", "actor", "redistributor"]
-        .map(|f| root.join(format!("rci/v1/{f}.proto")));
+    let files = [
+        "trajectory",
+        "coordinator",
+        "actor",
+        "redistributor",
+        "learner",
+    ]
+    .map(|f| root.join(format!("rci/v1/{f}.proto")));
     for f in &files {
         println!("cargo:rerun-if-changed={}", f.display());
     }

@@ -208,6 +208,7 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
     let _ = state.store.set_stage(id, "write", now_ms());
     let path = state.output_path(id);
     let job_id = id.clone();
+    let train = spec.train.clone();
     let written = tokio::task::spawn_blocking(move || {
         let env_json = serde_json::to_value(&spec.generate.env).map_err(|e| e.to_string())?;
         let mut meta = DatasetMeta::new(
@@ -237,11 +238,71 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         Ok::<_, String>(path)
     })
     .await;
-    match written {
-        Ok(Ok(p)) => Outcome::Done(p.display().to_string()),
-        Ok(Err(e)) => Outcome::Fail(format!("writing the dataset: {e}")),
-        Err(e) => Outcome::Fail(format!("writer task: {e}")),
+    let path = match written {
+        Ok(Ok(p)) => p,
+        Ok(Err(e)) => return Outcome::Fail(format!("writing the dataset: {e}")),
+        Err(e) => return Outcome::Fail(format!("writer task: {e}")),
+    };
+    if let Some(t) = &train {
+        if let Some(o) = train_on_learner(state, id, &path, t).await {
+            return o;
+        }
     }
+    Outcome::Done(path.display().to_string())
+}
+
+/// Train on the learner; `None` when the result is stored, else what to do with the job.
+async fn train_on_learner(
+    state: &State,
+    id: &str,
+    path: &std::path::Path,
+    t: &crate::TrainStored,
+) -> Option<Outcome> {
+    let _ = state.store.set_stage(id, "train", now_ms());
+    let Some(addr) = state.cfg.learner.as_deref() else {
+        return Some(Outcome::Fail(
+            "the job asks for training but no learner is configured".into(),
+        ));
+    };
+    let dataset = match std::path::absolute(path) {
+        Ok(p) => p.display().to_string(),
+        Err(e) => return Some(Outcome::Fail(format!("dataset path: {e}"))),
+    };
+    let channel = match tonic::transport::Channel::from_shared(endpoint_uri(addr)) {
+        Ok(c) => c.connect_timeout(Duration::from_secs(2)),
+        Err(e) => return Some(Outcome::Fail(format!("learner address: {e}"))),
+    };
+    let channel = match channel.connect().await {
+        Ok(c) => c,
+        Err(e) => return Some(Outcome::Retry(format!("learner unreachable: {e}"))),
+    };
+    let t0 = Instant::now();
+    let mut client = rci_proto::v1::learner_client::LearnerClient::new(channel);
+    let r = client
+        .train(v1::TrainRequest {
+            dataset_path: dataset,
+            spec: Some(t.to_wire()),
+        })
+        .await;
+    let r = match r {
+        Ok(r) => r.into_inner(),
+        Err(s) if s.code() == tonic::Code::Unavailable => {
+            return Some(Outcome::Retry(format!("learner: {}", s.message())));
+        }
+        Err(s) => return Some(Outcome::Fail(format!("learner: {}", s.message()))),
+    };
+    tracing::info!(
+        run_id = %r.run_id,
+        budget = r.budget,
+        seconds = t0.elapsed().as_secs_f64(),
+        violation_rate = r.eval.as_ref().map(|e| e.violation_rate),
+        "trained on the learner"
+    );
+    let json = serde_json::to_string(&crate::TrainResult::from_wire(&r)).unwrap_or_default();
+    if let Err(e) = state.store.set_result(id, &json, now_ms()) {
+        return Some(Outcome::Fail(format!("storing the training result: {e}")));
+    }
+    None
 }
 
 fn status_outcome(s: tonic::Status) -> Outcome {

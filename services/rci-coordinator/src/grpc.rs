@@ -56,6 +56,11 @@ pub(crate) fn job_to_wire(j: &JobRecord) -> v1::Job {
         error: j.error.clone().unwrap_or_default(),
         created_ms: j.created_ms,
         updated_ms: j.updated_ms,
+        train: j
+            .result_json
+            .as_deref()
+            .and_then(|r| serde_json::from_str::<crate::TrainResult>(r).ok())
+            .map(|r| r.to_wire()),
     }
 }
 
@@ -64,6 +69,7 @@ pub(crate) fn validate_submission(
     r: &v1::SubmitJobRequest,
     default_shard: u64,
     max_shards: u64,
+    has_learner: bool,
 ) -> Result<StoredSpec, FieldError> {
     let g = r
         .generate
@@ -92,11 +98,31 @@ pub(crate) fn validate_submission(
             format!("{shard_episodes} gives {shards} shards, more than the limit of {max_shards}"),
         ));
     }
+    let train = match &r.train {
+        None => None,
+        Some(t) => {
+            let preset = rci_service::spec::check_train(t, "train")?;
+            if !has_learner {
+                return Err(field_error(
+                    "train",
+                    "this coordinator has no learner configured (--learner)",
+                ));
+            }
+            Some(crate::TrainStored {
+                budget_percentile: t.budget_percentile,
+                preset: preset.into(),
+                updates: t.updates,
+                eval_episodes: t.eval_episodes,
+                seed: t.seed,
+            })
+        }
+    };
     Ok(StoredSpec {
         generate,
         method,
         cost_config,
         shard_episodes,
+        train,
     })
 }
 
@@ -119,7 +145,12 @@ impl Coordinator for Api {
     ) -> Result<Response<v1::Job>, Status> {
         let r = request.into_inner();
         let cfg = &self.state.cfg;
-        let spec = validate_submission(&r, cfg.shard_episodes, cfg.max_shards)?;
+        let spec = validate_submission(
+            &r,
+            cfg.shard_episodes,
+            cfg.max_shards,
+            cfg.learner.is_some(),
+        )?;
         let id = format!("job-{}", uuid::Uuid::new_v4().simple());
         let new = NewJob {
             job_id: id.clone(),

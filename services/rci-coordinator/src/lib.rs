@@ -35,6 +35,8 @@ pub struct CoordinatorConfig {
     pub data_dir: PathBuf,
     /// Redistributor address.
     pub redistributor: String,
+    /// Learner address; jobs that ask for training are refused without one.
+    pub learner: Option<String>,
     /// Seconds a shard lease lasts without a heartbeat.
     pub lease_ttl_s: f64,
     /// Seconds between actor heartbeats (told to actors on registration).
@@ -54,6 +56,7 @@ impl Default for CoordinatorConfig {
         Self {
             data_dir: PathBuf::from("out/coordinator"),
             redistributor: "127.0.0.1:50053".into(),
+            learner: None,
             lease_ttl_s: 30.0,
             heartbeat_s: 5.0,
             shard_episodes: 256,
@@ -81,6 +84,76 @@ pub struct StoredSpec {
     pub method: CostMethod,
     pub cost_config: CostConfig,
     pub shard_episodes: u64,
+    /// Train on the learner after the dataset is written.
+    #[serde(default)]
+    pub train: Option<TrainStored>,
+}
+
+/// The training part of a job (rci.v1.TrainSpec).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainStored {
+    pub budget_percentile: f64,
+    pub preset: String,
+    pub updates: u64,
+    pub eval_episodes: u64,
+    pub seed: u64,
+}
+
+impl TrainStored {
+    pub fn to_wire(&self) -> rci_proto::v1::TrainSpec {
+        rci_proto::v1::TrainSpec {
+            budget_percentile: self.budget_percentile,
+            preset: self.preset.clone(),
+            updates: self.updates,
+            eval_episodes: self.eval_episodes,
+            seed: self.seed,
+        }
+    }
+}
+
+/// The learner's report as the store keeps it (`jobs.result_json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainResult {
+    pub run_id: String,
+    pub budget: f64,
+    pub updates: u64,
+    pub lambda: f64,
+    /// (episodes, violation rate, mean return, standard error)
+    pub eval: Option<(u64, f64, f64, f64)>,
+}
+
+impl TrainResult {
+    pub fn from_wire(r: &rci_proto::v1::TrainResponse) -> Self {
+        Self {
+            run_id: r.run_id.clone(),
+            budget: r.budget,
+            updates: r.updates,
+            lambda: r.lambda,
+            eval: r
+                .eval
+                .as_ref()
+                .map(|e| (e.episodes, e.violation_rate, e.mean_return, e.return_se)),
+        }
+    }
+
+    pub fn to_wire(&self) -> rci_proto::v1::TrainResponse {
+        rci_proto::v1::TrainResponse {
+            run_id: self.run_id.clone(),
+            budget: self.budget,
+            updates: self.updates,
+            lambda: self.lambda,
+            eval: self
+                .eval
+                .map(|(episodes, violation_rate, mean_return, return_se)| {
+                    rci_proto::v1::EvalResult {
+                        episodes,
+                        violation_rate,
+                        mean_return,
+                        return_se,
+                    }
+                }),
+        }
+    }
 }
 
 /// What the handlers and the driver share.

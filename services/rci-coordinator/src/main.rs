@@ -25,6 +25,9 @@ struct Args {
     /// Redistributor address.
     #[arg(long, env = "RCI_REDISTRIBUTOR")]
     redistributor: Option<String>,
+    /// Learner address (jobs with a training spec need one).
+    #[arg(long, env = "RCI_LEARNER")]
+    learner: Option<String>,
     /// Seconds a shard lease lasts without a heartbeat.
     #[arg(long, env = "RCI_LEASE_TTL_S")]
     lease_ttl_s: Option<f64>,
@@ -52,6 +55,9 @@ async fn main() -> anyhow::Result<()> {
     }
     if let Some(v) = a.redistributor {
         cfg.redistributor = v;
+    }
+    if let Some(v) = a.learner {
+        cfg.learner = Some(v);
     }
     if let Some(v) = a.lease_ttl_s {
         cfg.lease_ttl_s = v;

@@ -114,6 +114,8 @@ pub struct JobRecord {
     pub error: Option<String>,
     pub created_ms: i64,
     pub updated_ms: i64,
+    /// What the job produced besides its dataset (JSON; the coordinator's format).
+    pub result_json: Option<String>,
     pub shards_total: u32,
     pub shards_done: u32,
     pub episodes_done: u64,
@@ -151,7 +153,7 @@ pub struct Store {
 }
 
 const JOB_COLUMNS: &str = "j.job_id, j.kind, j.spec_json, j.state, j.stage, j.env, j.method, \
-     j.seed, j.episodes, j.output_path, j.error, j.created_ms, j.updated_ms, \
+     j.seed, j.episodes, j.output_path, j.error, j.created_ms, j.updated_ms, j.result_json, \
      (SELECT COUNT(*) FROM shards s WHERE s.job_id = j.job_id), \
      (SELECT COUNT(*) FROM shards s WHERE s.job_id = j.job_id AND s.state = 'done'), \
      (SELECT COALESCE(SUM(s.episodes), 0) FROM shards s WHERE s.job_id = j.job_id AND s.state = 'done'), \
@@ -174,10 +176,11 @@ fn job_from_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<(JobRecord, String)> 
             error: r.get(10)?,
             created_ms: r.get(11)?,
             updated_ms: r.get(12)?,
-            shards_total: r.get::<_, i64>(13)? as u32,
-            shards_done: r.get::<_, i64>(14)? as u32,
-            episodes_done: r.get::<_, i64>(15)? as u64,
-            steps_done: r.get::<_, i64>(16)? as u64,
+            result_json: r.get(13)?,
+            shards_total: r.get::<_, i64>(14)? as u32,
+            shards_done: r.get::<_, i64>(15)? as u32,
+            episodes_done: r.get::<_, i64>(16)? as u64,
+            steps_done: r.get::<_, i64>(17)? as u64,
         },
         state,
     ))
@@ -318,6 +321,15 @@ impl Store {
         self.conn().execute(
             "UPDATE jobs SET stage = ?2, updated_ms = ?3 WHERE job_id = ?1",
             params![job_id, stage, now_ms],
+        )?;
+        Ok(())
+    }
+
+    /// Attach a result (JSON) to a job.
+    pub fn set_result(&self, job_id: &str, result_json: &str, now_ms: i64) -> Result<()> {
+        self.conn().execute(
+            "UPDATE jobs SET result_json = ?2, updated_ms = ?3 WHERE job_id = ?1",
+            params![job_id, result_json, now_ms],
         )?;
         Ok(())
     }

@@ -5,7 +5,7 @@ use rusqlite::Connection;
 use crate::{Result, StoreError};
 
 /// Append-only: never edit a migration that has shipped, add the next one.
-const MIGRATIONS: &[&str] = &[
+pub(crate) const MIGRATIONS: &[&str] = &[
     // 1: jobs, shards, actors
     "CREATE TABLE jobs (
         job_id      TEXT PRIMARY KEY,
@@ -43,6 +43,8 @@ const MIGRATIONS: &[&str] = &[
         registered_ms INTEGER NOT NULL,
         last_seen_ms  INTEGER NOT NULL
     );",
+    // 2: a job's result (e.g. the learner's training report), JSON
+    "ALTER TABLE jobs ADD COLUMN result_json TEXT;",
 ];
 
 pub(crate) const VERSION: i64 = MIGRATIONS.len() as i64;

@@ -59,10 +59,12 @@ fn lifecycle_lease_complete_succeed() {
     );
     let j = s.get_job("a").unwrap().unwrap();
     assert_eq!((j.shards_done, j.episodes_done, j.steps_done), (3, 10, 100));
+    s.set_result("a", r#"{"ok":1}"#, 550).unwrap();
     assert!(s.succeed_job("a", "/tmp/x.parquet", 600).unwrap());
     let j = s.get_job("a").unwrap().unwrap();
     assert_eq!(j.state, JobState::Succeeded);
     assert_eq!(j.output_path.as_deref(), Some("/tmp/x.parquet"));
+    assert_eq!(j.result_json.as_deref(), Some(r#"{"ok":1}"#));
     // terminal jobs neither cancel nor fail
     assert_eq!(s.cancel_job("a", 700).unwrap().state, JobState::Succeeded);
     assert!(!s.fail_job("a", "late", 700).unwrap());
@@ -118,6 +120,30 @@ fn release_cancel_and_reissue() {
         s.complete_shard("a", 9, "x", 2, 2, 6),
         Err(StoreError::NotFound(_))
     ));
+}
+
+/// A store written by schema 1 opens under the current schema with its data.
+#[test]
+fn migrates_an_old_store() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("jobs.sqlite");
+    {
+        let mut conn = Connection::open(&path).unwrap();
+        let tx = conn.transaction().unwrap();
+        tx.execute_batch(schema::MIGRATIONS[0]).unwrap();
+        tx.pragma_update(None, "user_version", 1).unwrap();
+        tx.execute(
+            "INSERT INTO jobs (job_id, kind, spec_json, state, stage, env, method, seed, episodes, created_ms, updated_ms) \
+             VALUES ('old', 'generate', '{}', 'queued', 'rollout', 'reach', 'sparse', 1, 2, 0, 0)",
+            [],
+        )
+        .unwrap();
+        tx.commit().unwrap();
+    }
+    let s = Store::open(&path).unwrap();
+    assert_eq!(s.schema_version().unwrap(), schema::VERSION);
+    let j = s.get_job("old").unwrap().unwrap();
+    assert_eq!((j.state, j.result_json), (JobState::Queued, None));
 }
 
 #[test]

@@ -70,9 +70,19 @@ pub async fn redistributor(spool: PathBuf) -> Server {
 }
 
 pub async fn coordinator(data_dir: PathBuf, redistributor: &Server, lease_ttl_s: f64) -> Server {
+    coordinator_with(data_dir, redistributor, lease_ttl_s, None).await
+}
+
+pub async fn coordinator_with(
+    data_dir: PathBuf,
+    redistributor: &Server,
+    lease_ttl_s: f64,
+    learner: Option<&Server>,
+) -> Server {
     let cfg = rci_coordinator::CoordinatorConfig {
         data_dir,
         redistributor: redistributor.uri(),
+        learner: learner.map(Server::uri),
         lease_ttl_s,
         heartbeat_s: (lease_ttl_s / 4.0).min(1.0),
         shard_episodes: 16,
@@ -81,6 +91,15 @@ pub async fn coordinator(data_dir: PathBuf, redistributor: &Server, lease_ttl_s:
         ..Default::default()
     };
     spawn(|l, rx| rci_coordinator::serve(l, cfg, signal(rx))).await
+}
+
+pub async fn learner(data_dir: PathBuf, dataset_root: PathBuf) -> Server {
+    let cfg = rci_learner::LearnerConfig {
+        data_dir,
+        dataset_root,
+        grace_s: 5.0,
+    };
+    spawn(|l, rx| rci_learner::serve(l, cfg, signal(rx))).await
 }
 
 pub async fn actor(name: &str, coordinator: &Server, redistributor: &Server) -> Server {

@@ -1,0 +1,159 @@
+//! The learner service: BCQ-Lagrangian ([`rci_bcql::train`]'s learner) on a costed dataset
+//! at a percentile budget ([`rci_costs::budget_from_percentile`]), a checkpoint per run
+//! ([`rci_bcql::Bcql::save`]), and online evaluation ([`rci_eval::evaluate`]). The
+//! algorithms are the library crates'; this crate validates, runs them off the async
+//! threads and keeps the runs' folders.
+
+mod run;
+
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Duration;
+
+use rci_proto::MAX_MESSAGE_BYTES;
+use rci_proto::v1::learner_server::{Learner, LearnerServer};
+use rci_proto::v1::{self};
+use serde::Deserialize;
+use tokio::net::TcpListener;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+use tracing::Instrument;
+
+pub use run::{LearnError, MAX_EVAL_EPISODES, MAX_UPDATES};
+
+/// Settings of the learner.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// Runs (`runs/<run_id>/`: checkpoint + `run.json`).
+    pub data_dir: PathBuf,
+    /// Datasets may be read only from under this folder.
+    pub dataset_root: PathBuf,
+    /// Seconds in-flight requests may run on after a shutdown signal.
+    pub grace_s: f64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            data_dir: PathBuf::from("out/learner"),
+            dataset_root: PathBuf::from("."),
+            grace_s: 30.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("{0}: {1}")]
+    Dir(PathBuf, std::io::Error),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+#[derive(Debug)]
+struct Service {
+    cfg: Arc<LearnerConfig>,
+}
+
+impl From<LearnError> for Status {
+    fn from(e: LearnError) -> Self {
+        match e {
+            LearnError::Invalid { .. } => Status::invalid_argument(e.to_string()),
+            LearnError::NotFound(_) => Status::not_found(e.to_string()),
+            LearnError::Internal(_) => Status::internal(e.to_string()),
+        }
+    }
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, LearnError> + Send + 'static,
+) -> Result<T, Status> {
+    let span = tracing::Span::current();
+    tokio::task::spawn_blocking(move || span.in_scope(f))
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(Status::from)
+}
+
+type CkptStream = Pin<Box<dyn Stream<Item = Result<v1::CheckpointChunk, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for Service {
+    async fn train(
+        &self,
+        request: Request<v1::TrainRequest>,
+    ) -> Result<Response<v1::TrainResponse>, Status> {
+        let r = request.into_inner();
+        let spec = r
+            .spec
+            .ok_or_else(|| rci_service::invalid("spec", "is required"))?;
+        let span = tracing::info_span!(
+            "train",
+            dataset = %r.dataset_path,
+            seed = spec.seed,
+            budget_percentile = spec.budget_percentile
+        );
+        let cfg = self.cfg.clone();
+        let out = blocking(move || run::train(&cfg, &r.dataset_path, &spec))
+            .instrument(span)
+            .await?;
+        Ok(Response::new(out))
+    }
+
+    async fn evaluate(
+        &self,
+        request: Request<v1::EvaluateRequest>,
+    ) -> Result<Response<v1::EvalResult>, Status> {
+        let r = request.into_inner();
+        let span = tracing::info_span!("evaluate", run_id = %r.run_id, seed = r.seed);
+        let cfg = self.cfg.clone();
+        let out = blocking(move || run::evaluate_run(&cfg, &r.run_id, r.episodes, r.seed))
+            .instrument(span)
+            .await?;
+        Ok(Response::new(out))
+    }
+
+    type GetCheckpointStream = CkptStream;
+
+    async fn get_checkpoint(
+        &self,
+        request: Request<v1::GetCheckpointRequest>,
+    ) -> Result<Response<Self::GetCheckpointStream>, Status> {
+        let id = request.into_inner().run_id;
+        let cfg = self.cfg.clone();
+        let chunks = blocking(move || run::checkpoint_chunks(&cfg, &id)).await?;
+        Ok(Response::new(
+            Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok))) as CkptStream,
+        ))
+    }
+}
+
+/// Serve on `listener` until `shutdown`; in-flight training gets `grace_s` to finish.
+pub async fn serve(
+    listener: TcpListener,
+    cfg: LearnerConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    std::fs::create_dir_all(cfg.data_dir.join("runs"))
+        .map_err(|e| ServeError::Dir(cfg.data_dir.clone(), e))?;
+    let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    let (reporter, health, reflection) = rci_service::health_and_reflection();
+    reporter.set_serving::<LearnerServer<Service>>().await;
+    tracing::info!(
+        addr = ?listener.local_addr().ok(),
+        data_dir = %cfg.data_dir.display(),
+        device = ?rci_nn::default_device(),
+        "learner serving"
+    );
+    let svc = LearnerServer::new(Service { cfg: Arc::new(cfg) })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let router = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(svc);
+    rci_service::serve_with_grace(listener, grace, shutdown, router).await?;
+    Ok(())
+}

@@ -1,0 +1,271 @@
+//! One training run: validate, read the dataset, budget, BCQ-L, checkpoint, evaluate.
+//! Synchronous; the service calls it on a blocking thread.
+
+use std::path::{Path, PathBuf};
+
+use rand_chacha::ChaCha8Rng;
+use rci_bcql::{Bcql, BcqlAgent, BcqlConfig, Dataset, Multiplier};
+use rci_costs::{budget_from_percentile, cost_returns};
+use rci_envs::{EnvConfig, EnvKind};
+use rci_eval::{EvalConfig, evaluate};
+use rci_proto::v1;
+use rci_rollout::Policy;
+use serde::{Deserialize, Serialize};
+
+use crate::LearnerConfig;
+
+pub use rci_service::spec::{MAX_EVAL_EPISODES, MAX_UPDATES};
+const RUN_FILE: &str = "run.json";
+const CHUNK_BYTES: usize = 1024 * 1024;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnError {
+    #[error("{field}: {problem}")]
+    Invalid { field: String, problem: String },
+    #[error("{0} not found")]
+    NotFound(String),
+    #[error("{0}")]
+    Internal(String),
+}
+
+fn invalid(field: &str, problem: impl std::fmt::Display) -> LearnError {
+    LearnError::Invalid {
+        field: field.into(),
+        problem: problem.to_string(),
+    }
+}
+
+fn internal(e: impl std::fmt::Display) -> LearnError {
+    LearnError::Internal(e.to_string())
+}
+
+/// What a run folder records besides the checkpoint, for later evaluation.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunInfo {
+    dataset: String,
+    env: EnvConfig,
+    method: String,
+    budget_percentile: f64,
+    budget: f64,
+    preset: String,
+    updates: u64,
+    seed: u64,
+}
+
+/// The learned policy as a behaviour policy, so the evaluator can roll it out.
+struct AgentPolicy(BcqlAgent);
+
+impl Policy for AgentPolicy {
+    fn name(&self) -> &str {
+        "bcql"
+    }
+
+    fn act(&mut self, obs: &[f32], _rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
+        self.0.act(obs, obs.len() / self.0.obs_dim, actions)
+    }
+}
+
+fn run_id_ok(id: &str) -> Result<(), LearnError> {
+    let ok = !id.is_empty()
+        && id.len() <= 64
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            "run_id",
+            "must be 1..=64 characters of [A-Za-z0-9_-]",
+        ))
+    }
+}
+
+/// `path` resolved, and inside the dataset root.
+fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> {
+    if path.is_empty() {
+        return Err(invalid("dataset_path", "is required"));
+    }
+    let root = cfg
+        .dataset_root
+        .canonicalize()
+        .map_err(|e| internal(format!("dataset root {}: {e}", cfg.dataset_root.display())))?;
+    let p = Path::new(path)
+        .canonicalize()
+        .map_err(|e| invalid("dataset_path", format!("{path}: {e}")))?;
+    if !p.starts_with(&root) {
+        return Err(invalid(
+            "dataset_path",
+            format!("{path} is outside the dataset root {}", root.display()),
+        ));
+    }
+    Ok(p)
+}
+
+fn eval(env: &EnvConfig, agent: BcqlAgent, episodes: u64, seed: u64) -> v1::EvalResult {
+    let mut policy = AgentPolicy(agent);
+    let r = evaluate(env, &mut policy, &EvalConfig::new(episodes, seed));
+    tracing::info!(
+        episodes,
+        violation_rate = r.violation_rate,
+        mean_return = r.mean_return,
+        "evaluated"
+    );
+    v1::EvalResult {
+        episodes,
+        violation_rate: r.violation_rate,
+        mean_return: r.mean_return,
+        return_se: r.return_se,
+    }
+}
+
+pub(crate) fn train(
+    cfg: &LearnerConfig,
+    dataset: &str,
+    spec: &v1::TrainSpec,
+) -> Result<v1::TrainResponse, LearnError> {
+    let preset = rci_service::spec::check_train(spec, "spec").map_err(|e| LearnError::Invalid {
+        field: e.field,
+        problem: e.problem,
+    })?;
+    let q = spec.budget_percentile;
+    let path = dataset_path(cfg, dataset)?;
+    let (batch, meta) = rci_data::read_dataset(&path).map_err(|e| invalid("dataset_path", e))?;
+    let kind: EnvKind = meta.env.parse().map_err(|_| {
+        invalid(
+            "dataset_path",
+            format!("env `{}` has no simulator to evaluate in", meta.env),
+        )
+    })?;
+    let env: EnvConfig = serde_json::from_value(meta.env_config.clone())
+        .map_err(|e| invalid("dataset_path", format!("stored env config: {e}")))?;
+    let method = meta
+        .extra
+        .get("cost_method")
+        .and_then(|m| m.as_str())
+        .unwrap_or("sparse")
+        .to_string();
+    let mut bcfg = match (preset, kind) {
+        ("paper", EnvKind::Highway) => BcqlConfig::paper_highway(),
+        ("paper", EnvKind::Reach) => BcqlConfig::paper_reach(),
+        _ => BcqlConfig::quick(),
+    };
+    bcfg.seed = spec.seed;
+    bcfg.episode_len = match kind {
+        EnvKind::Highway => 40,
+        EnvKind::Reach => 50,
+    };
+    if spec.updates > 0 {
+        bcfg.updates = spec.updates as usize;
+    }
+    if method == "vanilla" {
+        bcfg.multiplier = Multiplier::Off;
+    }
+    let returns = cost_returns(&batch, &batch.costs, bcfg.gamma);
+    let budget =
+        budget_from_percentile(&returns, q).map_err(|e| invalid("spec.budget_percentile", e))?;
+    let run_id = format!("run-{}", uuid::Uuid::new_v4().simple());
+    tracing::info!(%run_id, env = %kind, %method, budget, updates = bcfg.updates, "training BCQ-Lagrangian");
+    let device = rci_nn::default_device();
+    let data = Dataset::new(&batch, &bcfg, device).map_err(|e| invalid("dataset_path", e))?;
+    let mut learner =
+        Bcql::new(bcfg.clone(), batch.obs_dim, batch.act_dim, budget, device).map_err(internal)?;
+    learner
+        .train_until(&data, bcfg.updates as u64, &mut |log| {
+            tracing::info!(
+                update = log.update,
+                lambda = log.lambda,
+                q_c = log.q_c,
+                updates_per_s = log.updates_per_s,
+                "bcql progress"
+            )
+        })
+        .map_err(internal)?;
+    let dir = cfg.data_dir.join("runs").join(&run_id);
+    learner.save(&dir).map_err(internal)?;
+    let info = RunInfo {
+        dataset: path.display().to_string(),
+        env: env.clone(),
+        method,
+        budget_percentile: q,
+        budget,
+        preset: preset.into(),
+        updates: bcfg.updates as u64,
+        seed: spec.seed,
+    };
+    std::fs::write(
+        dir.join(RUN_FILE),
+        serde_json::to_string_pretty(&info).map_err(internal)?,
+    )
+    .map_err(internal)?;
+    let eval = (spec.eval_episodes > 0)
+        .then(|| eval(&env, learner.agent(), spec.eval_episodes, spec.seed));
+    Ok(v1::TrainResponse {
+        run_id,
+        budget,
+        updates: bcfg.updates as u64,
+        lambda: learner.lambda(),
+        eval,
+    })
+}
+
+fn run_dir(cfg: &LearnerConfig, run_id: &str) -> Result<PathBuf, LearnError> {
+    run_id_ok(run_id)?;
+    let dir = cfg.data_dir.join("runs").join(run_id);
+    if !dir.join(RUN_FILE).exists() {
+        return Err(LearnError::NotFound(format!("run `{run_id}`")));
+    }
+    Ok(dir)
+}
+
+pub(crate) fn evaluate_run(
+    cfg: &LearnerConfig,
+    run_id: &str,
+    episodes: u64,
+    seed: u64,
+) -> Result<v1::EvalResult, LearnError> {
+    if episodes == 0 || episodes > MAX_EVAL_EPISODES {
+        return Err(invalid(
+            "episodes",
+            format!("{episodes} is outside 1..={MAX_EVAL_EPISODES}"),
+        ));
+    }
+    let dir = run_dir(cfg, run_id)?;
+    let info: RunInfo =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(RUN_FILE)).map_err(internal)?)
+            .map_err(internal)?;
+    let learner = Bcql::load(&dir, rci_nn::default_device()).map_err(internal)?;
+    Ok(eval(&info.env, learner.agent(), episodes, seed))
+}
+
+pub(crate) fn checkpoint_chunks(
+    cfg: &LearnerConfig,
+    run_id: &str,
+) -> Result<Vec<v1::CheckpointChunk>, LearnError> {
+    let dir = run_dir(cfg, run_id)?;
+    let mut names: Vec<String> = std::fs::read_dir(&dir)
+        .map_err(internal)?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_file())
+        .filter_map(|e| e.file_name().into_string().ok())
+        .collect();
+    names.sort();
+    let mut out = Vec::new();
+    for name in names {
+        let bytes = std::fs::read(dir.join(&name)).map_err(internal)?;
+        let mut offset = 0;
+        loop {
+            let end = (offset + CHUNK_BYTES).min(bytes.len());
+            out.push(v1::CheckpointChunk {
+                file: name.clone(),
+                offset: offset as u64,
+                data: bytes[offset..end].to_vec(),
+            });
+            offset = end;
+            if offset >= bytes.len() {
+                break;
+            }
+        }
+    }
+    Ok(out)
+}
