@@ -243,10 +243,10 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         Ok(Err(e)) => return Outcome::Fail(format!("writing the dataset: {e}")),
         Err(e) => return Outcome::Fail(format!("writer task: {e}")),
     };
-    if let Some(t) = &train {
-        if let Some(o) = train_on_learner(state, id, &path, t).await {
-            return o;
-        }
+    if let Some(t) = &train
+        && let Some(o) = train_on_learner(state, id, &path, t).await
+    {
+        return o;
     }
     Outcome::Done(path.display().to_string())
 }

@@ -137,6 +137,47 @@ pub fn env_config(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
     serde_json::from_value(value).map_err(|e| format!("{e}"))
 }
 
+/// Most gradient updates one training request may ask for.
+pub const MAX_UPDATES: u64 = 1_000_000;
+/// Most evaluation episodes one request may ask for.
+pub const MAX_EVAL_EPISODES: u64 = 100_000;
+
+/// Check a training spec (the coordinator at submission, the learner on Train); returns the
+/// preset name (`quick` when empty).
+pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, FieldError> {
+    let f = |name: &str| format!("{prefix}.{name}");
+    let q = spec.budget_percentile;
+    if !q.is_finite() || !(0.0..=100.0).contains(&q) {
+        return Err(field_error(
+            f("budget_percentile"),
+            format!("{q} is outside [0, 100]"),
+        ));
+    }
+    let preset = match spec.preset.as_str() {
+        "" | "quick" => "quick",
+        "paper" => "paper",
+        other => {
+            return Err(field_error(
+                f("preset"),
+                format!("unknown preset `{other}` (quick, paper)"),
+            ));
+        }
+    };
+    if spec.updates > MAX_UPDATES {
+        return Err(field_error(
+            f("updates"),
+            format!("{} exceeds {MAX_UPDATES}", spec.updates),
+        ));
+    }
+    if spec.eval_episodes > MAX_EVAL_EPISODES {
+        return Err(field_error(
+            f("eval_episodes"),
+            format!("{} exceeds {MAX_EVAL_EPISODES}", spec.eval_episodes),
+        ));
+    }
+    Ok(preset)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -212,45 +253,4 @@ mod tests {
             assert_eq!(e.field, field, "{e}");
         }
     }
-}
-
-/// Most gradient updates one training request may ask for.
-pub const MAX_UPDATES: u64 = 1_000_000;
-/// Most evaluation episodes one request may ask for.
-pub const MAX_EVAL_EPISODES: u64 = 100_000;
-
-/// Check a training spec (the coordinator at submission, the learner on Train); returns the
-/// preset name (`quick` when empty).
-pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, FieldError> {
-    let f = |name: &str| format!("{prefix}.{name}");
-    let q = spec.budget_percentile;
-    if !q.is_finite() || !(0.0..=100.0).contains(&q) {
-        return Err(field_error(
-            f("budget_percentile"),
-            format!("{q} is outside [0, 100]"),
-        ));
-    }
-    let preset = match spec.preset.as_str() {
-        "" | "quick" => "quick",
-        "paper" => "paper",
-        other => {
-            return Err(field_error(
-                f("preset"),
-                format!("unknown preset `{other}` (quick, paper)"),
-            ));
-        }
-    };
-    if spec.updates > MAX_UPDATES {
-        return Err(field_error(
-            f("updates"),
-            format!("{} exceeds {MAX_UPDATES}", spec.updates),
-        ));
-    }
-    if spec.eval_episodes > MAX_EVAL_EPISODES {
-        return Err(field_error(
-            f("eval_episodes"),
-            format!("{} exceeds {MAX_EVAL_EPISODES}", spec.eval_episodes),
-        ));
-    }
-    Ok(preset)
 }

@@ -65,6 +65,19 @@ struct SubmitArgs {
     /// JSON of the cost methods' config (rci_costs::CostConfig).
     #[arg(long)]
     cost_config: Option<String>,
+    /// Train BCQ-Lagrangian on the dataset (on the cluster's learner) at this budget
+    /// percentile (0-100), then evaluate it online.
+    #[arg(long)]
+    train_budget_percentile: Option<f64>,
+    /// quick | paper
+    #[arg(long, default_value = "quick")]
+    train_preset: String,
+    /// Gradient updates (0 = the preset's).
+    #[arg(long, default_value_t = 0)]
+    train_updates: u64,
+    /// Online evaluation episodes after training.
+    #[arg(long, default_value_t = 50)]
+    eval_episodes: u64,
     /// Follow the job until it finishes.
     #[arg(long)]
     watch: bool,
@@ -108,6 +121,13 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                     cost_method: s.method,
                     cost_config_json: s.cost_config.unwrap_or_default(),
                     shard_episodes: s.shard_episodes,
+                    train: s.train_budget_percentile.map(|q| v1::TrainSpec {
+                        budget_percentile: q,
+                        preset: s.train_preset.clone(),
+                        updates: s.train_updates,
+                        eval_episodes: s.eval_episodes,
+                        seed: s.seed,
+                    }),
                 })
                 .await
                 .map_err(status_error)?
@@ -202,6 +222,18 @@ fn print_job(j: &v1::Job) {
     );
     if !j.output_path.is_empty() {
         line += &format!(" output={}", j.output_path);
+    }
+    if let Some(t) = &j.train {
+        line += &format!(
+            " run={} budget={:.4} updates={}",
+            t.run_id, t.budget, t.updates
+        );
+        if let Some(e) = &t.eval {
+            line += &format!(
+                " violation_rate={:.3} return={:.2}±{:.2}",
+                e.violation_rate, e.mean_return, e.return_se
+            );
+        }
     }
     if !j.error.is_empty() {
         line += &format!(" error={:?}", j.error);
