@@ -31,6 +31,7 @@ services:
       RCI_LISTEN: 0.0.0.0:50051
       RCI_DATA_DIR: /data
       RCI_REDISTRIBUTOR: http://redistributor:50053
+      RCI_LEARNER: http://learner:50054
       # A killed actor's shard is re-issued after this long without a heartbeat.
       RCI_LEASE_TTL_S: "10"
       RCI_HEARTBEAT_S: "2"
@@ -61,6 +62,29 @@ services:
       - coordinator
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci", "health", "--addr", "http://127.0.0.1:50053"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  learner:
+    <<: *service
+    entrypoint: ["/usr/local/bin/rci-learner"]
+    ipc: "service:coordinator"
+    pid: "service:coordinator"
+    environment:
+      <<: *env
+      RCI_LISTEN: 0.0.0.0:50054
+      RCI_DATA_DIR: /learner
+      # Datasets the learner may read: the coordinator's job outputs.
+      RCI_DATASET_ROOT: /data
+    volumes:
+      - iceoryx2:/tmp/iceoryx2
+      - jobs:/data:ro
+      - learner:/learner
+    depends_on:
+      - coordinator
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/rci", "health", "--addr", "http://127.0.0.1:50054"]
       interval: 5s
       timeout: 3s
       retries: 20
@@ -100,3 +124,4 @@ volumes:
   iceoryx2:
   jobs:
   spool:
+  learner:
