@@ -190,10 +190,16 @@ pub async fn serve(
     );
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
-    let worker = cfg.pull_work.then(|| {
+    // The work loop runs inside this future (not spawned), so dropping `serve` stops it too:
+    // a crashed actor leaves its lease to expire, as a killed process would.
+    let worker = {
         let (cfg, pool, rx) = (cfg.clone(), pool.clone(), stop_rx.clone());
-        tokio::spawn(async move { work_loop(cfg, pool, rx).await })
-    });
+        async move {
+            if cfg.pull_work {
+                work_loop(cfg, pool, rx).await;
+            }
+        }
+    };
     let (reporter, health, reflection) = rci_service::health_and_reflection();
     reporter.set_serving::<ActorServer<Service>>().await;
     let svc = ActorServer::new(Service { pool })
@@ -208,11 +214,11 @@ pub async fn serve(
         shutdown.await;
         let _ = stop_tx.send(true);
     };
-    let served = rci_service::serve_with_grace(listener, grace, signal, router).await;
-    if let Some(w) = worker {
-        // The loop itself bounds its in-flight shard by the grace period.
-        let _ = tokio::time::timeout(grace + Duration::from_secs(2), w).await;
-    }
+    // The loop bounds its in-flight shard by the grace period itself.
+    let (served, ()) = tokio::join!(
+        rci_service::serve_with_grace(listener, grace, signal, router),
+        worker
+    );
     served?;
     Ok(())
 }

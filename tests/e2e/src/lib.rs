@@ -26,6 +26,12 @@ impl Server {
         format!("http://{}", self.addr)
     }
 
+    /// Drop the server mid-flight, as a killed process would: no shutdown, no goodbye.
+    pub async fn kill(self) {
+        self.task.abort();
+        let _ = self.task.await;
+    }
+
     /// Send the shutdown signal and wait for `serve` to return.
     pub async fn stop(mut self) {
         if let Some(s) = self.stop.take() {

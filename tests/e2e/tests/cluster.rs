@@ -218,6 +218,66 @@ async fn a_dead_actors_shard_is_reissued_and_counted_once() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_actor_killed_mid_job_loses_and_duplicates_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 1.0).await;
+    let mut c = coordinator_client(&coord).await;
+    // Highway is slow enough (tens of ms a shard) to kill the actor between shards.
+    let spec = v1::GenerateSpec {
+        env: "highway".into(),
+        episodes: 48,
+        seed: 21,
+        ..Default::default()
+    };
+    let job = c
+        .submit_job(v1::SubmitJobRequest {
+            generate: Some(spec.clone()),
+            cost_method: "sparse".into(),
+            shard_episodes: 6,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let doomed = actor("doomed", &coord, &red).await;
+    let get = v1::GetJobRequest {
+        job_id: job.job_id.clone(),
+    };
+    let before_kill = tokio::time::timeout(Duration::from_secs(60), async {
+        loop {
+            let j = c.get_job(get.clone()).await.unwrap().into_inner();
+            if j.shards_done >= 1 {
+                return j;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+    .expect("the first actor completes a shard");
+    doomed.kill().await;
+    let at_kill = c.get_job(get.clone()).await.unwrap().into_inner();
+    assert!(
+        at_kill.shards_done < at_kill.shards_total,
+        "the actor finished the whole job before it was killed ({before_kill:?})"
+    );
+    let rescuer = actor("rescuer", &coord, &red).await;
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(120)).await;
+    assert_eq!((done.episodes_done, done.shards_done), (48, 8));
+    let got = read(&done);
+    let ids: Vec<u64> = got.episodes.iter().map(|e| e.episode_id).collect();
+    assert_eq!(
+        ids,
+        (0..48).collect::<Vec<_>>(),
+        "every episode exactly once"
+    );
+    assert!(got == embedded(&spec, "sparse"));
+    for s in [rescuer, coord, red] {
+        s.stop().await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_restarted_coordinator_resumes_its_jobs() {
     let dir = tempfile::tempdir().unwrap();
     let red = redistributor(dir.path().join("spool")).await;
