@@ -278,6 +278,83 @@ async fn an_actor_killed_mid_job_loses_and_duplicates_nothing() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn shards_the_redistributor_lacks_are_reissued_and_cancel_stops_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let spec = reach_spec(32, 8, 1);
+    let job = submit(&mut c, spec.clone(), "sparse").await;
+
+    // An actor reports shard 0 done without uploading it (its data never arrived).
+    let mut reg = ActorRegistryClient::new(channel(&coord).await);
+    let id = reg
+        .register(v1::RegisterRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .actor_id;
+    let lease = reg
+        .pull_work(v1::PullWorkRequest {
+            actor_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    let recorded = reg
+        .complete_shard(v1::CompleteShardRequest {
+            actor_id: id.clone(),
+            job_id: job.job_id.clone(),
+            shard_id: lease.shard_id,
+            attempt: lease.attempt,
+            episodes: 16,
+            steps: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .recorded;
+    assert!(recorded);
+    // A real actor does the rest; the coordinator finds shard 0 missing at the
+    // redistributor, re-issues it, and the job still ends with every episode once.
+    let a = actor("a", &coord, &red).await;
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(60)).await;
+    let got = read(&done);
+    assert!(got == embedded(&spec, "sparse"));
+    assert_eq!(
+        done.steps_done,
+        got.len() as u64,
+        "the bogus count was replaced"
+    );
+    a.stop().await;
+
+    // A cancelled job hands out no more work.
+    let queued = submit(&mut c, reach_spec(16, 1, 0), "sparse").await;
+    let cancelled = c
+        .cancel_job(v1::GetJobRequest {
+            job_id: queued.job_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(cancelled.state(), JobState::Cancelled);
+    let none = reg
+        .pull_work(v1::PullWorkRequest { actor_id: id })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease;
+    assert!(none.is_none());
+    let watched = wait_job(&mut c, &queued.job_id, Duration::from_secs(5)).await;
+    assert_eq!(watched.state(), JobState::Cancelled);
+    for s in [coord, red] {
+        s.stop().await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_restarted_coordinator_resumes_its_jobs() {
     let dir = tempfile::tempdir().unwrap();
     let red = redistributor(dir.path().join("spool")).await;
