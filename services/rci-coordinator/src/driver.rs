@@ -159,6 +159,7 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
             seed: spec.generate.seed,
             job_id: id.clone(),
             shards: job.shards_total,
+            model_id: String::new(),
         })),
     };
     let mut stream = match client.redistribute(tokio_stream::iter([header])).await {

@@ -247,6 +247,7 @@ async fn costs_and_store(
             seed: h.seed,
             job_id: String::new(),
             shards: 0,
+            model_id: String::new(),
         })),
     }];
     let mut bytes = 0usize;

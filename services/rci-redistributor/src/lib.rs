@@ -176,69 +176,52 @@ impl Redistributor for Service {
         request: Request<Streaming<v1::RedistributeRequest>>,
     ) -> Result<Response<Self::RedistributeStream>, Status> {
         let mut stream = request.into_inner();
-        let header = match stream.message().await? {
-            Some(v1::RedistributeRequest {
-                msg: Some(redistribute_request::Msg::Header(h)),
-            }) => h,
-            _ => return Err(invalid("header", "the first message must be the header")),
-        };
-        let method: CostMethod = header
-            .cost_method
-            .parse()
-            .map_err(|e: rci_costs::CostError| invalid("header.cost_method", e))?;
-        let mut cost_cfg: CostConfig = if header.cost_config_json.trim().is_empty() {
-            CostConfig::default()
-        } else {
-            serde_json::from_str(&header.cost_config_json)
-                .map_err(|e| invalid("header.cost_config_json", e))?
-        };
-        cost_cfg.seed = header.seed;
+        let header = read_header(&mut stream).await?;
+        let (method, cost_cfg) = parse_header(&header)?;
         let span = tracing::info_span!(
             "redistribute",
             job_id = %header.job_id,
             method = %method,
-            seed = header.seed
+            seed = header.seed,
+            model_id = %header.model_id
         );
-        let batch = async {
-            if header.job_id.is_empty() {
-                let mut asm = Assembler::new();
-                while let Some(m) = stream.message().await? {
-                    match m.msg {
-                        Some(redistribute_request::Msg::Chunk(c)) => asm
-                            .push(c)
-                            .map_err(|e| Status::invalid_argument(e.to_string()))?,
-                        _ => return Err(invalid("chunk", "expected a chunk after the header")),
-                    }
-                }
-                asm.finish()
-                    .map_err(|e| Status::invalid_argument(e.to_string()))?
-                    .ok_or_else(|| invalid("chunk", "no trajectories to cost"))
-            } else {
-                check_job_id("header.job_id", &header.job_id)?;
-                let spool = self.spool.clone();
-                let (job, shards) = (header.job_id.clone(), header.shards);
-                tokio::task::spawn_blocking(move || load_job(&spool, &job, shards))
-                    .await
-                    .map_err(|e| Status::internal(e.to_string()))?
+        let model = if header.model_id.is_empty() {
+            None
+        } else {
+            check_job_id("header.model_id", &header.model_id)?;
+            let dir = self.spool.join(MODELS).join(&header.model_id);
+            if !dir.exists() {
+                return Err(Status::not_found(format!(
+                    "header.model_id: no model `{}`",
+                    header.model_id
+                )));
             }
-        }
-        .instrument(span.clone())
-        .await?;
+            Some(dir)
+        };
+        let batch = self
+            .read_batch(&header, &mut stream)
+            .instrument(span.clone())
+            .await?;
         let costed = tokio::task::spawn_blocking(move || {
             let _g = span.enter();
             let start = Instant::now();
             let mut batch = batch;
-            let report = rci_costs::dense_costs(method, &batch, &cost_cfg, &mut |stage, d, n| {
-                tracing::debug!(stage, done = d, total = n, "cost progress")
-            })
-            .map_err(|e| match e {
-                rci_costs::CostError::Batch(_) | rci_costs::CostError::Empty => {
-                    Status::invalid_argument(format!("trajectories: {e}"))
+            batch.costs = match model {
+                Some(dir) => {
+                    let m = rci_decomp::ReturnDecomposer::load(&dir)
+                        .map_err(|e| Status::internal(format!("loading the model: {e}")))?;
+                    m.redistribute(&batch)
+                        .map_err(|e| Status::invalid_argument(format!("trajectories: {e}")))?
+                        .costs
                 }
-                rci_costs::CostError::Config(_) => invalid("header.cost_config_json", e),
-                other => Status::internal(other.to_string()),
-            })?;
-            batch.costs = report.costs;
+                None => {
+                    rci_costs::dense_costs(method, &batch, &cost_cfg, &mut |stage, d, n| {
+                        tracing::debug!(stage, done = d, total = n, "cost progress")
+                    })
+                    .map_err(cost_status)?
+                    .costs
+                }
+            };
             let secs = start.elapsed().as_secs_f64().max(1e-9);
             tracing::info!(
                 episodes = batch.num_episodes(),
@@ -254,6 +237,157 @@ impl Redistributor for Service {
         let chunks = batch_to_chunks(&costed);
         let out = tokio_stream::iter(chunks.into_iter().map(Ok));
         Ok(Response::new(Box::pin(out) as ChunkStream))
+    }
+
+    async fn fit(
+        &self,
+        request: Request<Streaming<v1::RedistributeRequest>>,
+    ) -> Result<Response<v1::FitResponse>, Status> {
+        let mut stream = request.into_inner();
+        let header = read_header(&mut stream).await?;
+        let (_, cost_cfg) = parse_header(&header)?;
+        if !header.model_id.is_empty() {
+            return Err(invalid(
+                "header.model_id",
+                "Fit makes a model; leave it empty",
+            ));
+        }
+        let model_id = format!("model-{}", uuid::Uuid::new_v4().simple());
+        let span = tracing::info_span!(
+            "fit",
+            job_id = %header.job_id,
+            method = "rci",
+            seed = header.seed,
+            model_id = %model_id
+        );
+        let batch = self
+            .read_batch(&header, &mut stream)
+            .instrument(span.clone())
+            .await?;
+        let dir = self.spool.join(MODELS).join(&model_id);
+        let seed = header.seed;
+        let out = tokio::task::spawn_blocking(move || {
+            let _g = span.enter();
+            let start = Instant::now();
+            let dc = rci_decomp::DecompConfig {
+                seed,
+                ..cost_cfg.decomp
+            };
+            let model = rci_decomp::fit(&batch, &dc, &mut |p| {
+                tracing::debug!(epoch = p.epoch, epochs = p.epochs, "fit progress")
+            })
+            .map_err(|e| match e {
+                rci_decomp::DecompError::Batch(_) | rci_decomp::DecompError::Empty => {
+                    Status::invalid_argument(format!("trajectories: {e}"))
+                }
+                rci_decomp::DecompError::Config(_) => invalid("header.cost_config_json", e),
+                other => Status::internal(other.to_string()),
+            })?;
+            let check = model
+                .redistribute(&batch)
+                .map_err(|e| Status::internal(e.to_string()))?;
+            model
+                .save(&dir)
+                .map_err(|e| Status::internal(format!("saving the model: {e}")))?;
+            let seconds = start.elapsed().as_secs_f64();
+            tracing::info!(
+                episodes = batch.num_episodes(),
+                steps = batch.len(),
+                seconds,
+                max_return_error = check.max_return_error,
+                "decomposition fitted"
+            );
+            Ok::<_, Status>(v1::FitResponse {
+                model_id: String::new(),
+                episodes: batch.num_episodes() as u64,
+                steps: batch.len() as u64,
+                seconds,
+                max_return_error: check.max_return_error,
+            })
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))??;
+        Ok(Response::new(v1::FitResponse { model_id, ..out }))
+    }
+}
+
+/// Fitted models live under `<spool>/models/<model_id>/`.
+const MODELS: &str = "models";
+
+async fn read_header(
+    stream: &mut Streaming<v1::RedistributeRequest>,
+) -> Result<v1::RedistributeHeader, Status> {
+    match stream.message().await? {
+        Some(v1::RedistributeRequest {
+            msg: Some(redistribute_request::Msg::Header(h)),
+        }) => Ok(h),
+        _ => Err(invalid("header", "the first message must be the header")),
+    }
+}
+
+/// The cost method (rci when empty and a model is named) and the cost config, seeded.
+fn parse_header(h: &v1::RedistributeHeader) -> Result<(CostMethod, CostConfig), Status> {
+    let method: CostMethod = if h.cost_method.is_empty() && !h.model_id.is_empty() {
+        CostMethod::Rci
+    } else {
+        h.cost_method
+            .parse()
+            .map_err(|e: rci_costs::CostError| invalid("header.cost_method", e))?
+    };
+    if !h.model_id.is_empty() && method != CostMethod::Rci {
+        return Err(invalid(
+            "header.cost_method",
+            format!("a fitted model gives rci costs, not {method}"),
+        ));
+    }
+    let mut cfg: CostConfig = if h.cost_config_json.trim().is_empty() {
+        CostConfig::default()
+    } else {
+        serde_json::from_str(&h.cost_config_json)
+            .map_err(|e| invalid("header.cost_config_json", e))?
+    };
+    cfg.seed = h.seed;
+    Ok((method, cfg))
+}
+
+fn cost_status(e: rci_costs::CostError) -> Status {
+    match e {
+        rci_costs::CostError::Batch(_) | rci_costs::CostError::Empty => {
+            Status::invalid_argument(format!("trajectories: {e}"))
+        }
+        rci_costs::CostError::Config(_) => invalid("header.cost_config_json", e),
+        other => Status::internal(other.to_string()),
+    }
+}
+
+impl Service {
+    /// The batch a header names: the job's spooled shards, or the chunks that follow it.
+    async fn read_batch(
+        &self,
+        header: &v1::RedistributeHeader,
+        stream: &mut Streaming<v1::RedistributeRequest>,
+    ) -> Result<TrajectoryBatch, Status> {
+        if header.job_id.is_empty() {
+            let mut asm = Assembler::new();
+            while let Some(m) = stream.message().await? {
+                match m.msg {
+                    Some(redistribute_request::Msg::Chunk(c)) => asm
+                        .push(c)
+                        .map_err(|e| Status::invalid_argument(e.to_string()))?,
+                    _ => return Err(invalid("chunk", "expected a chunk after the header")),
+                }
+            }
+            asm.finish()
+                .map_err(|e| Status::invalid_argument(e.to_string()))?
+                .ok_or_else(|| invalid("chunk", "no trajectories to cost"))
+        } else {
+            check_job_id("header.job_id", &header.job_id)?;
+            let spool = self.spool.clone();
+            let (job, shards) = (header.job_id.clone(), header.shards);
+            tokio::task::spawn_blocking(move || load_job(&spool, &job, shards))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+        }
     }
 }
 

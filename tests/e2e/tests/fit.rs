@@ -1,0 +1,98 @@
+//! The redistributor's Fit keeps a decomposition model; Redistribute with its id applies it
+//! without refitting, equal to the library's `ReturnDecomposer` on the same batch.
+
+use rci_e2e::*;
+use rci_proto::chunk::Assembler;
+use rci_proto::v1::redistributor_client::RedistributorClient;
+use rci_proto::v1::{self, redistribute_request};
+use tonic::Code;
+
+fn msgs(
+    header: v1::RedistributeHeader,
+    batch: &rci_core::TrajectoryBatch,
+) -> impl tokio_stream::Stream<Item = v1::RedistributeRequest> + Send + 'static {
+    let v: Vec<_> = std::iter::once(v1::RedistributeRequest {
+        msg: Some(redistribute_request::Msg::Header(header)),
+    })
+    .chain(
+        rci_proto::batch_to_chunks(batch)
+            .into_iter()
+            .map(|c| v1::RedistributeRequest {
+                msg: Some(redistribute_request::Msg::Chunk(c)),
+            }),
+    )
+    .collect();
+    tokio_stream::iter(v)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fitted_model_is_kept_and_applied() {
+    let dir = tempfile::tempdir().unwrap();
+    let spool = dir.path().join("spool");
+    let red = redistributor(spool.clone()).await;
+    let mut r = RedistributorClient::new(channel(&red).await);
+    let cfg = rci_service::spec::generate_config(&reach_spec(24, 3, 0), "g").unwrap();
+    let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let tiny = r#"{"decomp": {"hidden": 8, "epochs": 2, "batch_size": 8}}"#;
+    let header = |model_id: &str| v1::RedistributeHeader {
+        cost_method: if model_id.is_empty() { "rci" } else { "" }.into(),
+        cost_config_json: tiny.into(),
+        seed: 5,
+        model_id: model_id.into(),
+        ..Default::default()
+    };
+
+    let fitted = r.fit(msgs(header(""), &batch)).await.unwrap().into_inner();
+    assert_eq!(fitted.episodes, 24);
+    assert!(fitted.max_return_error < 1e-4, "{fitted:?}");
+
+    let mut stream = r
+        .redistribute(msgs(header(&fitted.model_id), &batch))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut asm = Assembler::new();
+    while let Some(c) = stream.message().await.unwrap() {
+        asm.push(c).unwrap();
+    }
+    let costed = asm.finish().unwrap().unwrap();
+    let model =
+        rci_decomp::ReturnDecomposer::load(spool.join("models").join(&fitted.model_id)).unwrap();
+    let want = model.redistribute(&batch).unwrap().costs;
+    assert_eq!(
+        costed.costs, want,
+        "the service applies the kept model as the library does"
+    );
+    for ep in costed.iter_episodes() {
+        let sum: f64 = ep.costs().iter().map(|&c| f64::from(c)).sum();
+        assert!((sum - f64::from(ep.meta.label())).abs() < 1e-5);
+    }
+
+    // Unknown or malformed model ids, and a method a model cannot give.
+    for (id, method, code, field) in [
+        ("model-nope", "", Code::NotFound, "header.model_id"),
+        ("../../etc", "", Code::InvalidArgument, "header.model_id"),
+        (
+            fitted.model_id.as_str(),
+            "uniform",
+            Code::InvalidArgument,
+            "header.cost_method",
+        ),
+    ] {
+        let mut h = header(id);
+        h.cost_method = method.into();
+        let e = r.redistribute(msgs(h, &batch)).await.unwrap_err();
+        assert_eq!(e.code(), code, "{id}: {e:?}");
+        assert!(e.message().starts_with(field), "{field}: {}", e.message());
+    }
+    let mut bad = header("");
+    bad.cost_config_json = r#"{"decomp": {"hidden": 0}}"#.into();
+    let e = r.fit(msgs(bad, &batch)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(
+        e.message().starts_with("header.cost_config_json"),
+        "{}",
+        e.message()
+    );
+    red.stop().await;
+}
