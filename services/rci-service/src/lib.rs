@@ -122,31 +122,40 @@ pub async fn serve_with_grace(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
     router: tonic::transport::server::Router,
 ) -> Result<(), tonic::transport::Error> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let signalled = Arc::new(AtomicBool::new(false));
+    let flag = signalled.clone();
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     let server = router.serve_with_incoming_shutdown(incoming, async move {
         shutdown.await;
+        flag.store(true, Ordering::SeqCst);
         let _ = tx.send(());
     });
     tokio::pin!(server);
-    tokio::select! {
-        r = &mut server => return r,
-        _ = rx => {}
-    }
-    match tokio::time::timeout(grace, server).await {
-        Ok(r) => {
-            tracing::info!(outcome = "drained", "in-flight requests finished; stopped");
-            r
-        }
-        Err(_) => {
-            tracing::warn!(
-                outcome = "grace_expired",
-                grace_s = grace.as_secs_f64(),
-                "grace period over; dropping in-flight requests"
-            );
-            Ok(())
-        }
-    }
+    let finished = tokio::select! {
+        r = &mut server => Some(r),
+        _ = rx => None,
+    };
+    let result = match finished {
+        // Ended without a shutdown signal: a transport error.
+        Some(r) if !signalled.load(Ordering::SeqCst) => return r,
+        Some(r) => r,
+        None => match tokio::time::timeout(grace, server).await {
+            Ok(r) => r,
+            Err(_) => {
+                tracing::warn!(
+                    outcome = "grace_expired",
+                    grace_s = grace.as_secs_f64(),
+                    "grace period over; dropping in-flight requests"
+                );
+                return Ok(());
+            }
+        },
+    };
+    tracing::info!(outcome = "drained", "in-flight requests finished; stopped");
+    result
 }
 
 /// The message prefix of the redistributor's FAILED_PRECONDITION status for shards it does
