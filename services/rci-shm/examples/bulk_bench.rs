@@ -9,7 +9,11 @@
 //!   sends; the subscriber (a tokio task) awaits it and decodes it into a fully validated
 //!   `TrajectoryBatch` (checksum, flags, every invariant): batch in, batch out;
 //! * `shm view`: the same, but the subscriber verifies the borrowed view in place (layout +
-//!   checksum over every byte) instead of copying it out.
+//!   checksum over every byte) instead of copying it out;
+//! * `shm raw`: the transport alone: the publisher copies pre-encoded bytes into the loan,
+//!   the subscriber checks header and layout and touches each page (no checksum, no decode).
+//!
+//! A second table gives the single-threaded cost of encode, verify and decode.
 //!
 //! Throughput is payload bytes delivered per second of wall time with sender and receiver
 //! running concurrently, at most `queue_depth - 1` batches in flight (the receiver hands
@@ -28,6 +32,9 @@ const SIZES: [usize; 6] = [64 << 10, 256 << 10, 1 << 20, 4 << 20, 16 << 20, 64 <
 enum Receive {
     Decode,
     View,
+    /// Transport only: the sender copies pre-encoded bytes into the loan (`send_encoded`), the
+    /// receiver checks the header and layout and reads one byte per 4 KiB page.
+    Raw,
 }
 
 fn gbps(bytes: usize, elapsed: Duration) -> f64 {
@@ -55,6 +62,7 @@ fn memcpy(size: usize, total: usize) -> f64 {
 fn shm(rt: &tokio::runtime::Runtime, size: usize, total: usize, mode: Receive, tag: &str) -> f64 {
     let batch = batch_of_size(size, 1);
     let payload = rci_wire::encoded_len(&batch).expect("encodable");
+    let encoded = rci_wire::encode_to_vec(&batch, BatchIds::default()).expect("encode");
     let mut config = ChannelConfig::new(1, &format!("bench-{tag}-{size}"))
         .with_prefix(&format!("rci-bench-{}", std::process::id()));
     config.initial_payload_bytes = payload;
@@ -81,7 +89,13 @@ fn shm(rt: &tokio::runtime::Runtime, size: usize, total: usize, mode: Receive, t
                     shard: 0,
                     sequence: i,
                 };
-                publisher.send(&batch, ids).expect("send");
+                if mode == Receive::Raw {
+                    publisher
+                        .send_encoded(&encoded.0, &encoded.1)
+                        .expect("send");
+                } else {
+                    publisher.send(&batch, ids).expect("send");
+                }
             }
             publisher
         });
@@ -97,6 +111,17 @@ fn shm(rt: &tokio::runtime::Runtime, size: usize, total: usize, mode: Receive, t
                     std::hint::black_box(&b);
                 }
                 Receive::View => received.verify().expect("valid payload"),
+                Receive::Raw => {
+                    rci_wire::check_layout(&received.header(), received.payload())
+                        .expect("valid layout");
+                    let touched: u64 = received
+                        .payload()
+                        .iter()
+                        .step_by(4096)
+                        .map(|&b| u64::from(b))
+                        .sum();
+                    std::hint::black_box(touched);
+                }
             }
             drop(received);
             let _ = credit_tx.send(());
@@ -105,6 +130,35 @@ fn shm(rt: &tokio::runtime::Runtime, size: usize, total: usize, mode: Receive, t
         drop(sender.join().expect("sender thread"));
         gbps(payload * n, elapsed)
     })
+}
+
+/// Single-threaded costs of the wire format at one size, GB/s of payload: encode into a
+/// pre-faulted buffer (copy + hash), verify (hash), decode (hash + copy into fresh vectors +
+/// validate). Shows which step bounds the channel.
+fn components(size: usize, total: usize) -> (f64, f64, f64) {
+    let batch = batch_of_size(size, 1);
+    let len = rci_wire::encoded_len(&batch).expect("encodable");
+    let n = iterations(len, total, 8);
+    let mut buf = vec![0u8; len];
+    let ids = BatchIds::default();
+    let mut header = rci_wire::encode_into(&batch, ids, &mut buf).expect("encode");
+    let start = Instant::now();
+    for _ in 0..n {
+        header =
+            rci_wire::encode_into(&batch, ids, std::hint::black_box(&mut buf)).expect("encode");
+    }
+    let encode = gbps(len * n, start.elapsed());
+    let start = Instant::now();
+    for _ in 0..n {
+        rci_wire::verify(&header, std::hint::black_box(&buf)).expect("verify");
+    }
+    let verify = gbps(len * n, start.elapsed());
+    let start = Instant::now();
+    for _ in 0..n {
+        std::hint::black_box(rci_wire::decode(&header, &buf).expect("decode"));
+    }
+    let decode = gbps(len * n, start.elapsed());
+    (encode, verify, decode)
 }
 
 fn main() {
@@ -119,23 +173,41 @@ fn main() {
         .build()
         .expect("runtime");
     println!(
-        "{:>8} | {:>12} | {:>14} | {:>12} | {:>9} | {:>9}",
-        "batch", "memcpy GB/s", "shm decode GB/s", "shm view GB/s", "decode/mc", "view/mc"
+        "{:>8} | {:>11} | {:>10} | {:>10} | {:>10} | {:>9} | {:>7} | {:>6}",
+        "batch", "memcpy GB/s", "shm raw", "shm view", "shm decode", "raw/mc", "view/mc", "dec/mc"
     );
-    println!("{}", "-".repeat(80));
+    println!("{}", "-".repeat(92));
     for size in SIZES {
         let mc = memcpy(size, total);
         let decode = shm(&rt, size, total, Receive::Decode, "decode");
         let view = shm(&rt, size, total, Receive::View, "view");
+        let raw = shm(&rt, size, total, Receive::Raw, "raw");
         let label = if size >= 1 << 20 {
             format!("{} MiB", size >> 20)
         } else {
             format!("{} KiB", size >> 10)
         };
         println!(
-            "{label:>8} | {mc:>12.2} | {decode:>15.2} | {view:>13.2} | {:>9.2} | {:>9.2}",
-            decode / mc,
-            view / mc
+            "{label:>8} | {mc:>11.2} | {raw:>10.2} | {view:>10.2} | {decode:>10.2} | {:>9.2} | {:>7.2} | {:>6.2}",
+            raw / mc,
+            view / mc,
+            decode / mc
         );
+    }
+    println!();
+    println!("single-threaded wire-format costs (GB/s of payload):");
+    println!(
+        "{:>8} | {:>12} | {:>12} | {:>12}",
+        "batch", "encode", "verify", "decode"
+    );
+    println!("{}", "-".repeat(54));
+    for size in SIZES {
+        let (encode, verify, decode) = components(size, total);
+        let label = if size >= 1 << 20 {
+            format!("{} MiB", size >> 20)
+        } else {
+            format!("{} KiB", size >> 10)
+        };
+        println!("{label:>8} | {encode:>12.2} | {verify:>12.2} | {decode:>12.2}");
     }
 }
