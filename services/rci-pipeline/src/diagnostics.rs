@@ -57,7 +57,9 @@ pub fn example_trajectory(
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BlameProfile {
     /// `before_stop[k]` = mean cost k steps before t* (k = 0 is the stop step itself), over
-    /// stopped trajectories long enough to have that step; `counts[k]` of them.
+    /// stopped trajectories long enough to have that step after step 0 (step 0 holds the
+    /// prior and is reported in `first_step_*`; a trajectory stopped at t* = 0 counts only at
+    /// k = 0); `counts[k]` of them.
     pub before_stop: Vec<f64>,
     pub counts: Vec<usize>,
     /// Mean cost of step 0 over stopped trajectories with t* > 0 (blame on the start state,
@@ -91,9 +93,15 @@ pub fn blame_profile(batch: &TrajectoryBatch, costs: &[f32]) -> BlameProfile {
         match ep.meta.stop_index {
             Some(_) => {
                 let last = c.len() - 1;
-                for k in 0..K.min(c.len()) {
+                // Step 0 carries the model's prior C^_0 (it is reported apart below), so
+                // the profile stops before it: it shows blame on precursors, not on the start.
+                for k in 0..K.min(last) {
                     sum[k] += f64::from(c[last - k]);
                     counts[k] += 1;
+                }
+                if last == 0 {
+                    sum[0] += f64::from(c[0]);
+                    counts[0] += 1;
                 }
                 if last > 0 {
                     first_stopped += f64::from(c[0]);
