@@ -174,7 +174,12 @@ fn best_of(n: usize, mut f: impl FnMut() -> f64) -> f64 {
 
 /// Steps/s of the real highway-env on the same configuration, through the reference venv.
 fn python_highway_steps(steps: usize) -> anyhow::Result<f64> {
-    let py = std::env::var("RCI_PYTHON").unwrap_or_else(|_| "python3".into());
+    // The test-reference venv the build was configured with (scripts/setup.sh), so a bare
+    // `target/release/rci bench` finds highway-env too.
+    let py = std::env::var("RCI_PYTHON")
+        .ok()
+        .or_else(|| option_env!("RCI_PYTHON").map(String::from))
+        .unwrap_or_else(|| "python3".into());
     let script = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../../tests/parity/bench_highway_env.py"
