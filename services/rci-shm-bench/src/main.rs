@@ -7,7 +7,8 @@
 //! from the sample (at most `queue_depth - 1` in flight); gRPC encodes into a vector, streams it
 //! as 1 MiB chunks (`bytes::Bytes` slices, no copy on the client) over HTTP/2 on 127.0.0.1,
 //! reassembles with `rci_wire::Reassembler` and decodes. memcpy of the same size is measured in
-//! the same run. The machine is shared: compare ratios.
+//! the same run; `shm view` verifies the sample in place (layout + checksum) instead of
+//! decoding. The machine is shared: compare ratios.
 
 use std::pin::Pin;
 use std::time::{Duration, Instant};
@@ -127,10 +128,10 @@ async fn grpc(
     gbps(payload * n, elapsed)
 }
 
-async fn shm(size: usize, total: usize) -> f64 {
+async fn shm(size: usize, total: usize, decode: bool) -> f64 {
     let batch = batch_of_size(size, 1);
     let payload = rci_wire::encoded_len(&batch).expect("encodable");
-    let mut config = ChannelConfig::new(1, &format!("vs-grpc-{size}"))
+    let mut config = ChannelConfig::new(1, &format!("vs-grpc-{size}-{decode}"))
         .with_prefix(&format!("rci-bench-{}", std::process::id()));
     config.initial_payload_bytes = payload;
     let n = iterations(payload, total, 16);
@@ -163,7 +164,11 @@ async fn shm(size: usize, total: usize) -> f64 {
             start = Instant::now();
         }
         let received = subscriber.recv().await.expect("recv");
-        std::hint::black_box(received.decode().expect("valid batch"));
+        if decode {
+            std::hint::black_box(received.decode().expect("valid batch"));
+        } else {
+            received.verify().expect("valid payload");
+        }
         drop(received);
         let _ = credit_tx.send(());
     }
@@ -204,13 +209,21 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let mut client = BulkBenchClient::connect(format!("http://{addr}")).await?;
     println!(
-        "{:>8} | {:>11} | {:>15} | {:>16} | {:>9} | {:>8}",
-        "batch", "memcpy GB/s", "shm decode GB/s", "grpc decode GB/s", "shm/grpc", "shm/mc"
+        "{:>8} | {:>11} | {:>10} | {:>8} | {:>11} | {:>10} | {:>9} | {:>6}",
+        "batch",
+        "memcpy GB/s",
+        "shm decode",
+        "shm view",
+        "grpc decode",
+        "dec/grpc",
+        "view/grpc",
+        "dec/mc"
     );
-    println!("{}", "-".repeat(82));
+    println!("{}", "-".repeat(94));
     for size in SIZES {
         let mc = memcpy(size, shm_total);
-        let s = shm(size, shm_total).await;
+        let s = shm(size, shm_total, true).await;
+        let v = shm(size, shm_total, false).await;
         let g = grpc(&mut client, size, grpc_total).await;
         let label = if size >= 1 << 20 {
             format!("{} MiB", size >> 20)
@@ -218,8 +231,9 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
             format!("{} KiB", size >> 10)
         };
         println!(
-            "{label:>8} | {mc:>11.2} | {s:>15.2} | {g:>16.2} | {:>9.1} | {:>8.2}",
+            "{label:>8} | {mc:>11.2} | {s:>10.2} | {v:>8.2} | {g:>11.2} | {:>10.1} | {:>9.1} | {:>6.2}",
             s / g,
+            v / g,
             s / mc
         );
     }
