@@ -109,11 +109,14 @@ pub(crate) fn run_all(
         tch::set_num_threads(threads_before);
     }
     let mut out = Vec::with_capacity(jobs.len());
-    for r in results.into_inner().expect("no panics while locked") {
-        match r {
-            Some(r) => out.push(r?),
-            None => {}
-        }
+    // Jobs never started (after a failure) are `None`; the failure itself is returned.
+    for r in results
+        .into_inner()
+        .expect("no panics while locked")
+        .into_iter()
+        .flatten()
+    {
+        out.push(r?);
     }
     Ok(out)
 }

@@ -96,10 +96,13 @@ fn same_seed_same_numbers_and_invariants_hold() {
     assert_ne!(a.dataset, c.dataset);
 }
 
+/// A change that makes a config invalid.
+type Edit = fn(&mut PipelineConfig);
+
 #[test]
 fn bad_config_is_rejected_naming_the_field() {
     let dir = tempfile::tempdir().unwrap();
-    let cases: &[(&str, fn(&mut PipelineConfig))] = &[
+    let cases: &[(&str, Edit)] = &[
         ("budget_percentile", |c| c.budget_percentile = 101.0),
         ("budget_percentile", |c| c.budget_percentile = f64::NAN),
         ("episodes", |c| c.episodes = 0),
