@@ -34,6 +34,8 @@ mkdir -p "$STAGE/rootfs/usr/local/bin" "$STAGE/rootfs/tmp" "$STAGE/rootfs/data" 
 chmod 1777 "$STAGE/rootfs/tmp"
 for b in "${BINS[@]}"; do
   cp "$out/$b" "$STAGE/rootfs/usr/local/bin/"
+  # Debug info is most of a binary's size and nothing a container needs.
+  if command -v strip >/dev/null; then strip --strip-debug "$STAGE/rootfs/usr/local/bin/$b"; fi
 done
 # The merged-/usr symlinks of a Debian userland (/lib -> usr/lib, ...), so both spellings of
 # a library path resolve.
