@@ -33,7 +33,7 @@ pub struct LearnArgs {
     #[arg(long)]
     pub env: Option<EnvKind>,
     /// Budget: this percentile (0-100) of the dataset's discounted cost returns.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
     pub budget_percentile: f64,
     #[arg(long, value_enum, default_value = "quick")]
     pub preset: Preset,

@@ -55,7 +55,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub ppo_steps: Option<usize>,
     /// Budget: this percentile (0-100) of each method's discounted cost returns.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub budget_percentile: Option<f64>,
     /// Cost methods, comma-separated (vanilla,sparse,uniform,oracle,hazard,rci).
     #[arg(long, value_delimiter = ',')]
