@@ -72,8 +72,8 @@ pub struct PipelineConfig {
 impl PipelineConfig {
     /// The embedded default for `env`: a quick PPO (30k/50k steps), 2,000 episodes, all six
     /// methods, BCQ-L with small nets (critics and actor 64x64, VAE 128; the paper's algorithm
-    /// otherwise) for 3,000 updates, 3 seeds, two runs at a time. Sized for about 15-20
-    /// minutes per task on 2 CPU cores.
+    /// otherwise) for 3,000 updates, 3 seeds, two runs at a time. Measured on 2 idle CPU cores:
+    /// 5m40s on highway, 5m39s on reach (about 35 min when other builds share the cores).
     pub fn default_for(env: EnvKind) -> Self {
         let mut bcql = BcqlConfig::quick();
         bcql.critic_hidden = vec![64, 64];
