@@ -7,12 +7,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use rand_chacha::ChaCha8Rng;
-use rci_bcql::{BcqlAgent, BcqlConfig, Multiplier, train};
+use rci_bcql::{BcqlConfig, Multiplier, train};
 use rci_costs::{budget_from_percentile, cost_returns};
 use rci_envs::{EnvConfig, EnvKind};
 use rci_eval::{EvalConfig, evaluate};
-use rci_rollout::Policy;
 
 use crate::progress;
 
@@ -45,19 +43,6 @@ pub struct LearnArgs {
     pub eval_episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-}
-
-/// The learned policy as a behaviour policy, so the evaluator can roll it out.
-struct AgentPolicy(BcqlAgent);
-
-impl Policy for AgentPolicy {
-    fn name(&self) -> &str {
-        "bcql"
-    }
-
-    fn act(&mut self, obs: &[f32], _rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
-        self.0.act(obs, obs.len() / self.0.obs_dim, actions)
-    }
 }
 
 pub fn run(a: LearnArgs) -> anyhow::Result<()> {
@@ -96,10 +81,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         (Preset::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
     };
     cfg.seed = a.seed;
-    cfg.episode_len = match kind {
-        EnvKind::Highway => 40,
-        EnvKind::Reach => 50,
-    };
+    cfg.episode_len = rci_pipeline::episode_len(kind);
     if let Some(u) = a.updates {
         cfg.updates = u;
     }
@@ -125,7 +107,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         ));
     })?;
     pb.finish_and_clear();
-    let mut policy = AgentPolicy(agent);
+    let mut policy = rci_pipeline::AgentPolicy(agent);
     let result = evaluate(&env, &mut policy, &EvalConfig::new(a.eval_episodes, a.seed));
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED);
