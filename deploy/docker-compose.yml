@@ -8,7 +8,9 @@
 # Shared memory (iceoryx2) works across containers because they share one IPC namespace
 # (/dev/shm, owned by the coordinator container) and one iceoryx2 directory (/tmp/iceoryx2, a
 # named volume); they also share the coordinator's PID namespace so iceoryx2 can tell a dead
-# node from a live one and clean up after a killed container.
+# node from a live one and clean up after a killed container. Actors hand their shards to the
+# redistributor through that shared memory (RCI_BULK_PATH=shm); an actor on another host would
+# set RCI_BULK_PATH=grpc, which the redistributor accepts as well.
 version: "2.4"
 
 x-service: &service
@@ -55,6 +57,8 @@ services:
       <<: *env
       RCI_LISTEN: 0.0.0.0:50053
       RCI_SPOOL_DIR: /data/spool
+      RCI_BULK_PATH: shm
+      RCI_SHM_PREFIX: rci-cluster
     volumes:
       - iceoryx2:/tmp/iceoryx2
       - spool:/data
@@ -101,6 +105,8 @@ services:
       RCI_REDISTRIBUTOR: http://redistributor:50053
       RCI_ACTOR_NAME: actor-1
       RCI_THREADS: "1"
+      RCI_BULK_PATH: shm
+      RCI_SHM_PREFIX: rci-cluster
     depends_on:
       - coordinator
       - redistributor
@@ -119,6 +125,8 @@ services:
       RCI_REDISTRIBUTOR: http://redistributor:50053
       RCI_ACTOR_NAME: actor-2
       RCI_THREADS: "1"
+      RCI_BULK_PATH: shm
+      RCI_SHM_PREFIX: rci-cluster
 
 volumes:
   iceoryx2:

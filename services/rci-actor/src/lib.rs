@@ -3,6 +3,10 @@
 //! lease, roll it out and label it with [`rci_rollout::generate`], upload the batch to the
 //! redistributor, record the shard done. The generation is the library's; this crate only
 //! moves work and data.
+//!
+//! The upload goes as gRPC chunks, or with `bulk_path = "shm"` as one iceoryx2 sample on the
+//! redistributor's channel followed by a key-only `PutShard` naming its sequence. One shard
+//! is in flight at a time: the answer to that `PutShard` is the credit for the next.
 
 use std::pin::Pin;
 use std::time::{Duration, Instant};
@@ -15,6 +19,7 @@ use rci_proto::v1::redistributor_client::RedistributorClient;
 use rci_proto::v1::{self, put_shard_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
 use rci_rollout::GenerateConfig;
+pub use rci_service::BulkPath;
 use rci_service::{endpoint_uri, invalid};
 use serde::Deserialize;
 use tokio::net::TcpListener;
@@ -23,17 +28,6 @@ use tokio_stream::Stream;
 use tonic::transport::Channel;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
-
-/// How labeled batches travel from the actor to the redistributor. `Shm` is the seam for
-/// the iceoryx2 shared-memory path (rci-shm); this build has only `Grpc`, and asking for
-/// `Shm` fails at start-up instead of silently falling back.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum BulkPath {
-    #[default]
-    Grpc,
-    Shm,
-}
 
 /// Settings of an actor.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -46,6 +40,8 @@ pub struct ActorConfig {
     /// A name for logs.
     pub name: String,
     pub bulk_path: BulkPath,
+    /// First segment of the iceoryx2 service names; the redistributor's must match.
+    pub shm_prefix: String,
     /// Rollout threads; 0 = every core.
     pub threads: usize,
     /// Pause between pulls when there is no work, in milliseconds.
@@ -64,6 +60,7 @@ impl Default for ActorConfig {
             redistributor: "127.0.0.1:50053".into(),
             name: "actor".into(),
             bulk_path: BulkPath::Grpc,
+            shm_prefix: "rci".into(),
             threads: 0,
             poll_ms: 200,
             grace_s: 10.0,
@@ -74,8 +71,8 @@ impl Default for ActorConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
-    #[error("bulk path `shm` (iceoryx2) is not available in this build; use `grpc`")]
-    ShmUnavailable,
+    #[error("bulk path shm: {0}")]
+    Shm(String),
     #[error("bad address `{0}`: {1}")]
     Address(String, String),
     #[error("thread pool: {0}")]
@@ -175,9 +172,6 @@ pub async fn serve(
     cfg: ActorConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
-    if cfg.bulk_path == BulkPath::Shm {
-        return Err(ServeError::ShmUnavailable);
-    }
     for a in [&cfg.coordinator, &cfg.redistributor] {
         Channel::from_shared(endpoint_uri(a))
             .map_err(|e| ServeError::Address(a.clone(), e.to_string()))?;
@@ -188,6 +182,19 @@ pub async fn serve(
             .build()
             .map_err(|e| ServeError::Pool(e.to_string()))?,
     );
+    let bulk = match cfg.bulk_path {
+        BulkPath::Grpc => Bulk::Grpc,
+        BulkPath::Shm => {
+            rci_shm::shm_available().map_err(ServeError::Shm)?;
+            let channel = rci_shm::ChannelConfig::shared(rci_service::SHM_SHARDS_STAGE)
+                .with_prefix(&cfg.shm_prefix);
+            let publisher = rci_shm::BulkPublisher::create(&channel)
+                .map_err(|e| ServeError::Shm(e.to_string()))?;
+            tracing::info!(service = %channel.data_service(), "shared-memory publisher open");
+            Bulk::Shm(std::sync::Arc::new(ShmSender::new(publisher)))
+        }
+    };
+    tracing::info!(bulk_path = %cfg.bulk_path, "shards go to the redistributor over {}", cfg.bulk_path);
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
     // The work loop runs inside this future (not spawned), so dropping `serve` stops it too:
@@ -196,7 +203,7 @@ pub async fn serve(
         let (cfg, pool, rx) = (cfg.clone(), pool.clone(), stop_rx.clone());
         async move {
             if cfg.pull_work {
-                work_loop(cfg, pool, rx).await;
+                work_loop(cfg, pool, bulk, rx).await;
             }
         }
     };
@@ -228,9 +235,64 @@ async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
+/// The upload path, opened once at start-up.
+#[derive(Debug, Clone)]
+enum Bulk {
+    Grpc,
+    Shm(std::sync::Arc<ShmSender>),
+}
+
+/// The iceoryx2 publisher and this process's sequence numbers. Sequences start at a random
+/// base so two actors (or a restarted one) never announce the same (job, shard, sequence).
+#[derive(Debug)]
+struct ShmSender {
+    publisher: rci_shm::BulkPublisher,
+    next: std::sync::atomic::AtomicU64,
+}
+
+impl ShmSender {
+    fn new(publisher: rci_shm::BulkPublisher) -> Self {
+        use std::hash::BuildHasher;
+        // std's per-process random hasher keys: no RNG dependency needed for a nonce.
+        let base = std::collections::hash_map::RandomState::new().hash_one(std::process::id())
+            & !0xFFFF_FFFF;
+        Self {
+            publisher,
+            next: std::sync::atomic::AtomicU64::new(base),
+        }
+    }
+
+    /// Publish `batch` for `(job_id, shard)`; returns its sequence and payload bytes.
+    fn send(
+        &self,
+        batch: &TrajectoryBatch,
+        job_id: &str,
+        shard: u32,
+    ) -> Result<(u64, u64), Status> {
+        if self.publisher.subscribers() == 0 {
+            return Err(Status::unavailable(format!(
+                "no redistributor is subscribed to shared-memory channel {}",
+                self.publisher.config().data_service()
+            )));
+        }
+        let sequence = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let ids = rci_wire::BatchIds {
+            job_id: rci_wire::job_key(job_id),
+            shard,
+            sequence,
+        };
+        let header = self
+            .publisher
+            .send(batch, ids)
+            .map_err(|e| Status::internal(format!("shared-memory send: {e}")))?;
+        Ok((sequence, header.payload_len))
+    }
+}
+
 async fn work_loop(
     cfg: ActorConfig,
     pool: std::sync::Arc<rayon::ThreadPool>,
+    bulk: Bulk,
     mut stop: watch::Receiver<bool>,
 ) {
     let poll = Duration::from_millis(cfg.poll_ms.max(10));
@@ -307,6 +369,7 @@ async fn work_loop(
             let work = run_shard(
                 &cfg,
                 &pool,
+                &bulk,
                 &mut redistributor,
                 &mut registry,
                 &actor_id,
@@ -373,6 +436,7 @@ async fn register(
 async fn run_shard(
     cfg: &ActorConfig,
     pool: &std::sync::Arc<rayon::ThreadPool>,
+    bulk: &Bulk,
     redistributor: &mut Option<RedistributorClient<Channel>>,
     registry: &mut ActorRegistryClient<Channel>,
     actor_id: &str,
@@ -383,7 +447,7 @@ async fn run_shard(
         lease.episode_start,
         lease.episode_end,
     )?;
-    let batch = roll_out(pool.clone(), gen_cfg).await?;
+    let mut batch = roll_out(pool.clone(), gen_cfg).await?;
     if redistributor.is_none() {
         let ch = connect(&cfg.redistributor)
             .await
@@ -396,18 +460,41 @@ async fn run_shard(
     }
     let client = redistributor.as_mut().expect("connected above");
     let start = Instant::now();
-    let chunks = batch_to_chunks(&batch);
-    let bytes: usize = chunks.iter().map(Message::encoded_len).sum();
-    let key = v1::PutShardRequest {
+    let key = |shm_sequence| v1::PutShardRequest {
         msg: Some(put_shard_request::Msg::Key(v1::ShardKey {
             job_id: lease.job_id.clone(),
             shard_id: lease.shard_id,
+            shm_sequence,
         })),
     };
-    let msgs = std::iter::once(key).chain(chunks.into_iter().map(|c| v1::PutShardRequest {
-        msg: Some(put_shard_request::Msg::Chunk(c)),
-    }));
-    let put = client.put_shard(tokio_stream::iter(msgs)).await;
+    let (put, grpc_bytes, shm_bytes) = match bulk {
+        Bulk::Grpc => {
+            let chunks = batch_to_chunks(&batch);
+            let bytes: usize = chunks.iter().map(Message::encoded_len).sum();
+            let msgs =
+                std::iter::once(key(None)).chain(chunks.into_iter().map(|c| v1::PutShardRequest {
+                    msg: Some(put_shard_request::Msg::Chunk(c)),
+                }));
+            let put = client.put_shard(tokio_stream::iter(msgs)).await;
+            (put, bytes as u64, 0)
+        }
+        Bulk::Shm(sender) => {
+            let (job, shard, sender) = (lease.job_id.clone(), lease.shard_id, sender.clone());
+            // Encoding straight into the loan is synchronous and CPU-bound: off the runtime.
+            let (batch_back, sent) = tokio::task::spawn_blocking(move || {
+                let r = sender.send(&batch, &job, shard);
+                (batch, r)
+            })
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+            batch = batch_back;
+            let (sequence, bytes) = sent?;
+            let put = client
+                .put_shard(tokio_stream::iter([key(Some(sequence))]))
+                .await;
+            (put, 0, bytes)
+        }
+    };
     if put.is_err() {
         // Reconnect next time: the redistributor may have restarted.
         *redistributor = None;
@@ -415,8 +502,10 @@ async fn run_shard(
     put?;
     let secs = start.elapsed().as_secs_f64().max(1e-9);
     tracing::info!(
-        grpc_bytes = bytes,
-        mb_per_s = bytes as f64 / 1e6 / secs,
+        bulk_path = %cfg.bulk_path,
+        grpc_bytes,
+        shm_bytes,
+        mb_per_s = (grpc_bytes + shm_bytes) as f64 / 1e6 / secs,
         "shard uploaded"
     );
     let done = registry

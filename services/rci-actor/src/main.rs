@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
-use rci_actor::{ActorConfig, BulkPath};
+use rci_actor::ActorConfig;
+use rci_service::BulkPath;
 
 #[derive(Debug, Parser)]
 #[command(name = "rci-actor", version, about = "RCI rollout actor")]
@@ -27,6 +28,9 @@ struct Args {
     /// How batches reach the redistributor.
     #[arg(long, env = "RCI_BULK_PATH", value_enum)]
     bulk_path: Option<BulkPath>,
+    /// First segment of the iceoryx2 service names (same on actors and redistributor).
+    #[arg(long, env = "RCI_SHM_PREFIX")]
+    shm_prefix: Option<String>,
     /// Rollout threads (0 = every core).
     #[arg(long, env = "RCI_THREADS")]
     threads: Option<usize>,
@@ -54,6 +58,9 @@ async fn main() -> anyhow::Result<()> {
     }
     if let Some(v) = a.bulk_path {
         cfg.bulk_path = v;
+    }
+    if let Some(v) = a.shm_prefix {
+        cfg.shm_prefix = v;
     }
     if let Some(v) = a.threads {
         cfg.threads = v;

@@ -105,13 +105,19 @@ async fn finalize(state: &State, job: JobRecord) {
     let now = now_ms();
     match outcome {
         Outcome::Done(path) => match state.store.succeed_job(id, &path, now) {
-            Ok(true) => tracing::info!(
-                output = %path,
-                episodes = job.episodes,
-                seconds = start.elapsed().as_secs_f64(),
-                "job succeeded"
-            ),
-            Ok(false) => tracing::info!("job closed meanwhile (cancelled); output left in place"),
+            Ok(true) => {
+                tracing::info!(
+                    output = %path,
+                    episodes = job.episodes,
+                    seconds = start.elapsed().as_secs_f64(),
+                    "job succeeded"
+                );
+                release_spool(state, id).await;
+            }
+            Ok(false) => {
+                tracing::info!("job closed meanwhile (cancelled); output left in place");
+                release_spool(state, id).await;
+            }
             Err(e) => tracing::error!(error = %e, "recording success"),
         },
         Outcome::Retry(why) => {
@@ -127,8 +133,42 @@ async fn finalize(state: &State, job: JobRecord) {
             tracing::error!(error = %why, "job failed");
             if let Err(e) = state.store.fail_job(id, &why, now) {
                 tracing::error!(error = %e, "recording failure");
+            } else {
+                release_spool(state, id).await;
             }
         }
+    }
+}
+
+/// Ask the redistributor to drop the job's spooled shards. Only after the job's outcome is
+/// recorded: until then a re-run of the assembly needs them. Best effort: a failure is logged
+/// and the files stay.
+async fn release_spool(state: &State, id: &str) {
+    let released = async {
+        let channel =
+            tonic::transport::Channel::from_shared(endpoint_uri(&state.cfg.redistributor))
+                .map_err(|e| e.to_string())?
+                .connect_timeout(Duration::from_secs(2))
+                .connect()
+                .await
+                .map_err(|e| e.to_string())?;
+        RedistributorClient::new(channel)
+            .release_job(v1::ReleaseJobRequest {
+                job_id: id.to_string(),
+            })
+            .await
+            .map_err(|e| e.to_string())
+    };
+    match released.await {
+        Ok(r) => {
+            let r = r.into_inner();
+            tracing::debug!(
+                shards = r.shards_removed,
+                bytes = r.bytes_freed,
+                "spool released"
+            );
+        }
+        Err(e) => tracing::warn!(error = %e, "the redistributor kept the job's spool"),
     }
 }
 

@@ -3,10 +3,18 @@
 //! job's dense costs (`Redistribute`), computed over the whole job with
 //! [`rci_costs::dense_costs`] and streamed back in episode-id order. Inline batches (a
 //! client's own trajectories) take the same path without the spool. No algorithm lives here.
+//!
+//! Shards arrive over gRPC (chunks after the key) or, with `bulk_path = "shm"`, also through
+//! the iceoryx2 channel `<shm_prefix>/0/shards` ([`inbox`]): the actor publishes the encoded
+//! batch, then sends a key naming its sequence, and the answer to that key is its credit.
+
+pub mod batcher;
+mod inbox;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use prost::Message;
@@ -16,7 +24,7 @@ use rci_proto::chunk::Assembler;
 use rci_proto::v1::redistributor_server::{Redistributor, RedistributorServer};
 use rci_proto::v1::{self, put_shard_request, redistribute_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
-use rci_service::{MISSING_PREFIX, invalid};
+use rci_service::{BulkPath, MISSING_PREFIX, invalid};
 use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio_stream::Stream;
@@ -31,6 +39,18 @@ pub struct RedistributorConfig {
     pub spool_dir: PathBuf,
     /// Seconds in-flight requests may run on after a shutdown signal.
     pub grace_s: f64,
+    /// `shm`: also receive shards through shared memory (actors on this host); gRPC uploads
+    /// are accepted either way.
+    pub bulk_path: BulkPath,
+    /// First segment of the iceoryx2 service names; one per deployment on a host.
+    pub shm_prefix: String,
+    /// Seconds `PutShard` waits for a batch it announces to arrive over shared memory.
+    pub shm_wait_s: f64,
+    /// Inference with a fitted model is batched across requests (see [`batcher`]): flush at
+    /// this many trajectories (1 = no batching across requests) ...
+    pub batch_max_trajectories: usize,
+    /// ... or this many milliseconds after a batch's first request, whichever comes first.
+    pub batch_max_wait_ms: f64,
 }
 
 impl Default for RedistributorConfig {
@@ -38,6 +58,11 @@ impl Default for RedistributorConfig {
         Self {
             spool_dir: PathBuf::from("out/redistributor"),
             grace_s: 10.0,
+            bulk_path: BulkPath::Grpc,
+            shm_prefix: "rci".into(),
+            shm_wait_s: 10.0,
+            batch_max_trajectories: 1024,
+            batch_max_wait_ms: 2.0,
         }
     }
 }
@@ -46,6 +71,8 @@ impl Default for RedistributorConfig {
 pub enum ServeError {
     #[error("creating spool dir {0}: {1}")]
     Spool(PathBuf, std::io::Error),
+    #[error("bulk path shm: {0}")]
+    Shm(String),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
 }
@@ -53,6 +80,10 @@ pub enum ServeError {
 #[derive(Debug)]
 struct Service {
     spool: PathBuf,
+    /// Present when `bulk_path = shm`.
+    inbox: Option<Arc<inbox::Inbox>>,
+    shm_wait: Duration,
+    batcher: batcher::Batcher,
 }
 
 /// Job ids and shard ids become file names: only `[A-Za-z0-9_-]`, at most 64 characters.
@@ -127,42 +158,41 @@ impl Redistributor for Service {
         let span = tracing::info_span!("put_shard", job_id = %key.job_id, shard_id = key.shard_id);
         async move {
             let start = Instant::now();
-            let mut asm = Assembler::new();
-            let mut chunks = Vec::new();
-            let mut bytes = 0u64;
-            while let Some(m) = stream.message().await? {
-                match m.msg {
-                    Some(put_shard_request::Msg::Chunk(c)) => {
-                        bytes += c.encoded_len() as u64;
-                        asm.push(c.clone())
-                            .map_err(|e| Status::invalid_argument(e.to_string()))?;
-                        chunks.push(c);
-                    }
-                    _ => return Err(invalid("chunk", "expected a chunk after the key")),
+            let (batch, chunks, path_bytes, via) = match key.shm_sequence {
+                Some(sequence) => {
+                    let batch = self.take_shm(&key, sequence, &mut stream).await?;
+                    let chunks = batch_to_chunks(&batch.0);
+                    (batch.0, chunks, batch.1 as u64, BulkPath::Shm)
                 }
-            }
-            let batch = asm
-                .finish()
-                .map_err(|e| Status::invalid_argument(e.to_string()))?
-                .ok_or_else(|| invalid("chunk", "a shard needs at least one chunk"))?;
+                None => {
+                    let (batch, chunks, bytes) = read_chunks(&mut stream).await?;
+                    (batch, chunks, bytes, BulkPath::Grpc)
+                }
+            };
             let path = shard_path(&self.spool, &key.job_id, key.shard_id);
             let written = tokio::task::spawn_blocking(move || write_spool(&path, &chunks))
                 .await
                 .map_err(|e| Status::internal(e.to_string()))?
                 .map_err(|e| Status::internal(format!("spooling the shard: {e}")))?;
             let secs = start.elapsed().as_secs_f64().max(1e-9);
+            let (grpc_bytes, shm_bytes) = match via {
+                BulkPath::Grpc => (path_bytes, 0),
+                BulkPath::Shm => (0, path_bytes),
+            };
             tracing::info!(
+                bulk_path = %via,
                 episodes = batch.num_episodes(),
                 steps = batch.len(),
-                grpc_bytes = bytes,
+                grpc_bytes,
+                shm_bytes,
                 spool_bytes = written,
-                mb_per_s = bytes as f64 / 1e6 / secs,
+                mb_per_s = path_bytes as f64 / 1e6 / secs,
                 "shard stored"
             );
             Ok(Response::new(v1::PutShardResponse {
                 episodes: batch.num_episodes() as u64,
                 steps: batch.len() as u64,
-                bytes,
+                bytes: path_bytes,
             }))
         }
         .instrument(span)
@@ -202,38 +232,43 @@ impl Redistributor for Service {
             .read_batch(&header, &mut stream)
             .instrument(span.clone())
             .await?;
-        let costed = tokio::task::spawn_blocking(move || {
-            let _g = span.enter();
-            let start = Instant::now();
-            let mut batch = batch;
-            batch.costs = match model {
-                Some(dir) => {
-                    let m = rci_decomp::ReturnDecomposer::load(&dir)
-                        .map_err(|e| Status::internal(format!("loading the model: {e}")))?;
-                    m.redistribute(&batch)
-                        .map_err(|e| Status::invalid_argument(format!("trajectories: {e}")))?
-                        .costs
+        let start = Instant::now();
+        let costed = match model {
+            // A fitted model: through the batcher, which merges concurrent requests.
+            Some(dir) => self.batcher.redistribute(dir, batch).await.map_err(|e| {
+                if e.starts_with("trajectories") {
+                    Status::invalid_argument(e)
+                } else {
+                    Status::internal(e)
                 }
-                None => {
-                    rci_costs::dense_costs(method, &batch, &cost_cfg, &mut |stage, d, n| {
-                        tracing::debug!(stage, done = d, total = n, "cost progress")
-                    })
-                    .map_err(cost_status)?
-                    .costs
-                }
-            };
-            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            })?,
+            None => {
+                let span = span.clone();
+                tokio::task::spawn_blocking(move || {
+                    let _g = span.enter();
+                    let mut batch = batch;
+                    batch.costs =
+                        rci_costs::dense_costs(method, &batch, &cost_cfg, &mut |stage, d, n| {
+                            tracing::debug!(stage, done = d, total = n, "cost progress")
+                        })
+                        .map_err(cost_status)?
+                        .costs;
+                    Ok::<_, Status>(batch)
+                })
+                .await
+                .map_err(|e| Status::internal(e.to_string()))??
+            }
+        };
+        let secs = start.elapsed().as_secs_f64().max(1e-9);
+        span.in_scope(|| {
             tracing::info!(
-                episodes = batch.num_episodes(),
-                steps = batch.len(),
+                episodes = costed.num_episodes(),
+                steps = costed.len(),
                 seconds = secs,
-                trajectories_per_s = batch.num_episodes() as f64 / secs,
+                trajectories_per_s = costed.num_episodes() as f64 / secs,
                 "dense costs computed"
-            );
-            Ok::<_, Status>(batch)
-        })
-        .await
-        .map_err(|e| Status::internal(e.to_string()))??;
+            )
+        });
         let chunks = batch_to_chunks(&costed);
         let out = tokio_stream::iter(chunks.into_iter().map(Ok));
         Ok(Response::new(Box::pin(out) as ChunkStream))
@@ -309,6 +344,46 @@ impl Redistributor for Service {
         .map_err(|e| Status::internal(e.to_string()))??;
         Ok(Response::new(v1::FitResponse { model_id, ..out }))
     }
+
+    async fn release_job(
+        &self,
+        request: Request<v1::ReleaseJobRequest>,
+    ) -> Result<Response<v1::ReleaseJobResponse>, Status> {
+        let job_id = request.into_inner().job_id;
+        check_job_id("job_id", &job_id)?;
+        if job_id == MODELS {
+            return Err(invalid("job_id", "names the model store, not a job"));
+        }
+        let dir = self.spool.join(&job_id);
+        let (shards, bytes) = tokio::task::spawn_blocking(move || release(&dir))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(|e| Status::internal(format!("removing the spool of {job_id}: {e}")))?;
+        tracing::info!(%job_id, shards, bytes, "spool released");
+        Ok(Response::new(v1::ReleaseJobResponse {
+            shards_removed: shards,
+            bytes_freed: bytes,
+        }))
+    }
+}
+
+/// Remove a job's spool directory; (shard files, bytes) it held. A missing one is nothing.
+fn release(dir: &Path) -> std::io::Result<(u32, u64)> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok((0, 0)),
+        Err(e) => return Err(e),
+    };
+    let (mut shards, mut bytes) = (0u32, 0u64);
+    for entry in entries {
+        let entry = entry?;
+        bytes += entry.metadata()?.len();
+        if entry.file_name().to_string_lossy().starts_with("shard-") {
+            shards += 1;
+        }
+    }
+    std::fs::remove_dir_all(dir)?;
+    Ok((shards, bytes))
 }
 
 /// Fitted models live under `<spool>/models/<model_id>/`.
@@ -360,7 +435,61 @@ fn cost_status(e: rci_costs::CostError) -> Status {
     }
 }
 
+/// The chunks after a shard key, reassembled and checked; also their encoded size.
+async fn read_chunks(
+    stream: &mut Streaming<v1::PutShardRequest>,
+) -> Result<(TrajectoryBatch, Vec<v1::TrajectoryChunk>, u64), Status> {
+    let mut asm = Assembler::new();
+    let mut chunks = Vec::new();
+    let mut bytes = 0u64;
+    while let Some(m) = stream.message().await? {
+        match m.msg {
+            Some(put_shard_request::Msg::Chunk(c)) => {
+                bytes += c.encoded_len() as u64;
+                asm.push(c.clone())
+                    .map_err(|e| Status::invalid_argument(e.to_string()))?;
+                chunks.push(c);
+            }
+            _ => return Err(invalid("chunk", "expected a chunk after the key")),
+        }
+    }
+    let batch = asm
+        .finish()
+        .map_err(|e| Status::invalid_argument(e.to_string()))?
+        .ok_or_else(|| invalid("chunk", "a shard needs at least one chunk"))?;
+    Ok((batch, chunks, bytes))
+}
+
 impl Service {
+    /// The batch a key announces as sent over shared memory (no chunks may follow).
+    async fn take_shm(
+        &self,
+        key: &v1::ShardKey,
+        sequence: u64,
+        stream: &mut Streaming<v1::PutShardRequest>,
+    ) -> Result<(TrajectoryBatch, usize), Status> {
+        let Some(inbox) = &self.inbox else {
+            return Err(Status::failed_precondition(
+                "key.shm_sequence: this redistributor has no shared-memory inbox \
+                 (bulk_path = grpc); send the shard as chunks",
+            ));
+        };
+        if stream.message().await?.is_some() {
+            return Err(invalid(
+                "chunk",
+                "no chunks may follow a key with shm_sequence",
+            ));
+        }
+        let k = (rci_wire::job_key(&key.job_id), key.shard_id, sequence);
+        let arrival = inbox.take(k, self.shm_wait).await.map_err(|e| {
+            Status::unavailable(format!(
+                "key.shm_sequence: shard {} of job {} (sequence {sequence}): {e}",
+                key.shard_id, key.job_id
+            ))
+        })?;
+        arrival.map_err(|e| Status::data_loss(format!("shared-memory batch: {e}")))
+    }
+
     /// The batch a header names: the job's spooled shards, or the chunks that follow it.
     async fn read_batch(
         &self,
@@ -435,14 +564,33 @@ pub async fn serve(
     std::fs::create_dir_all(&cfg.spool_dir)
         .map_err(|e| ServeError::Spool(cfg.spool_dir.clone(), e))?;
     let addr: Option<SocketAddr> = listener.local_addr().ok();
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let inbox = match cfg.bulk_path {
+        BulkPath::Grpc => None,
+        BulkPath::Shm => {
+            rci_shm::shm_available().map_err(ServeError::Shm)?;
+            let channel = rci_shm::ChannelConfig::shared(rci_service::SHM_SHARDS_STAGE)
+                .with_prefix(&cfg.shm_prefix);
+            let inbox =
+                inbox::spawn(&channel, stop_rx).map_err(|e| ServeError::Shm(e.to_string()))?;
+            tracing::info!(service = %channel.data_service(), "shared-memory inbox open");
+            Some(inbox)
+        }
+    };
     let (reporter, health, reflection) = rci_service::health_and_reflection();
     let svc = RedistributorServer::new(Service {
         spool: cfg.spool_dir.clone(),
+        inbox,
+        shm_wait: Duration::from_secs_f64(cfg.shm_wait_s.max(0.0)),
+        batcher: batcher::Batcher::start(batcher::BatchPolicy {
+            max_trajectories: cfg.batch_max_trajectories.max(1),
+            max_wait: Duration::from_secs_f64(cfg.batch_max_wait_ms.max(0.0) / 1e3),
+        }),
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
     reporter.set_serving::<RedistributorServer<Service>>().await;
-    tracing::info!(?addr, spool = %cfg.spool_dir.display(), "redistributor serving");
+    tracing::info!(?addr, spool = %cfg.spool_dir.display(), bulk_path = %cfg.bulk_path, "redistributor serving");
     let router = tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
@@ -454,5 +602,7 @@ pub async fn serve(
         router,
     )
     .await?;
+    // The inbox outlives the grace period, so announced batches still in flight land.
+    let _ = stop_tx.send(true);
     Ok(())
 }

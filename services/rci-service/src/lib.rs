@@ -5,6 +5,34 @@
 
 pub mod spec;
 
+/// How bulk trajectory batches travel between services. Chosen in configuration, never by
+/// fallback, and logged at start-up.
+///
+/// * `Grpc`: client-streamed `TrajectoryChunk`s (works across hosts).
+/// * `Shm`: one `rci_wire` encoding in an iceoryx2 shared-memory sample (one host; the
+///   containers of the compose cluster share IPC and PID namespaces for it), announced by a
+///   small gRPC control message that doubles as the flow-control credit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BulkPath {
+    #[default]
+    Grpc,
+    Shm,
+}
+
+impl std::fmt::Display for BulkPath {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            BulkPath::Grpc => "grpc",
+            BulkPath::Shm => "shm",
+        })
+    }
+}
+
+/// The iceoryx2 stage name of the actor -> redistributor hop. One service-wide channel
+/// (job 0 in `rci_shm::ChannelConfig`) carries every job; headers tell the jobs apart.
+pub const SHM_SHARDS_STAGE: &str = "shards";
+
 use std::path::Path;
 use std::time::{SystemTime, UNIX_EPOCH};
 

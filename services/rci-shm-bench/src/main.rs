@@ -1,213 +1,9 @@
-//! The iceoryx2 bulk channel against a plain tonic gRPC loopback stream of the same bytes.
-//!
-//!     cargo run --release -p rci-shm-bench [-- --quick]
-//!
-//! Both paths go `TrajectoryBatch` in, validated `TrajectoryBatch` out, in one process with
-//! sender and receiver running concurrently: shared memory encodes into the loan and decodes
-//! from the sample (at most `queue_depth - 1` in flight); gRPC encodes into a vector, streams it
-//! as 1 MiB chunks (`bytes::Bytes` slices, no copy on the client) over HTTP/2 on 127.0.0.1,
-//! reassembles with `rci_wire::Reassembler` and decodes. memcpy of the same size is measured in
-//! the same run; `shm view` verifies the sample in place (layout + checksum) instead of
-//! decoding. The machine is shared: compare ratios.
-
-use std::pin::Pin;
-use std::time::{Duration, Instant};
-
-use rci_shm::{BulkPublisher, BulkSubscriber, ChannelConfig, shm_available};
-use rci_wire::testing::batch_of_size;
-use rci_wire::{BatchHeader, BatchIds, Reassembler};
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
-use tokio_stream::{Stream, StreamExt};
-use tonic::{Request, Response, Status, Streaming};
-
-pub mod pb {
-    tonic::include_proto!("rci.bench.v1");
-}
-
-use pb::bulk_bench_client::BulkBenchClient;
-use pb::bulk_bench_server::{BulkBench, BulkBenchServer};
-
-const SIZES: [usize; 6] = [64 << 10, 256 << 10, 1 << 20, 4 << 20, 16 << 20, 64 << 20];
-const MAX_CHUNK: usize = 1 << 20;
-
-fn gbps(bytes: usize, elapsed: Duration) -> f64 {
-    bytes as f64 / elapsed.as_secs_f64() / 1e9
-}
-
-fn iterations(size: usize, total: usize, min: usize) -> usize {
-    (total / size).max(min)
-}
-
-#[derive(Debug, Default)]
-struct Server;
-
-type Chunks = Pin<Box<dyn Stream<Item = Result<pb::Chunk, Status>> + Send>>;
-
-#[tonic::async_trait]
-impl BulkBench for Server {
-    async fn upload(
-        &self,
-        request: Request<Streaming<pb::Chunk>>,
-    ) -> Result<Response<pb::Summary>, Status> {
-        let mut stream = request.into_inner();
-        let mut current: Option<Reassembler> = None;
-        let (mut batches, mut bytes) = (0u64, 0u64);
-        let invalid = |e: rci_wire::WireError| Status::invalid_argument(e.to_string());
-        while let Some(chunk) = stream.next().await {
-            let chunk = chunk?;
-            if !chunk.header.is_empty() {
-                let header = BatchHeader::from_bytes(&chunk.header).map_err(invalid)?;
-                current = Some(Reassembler::new(header, MAX_CHUNK, 1 << 30).map_err(invalid)?);
-                continue;
-            }
-            let r = current
-                .as_mut()
-                .ok_or_else(|| Status::invalid_argument("data chunk before a header"))?;
-            r.push(chunk.index, &chunk.data).map_err(invalid)?;
-            if r.is_complete() {
-                let r = current.take().expect("present");
-                bytes += r.received() as u64;
-                let batch = r.finish().map_err(invalid)?;
-                std::hint::black_box(&batch);
-                batches += 1;
-            }
-        }
-        Ok(Response::new(pb::Summary { batches, bytes }))
-    }
-}
-
-async fn grpc(
-    client: &mut BulkBenchClient<tonic::transport::Channel>,
-    size: usize,
-    total: usize,
-) -> f64 {
-    let batch = batch_of_size(size, 1);
-    let payload = rci_wire::encoded_len(&batch).expect("encodable");
-    let n = iterations(payload, total, 4);
-    let (tx, rx) = tokio::sync::mpsc::channel::<pb::Chunk>(16);
-    let start = Instant::now();
-    let producer = tokio::spawn(async move {
-        for i in 0..n as u64 {
-            let ids = BatchIds {
-                job_id: 1,
-                shard: 0,
-                sequence: i,
-            };
-            let (header, bytes) = rci_wire::encode_to_vec(&batch, ids).expect("encode");
-            let bytes = prost::bytes::Bytes::from(bytes);
-            let head = pb::Chunk {
-                header: prost::bytes::Bytes::copy_from_slice(header.as_bytes()),
-                index: 0,
-                data: Default::default(),
-            };
-            if tx.send(head).await.is_err() {
-                return;
-            }
-            for (j, at) in (0..bytes.len()).step_by(MAX_CHUNK).enumerate() {
-                let end = (at + MAX_CHUNK).min(bytes.len());
-                let chunk = pb::Chunk {
-                    header: Default::default(),
-                    index: j as u64,
-                    data: bytes.slice(at..end),
-                };
-                if tx.send(chunk).await.is_err() {
-                    return;
-                }
-            }
-        }
-    });
-    let stream: Chunks = Box::pin(ReceiverStream::new(rx).map(Ok));
-    let summary = client
-        .upload(Request::new(stream.map(|c| c.expect("ok"))))
-        .await
-        .expect("upload")
-        .into_inner();
-    let elapsed = start.elapsed();
-    producer.await.expect("producer");
-    assert_eq!(summary.batches, n as u64);
-    gbps(payload * n, elapsed)
-}
-
-async fn shm(size: usize, total: usize, decode: bool) -> f64 {
-    let batch = batch_of_size(size, 1);
-    let payload = rci_wire::encoded_len(&batch).expect("encodable");
-    let mut config = ChannelConfig::new(1, &format!("vs-grpc-{size}-{decode}"))
-        .with_prefix(&format!("rci-bench-{}", std::process::id()));
-    config.initial_payload_bytes = payload;
-    let n = iterations(payload, total, 16);
-    let warm = config.queue_depth + 4;
-    let subscriber = BulkSubscriber::create(&config).expect("subscriber");
-    let window = config.queue_depth - 1;
-    let (credit_tx, credit_rx) = std::sync::mpsc::channel::<()>();
-    let cfg = config.clone();
-    let sender = std::thread::spawn(move || {
-        let publisher = BulkPublisher::create(&cfg).expect("publisher");
-        while publisher.subscribers() == 0 {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        for i in 0..(warm + n) as u64 {
-            if i as usize >= window {
-                credit_rx.recv().expect("receiver alive");
-            }
-            let ids = BatchIds {
-                job_id: 1,
-                shard: 0,
-                sequence: i,
-            };
-            publisher.send(&batch, ids).expect("send");
-        }
-        publisher
-    });
-    let mut start = Instant::now();
-    for i in 0..warm + n {
-        if i == warm {
-            start = Instant::now();
-        }
-        let received = subscriber.recv().await.expect("recv");
-        if decode {
-            std::hint::black_box(received.decode().expect("valid batch"));
-        } else {
-            received.verify().expect("valid payload");
-        }
-        drop(received);
-        let _ = credit_tx.send(());
-    }
-    let elapsed = start.elapsed();
-    drop(sender.join().expect("sender thread"));
-    gbps(payload * n, elapsed)
-}
-
-fn memcpy(size: usize, total: usize) -> f64 {
-    let src: Vec<u8> = (0..size).map(|i| i as u8).collect();
-    let mut dst = vec![1u8; size];
-    let n = iterations(size, total, 8);
-    let start = Instant::now();
-    for _ in 0..n {
-        dst.copy_from_slice(std::hint::black_box(&src));
-        std::hint::black_box(&mut dst);
-    }
-    gbps(size * n, start.elapsed())
-}
+//! `rci-shm-bench`: print the iceoryx2-vs-gRPC table (see the library docs).
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> Result<(), Box<dyn std::error::Error>> {
-    if let Err(why) = shm_available() {
-        return Err(format!("shared memory unusable: {why}").into());
-    }
     let quick = std::env::args().any(|a| a == "--quick");
-    let (shm_total, grpc_total) = if quick {
-        (256 << 20, 128 << 20)
-    } else {
-        (1 << 30, 512 << 20)
-    };
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let addr = listener.local_addr()?;
-    let server = tokio::spawn(
-        tonic::transport::Server::builder()
-            .add_service(BulkBenchServer::new(Server).max_decoding_message_size(2 * MAX_CHUNK))
-            .serve_with_incoming(TcpListenerStream::new(listener)),
-    );
-    let mut client = BulkBenchClient::connect(format!("http://{addr}")).await?;
+    let rows = rci_shm_bench::measure(quick).await?;
     println!(
         "{:>8} | {:>11} | {:>10} | {:>8} | {:>11} | {:>10} | {:>9} | {:>6}",
         "batch",
@@ -220,23 +16,18 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         "dec/mc"
     );
     println!("{}", "-".repeat(94));
-    for size in SIZES {
-        let mc = memcpy(size, shm_total);
-        let s = shm(size, shm_total, true).await;
-        let v = shm(size, shm_total, false).await;
-        let g = grpc(&mut client, size, grpc_total).await;
-        let label = if size >= 1 << 20 {
-            format!("{} MiB", size >> 20)
-        } else {
-            format!("{} KiB", size >> 10)
-        };
+    for r in rows {
         println!(
-            "{label:>8} | {mc:>11.2} | {s:>10.2} | {v:>8.2} | {g:>11.2} | {:>10.1} | {:>9.1} | {:>6.2}",
-            s / g,
-            v / g,
-            s / mc
+            "{:>8} | {:>11.2} | {:>10.2} | {:>8.2} | {:>11.2} | {:>10.1} | {:>9.1} | {:>6.2}",
+            rci_shm_bench::size_label(r.bytes),
+            r.memcpy,
+            r.shm_decode,
+            r.shm_view,
+            r.grpc_decode,
+            r.shm_decode / r.grpc_decode,
+            r.shm_view / r.grpc_decode,
+            r.shm_decode / r.memcpy
         );
     }
-    server.abort();
     Ok(())
 }

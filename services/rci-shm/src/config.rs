@@ -9,7 +9,8 @@ use crate::ShmError;
 pub struct ChannelConfig {
     /// First segment of every service name; separates deployments (or test runs) on one host.
     pub prefix: String,
-    /// The job whose batches travel here.
+    /// The job whose batches travel here; 0 for a service-wide channel that carries every
+    /// job (the services use one per hop, and headers carry the job).
     pub job_id: u64,
     /// The hop, e.g. `trajectories` (actor to redistributor) or `dense` (to the learner).
     pub stage: String,
@@ -34,6 +35,11 @@ impl ChannelConfig {
             max_subscribers: 4,
             initial_payload_bytes: 1 << 20,
         }
+    }
+
+    /// A service-wide channel for `stage` (job 0): `<prefix>/0/<stage>`.
+    pub fn shared(stage: &str) -> Self {
+        Self::new(0, stage)
     }
 
     pub fn with_prefix(mut self, prefix: &str) -> Self {

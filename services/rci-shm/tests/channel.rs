@@ -187,11 +187,17 @@ async fn killed_publisher_is_cleaned_up_and_a_new_one_reconnects() {
     assert_eq!((header.sequence, got), (1, batch));
 }
 
-/// KNOWN ISSUE (ignored): with more batches in flight than `queue_depth`, the publisher's
-/// `RetryUntilDelivered` path intermittently stalls (the subscriber has drained its queue, yet
-/// the blocked sample never arrives; seen in and across processes with iceoryx2 0.10.0). Until
-/// that is understood, producers must keep at most `queue_depth` unconsumed batches in flight
-/// (credit-based flow control, as `bulk_bench` does). Run with `--ignored` to reproduce.
+/// KNOWN ISSUE (ignored): with more batches in flight than `queue_depth`, a batch is
+/// sometimes lost (seen in and across processes with iceoryx2 0.10.0). What is known: the
+/// peer's output shows every `send` returned Ok, so the publisher is not stuck; a subscriber
+/// that re-polled its queue every 100 ms still never saw the batch, so it is not a lost
+/// wake-up either. Reading iceoryx2-cal 0.10's `blocking_send`: only when the queue is full
+/// does it wait, and it gives up if it sees the receiver as disconnected or the channel as
+/// closed, an error the publisher's `send` then swallows ("causes no problem"). Our guess is
+/// that this path drops the sample. Until that is understood, producers keep fewer than
+/// `queue_depth` batches unconsumed (credit-based flow control: the services have one in flight
+/// per publisher, `bulk_bench` has `queue_depth - 1`), so the full-queue path never runs.
+/// Run with `--ignored` to reproduce.
 #[tokio::test]
 #[ignore = "known stall of iceoryx2 backpressure on a full queue, see doc comment"]
 async fn backpressure_on_a_full_queue() {
@@ -205,14 +211,20 @@ async fn backpressure_on_a_full_queue() {
         let mut child = Command::new(PEER)
             .args([&p, "12", "trajectories", "12", "0"])
             .stdin(Stdio::piped())
-            .stdout(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap();
         for i in 0..12u64 {
             let got = timeout(WAIT, subscriber.recv_batch()).await;
             if got.is_err() {
                 let _ = child.kill();
-                panic!("attempt {attempt}: batch {i} never arrived");
+                let out = child.wait_with_output().unwrap();
+                panic!(
+                    "attempt {attempt}: batch {i} never arrived; peer said:\n{}\n{}",
+                    String::from_utf8_lossy(&out.stdout),
+                    String::from_utf8_lossy(&out.stderr)
+                );
             }
         }
         drop(child.stdin.take());

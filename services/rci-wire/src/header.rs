@@ -98,12 +98,19 @@ pub struct Section {
 /// Identifies a batch within a job: who may consume it and in which order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct BatchIds {
-    /// The coordinator's numeric job id.
+    /// The job's numeric id: [`job_key`] of the coordinator's job id string.
     pub job_id: u64,
     /// Which shard of the job (e.g. the actor's slice of episode ids) produced it.
     pub shard: u32,
     /// Position of this batch in its shard's stream, starting at 0.
     pub sequence: u64,
+}
+
+/// The header's numeric job id for a job id string (the coordinator's ids are strings):
+/// XXH3-64 of its bytes. A receiver matches a batch by (job key, shard, sequence) against
+/// the control message that announces it, so a collision alone cannot misroute a batch.
+pub fn job_key(job_id: &str) -> u64 {
+    xxhash_rust::xxh3::xxh3_64(job_id.as_bytes())
 }
 
 /// The `#[repr(C)]` header of an encoded batch: 288 bytes, all fields little-endian, no

@@ -21,7 +21,7 @@ pub use codec::{
 };
 pub use header::{
     BatchHeader, BatchIds, FORMAT_VERSION, HEADER_LEN, MAGIC, NUM_SECTIONS, SECTION_ALIGN, Section,
-    SectionKind,
+    SectionKind, job_key,
 };
 
 use rci_core::BatchError;

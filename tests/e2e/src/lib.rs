@@ -1,78 +1,31 @@
-//! A local cluster for tests: the redistributor, the coordinator and any number of actors,
-//! each the real `serve` function of its service crate on 127.0.0.1 port 0, talking real
-//! gRPC. Each server stops when its shutdown sender fires or is dropped.
+//! The test face of `rci-cluster`: short constructors with test settings (fast polls, short
+//! grace periods, one rollout thread per actor) that panic on harness failures, so each test
+//! reads as its scenario.
 
-use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
+pub use rci_cluster::Server;
 use rci_proto::v1;
 use rci_proto::v1::coordinator_client::CoordinatorClient;
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
+use rci_service::BulkPath;
 use tonic::transport::Channel;
 
-/// One running server.
-#[derive(Debug)]
-pub struct Server {
-    pub addr: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: JoinHandle<()>,
-}
-
-impl Server {
-    pub fn uri(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-
-    /// Drop the server mid-flight, as a killed process would: no shutdown, no goodbye.
-    pub async fn kill(self) {
-        self.task.abort();
-        let _ = self.task.await;
-    }
-
-    /// Send the shutdown signal and wait for `serve` to return.
-    pub async fn stop(mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        let _ = tokio::time::timeout(Duration::from_secs(20), &mut self.task).await;
-    }
-}
-
-async fn spawn<F, Fut, E>(serve: F) -> Server
-where
-    F: FnOnce(TcpListener, oneshot::Receiver<()>) -> Fut,
-    Fut: std::future::Future<Output = Result<(), E>> + Send + 'static,
-    E: std::fmt::Display,
-{
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind port 0");
-    let addr = listener.local_addr().expect("local addr");
-    let (tx, rx) = oneshot::channel();
-    let fut = serve(listener, rx);
-    let task = tokio::spawn(async move {
-        if let Err(e) = fut.await {
-            panic!("server on {addr} failed: {e}");
-        }
-    });
-    Server {
-        addr,
-        stop: Some(tx),
-        task,
-    }
-}
-
-async fn signal(rx: oneshot::Receiver<()>) {
-    let _ = rx.await;
-}
-
 pub async fn redistributor(spool: PathBuf) -> Server {
-    let cfg = rci_redistributor::RedistributorConfig {
+    redistributor_with(spool, BulkPath::Grpc, "").await
+}
+
+/// A redistributor that also listens on the iceoryx2 channel `<shm_prefix>/0/shards`.
+pub async fn redistributor_with(spool: PathBuf, bulk_path: BulkPath, shm_prefix: &str) -> Server {
+    rci_cluster::redistributor(rci_redistributor::RedistributorConfig {
         spool_dir: spool,
         grace_s: 5.0,
-    };
-    spawn(|l, rx| rci_redistributor::serve(l, cfg, signal(rx))).await
+        bulk_path,
+        shm_prefix: shm_prefix.into(),
+        ..Default::default()
+    })
+    .await
+    .expect("redistributor")
 }
 
 pub async fn coordinator(data_dir: PathBuf, redistributor: &Server, lease_ttl_s: f64) -> Server {
@@ -85,7 +38,7 @@ pub async fn coordinator_with(
     lease_ttl_s: f64,
     learner: Option<&Server>,
 ) -> Server {
-    let cfg = rci_coordinator::CoordinatorConfig {
+    rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
         data_dir,
         redistributor: redistributor.uri(),
         learner: learner.map(Server::uri),
@@ -95,42 +48,56 @@ pub async fn coordinator_with(
         poll_ms: 50,
         grace_s: 5.0,
         ..Default::default()
-    };
-    spawn(|l, rx| rci_coordinator::serve(l, cfg, signal(rx))).await
+    })
+    .await
+    .expect("coordinator")
 }
 
 pub async fn learner(data_dir: PathBuf, dataset_root: PathBuf) -> Server {
-    let cfg = rci_learner::LearnerConfig {
+    rci_cluster::learner(rci_learner::LearnerConfig {
         data_dir,
         dataset_root,
         grace_s: 5.0,
-    };
-    spawn(|l, rx| rci_learner::serve(l, cfg, signal(rx))).await
+    })
+    .await
+    .expect("learner")
 }
 
 pub async fn actor(name: &str, coordinator: &Server, redistributor: &Server) -> Server {
-    let cfg = rci_actor::ActorConfig {
+    actor_with(name, coordinator, redistributor, BulkPath::Grpc, "").await
+}
+
+/// An actor uploading over `bulk_path` (`shm`: the channel under `shm_prefix`).
+pub async fn actor_with(
+    name: &str,
+    coordinator: &Server,
+    redistributor: &Server,
+    bulk_path: BulkPath,
+    shm_prefix: &str,
+) -> Server {
+    rci_cluster::actor(rci_actor::ActorConfig {
         coordinator: coordinator.uri(),
         redistributor: redistributor.uri(),
         name: name.into(),
         threads: 1,
         poll_ms: 50,
         grace_s: 5.0,
+        bulk_path,
+        shm_prefix: shm_prefix.into(),
         ..Default::default()
-    };
-    spawn(|l, rx| rci_actor::serve(l, cfg, signal(rx))).await
+    })
+    .await
+    .expect("actor")
 }
 
 pub async fn channel(server: &Server) -> Channel {
-    Channel::from_shared(server.uri())
-        .expect("uri")
-        .connect()
-        .await
-        .expect("connect")
+    rci_cluster::channel(server).await.expect("connect")
 }
 
 pub async fn coordinator_client(server: &Server) -> CoordinatorClient<Channel> {
-    CoordinatorClient::new(channel(server).await)
+    rci_cluster::coordinator_client(server)
+        .await
+        .expect("coordinator client")
 }
 
 /// Follow WatchJob until the job is terminal (at most `timeout`); the last snapshot.
@@ -139,23 +106,9 @@ pub async fn wait_job(
     job_id: &str,
     timeout: Duration,
 ) -> v1::Job {
-    let watch = async {
-        let mut stream = client
-            .watch_job(v1::GetJobRequest {
-                job_id: job_id.into(),
-            })
-            .await
-            .expect("watch")
-            .into_inner();
-        let mut last = None;
-        while let Some(j) = stream.message().await.expect("watch stream") {
-            last = Some(j);
-        }
-        last.expect("at least one snapshot")
-    };
-    tokio::time::timeout(timeout, watch)
+    rci_cluster::wait_job(client, job_id, timeout)
         .await
-        .unwrap_or_else(|_| panic!("job {job_id} not finished within {timeout:?}"))
+        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// A small generate spec: reach (fast), scripted + random.

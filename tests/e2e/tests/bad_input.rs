@@ -156,6 +156,7 @@ async fn malformed_submissions_and_chunks_are_refused() {
             msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
                 job_id: job_id.into(),
                 shard_id: 0,
+                shm_sequence: None,
             })),
         };
         let chunk = chunk.map(|c| v1::PutShardRequest {
@@ -207,5 +208,31 @@ async fn malformed_submissions_and_chunks_are_refused() {
     let ok = c.submit_job(submission(|_| {})).await.unwrap().into_inner();
     assert_eq!(ok.state(), v1::JobState::Queued);
     coord.stop().await;
+    red.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn release_job_refuses_paths_and_is_idempotent() {
+    let dir = tempfile::tempdir().unwrap();
+    let spool = dir.path().join("spool");
+    let red = redistributor(spool.clone()).await;
+    let mut r = RedistributorClient::new(channel(&red).await);
+    for bad in ["", "../etc", "a/b", "models"] {
+        let e = r
+            .release_job(v1::ReleaseJobRequest { job_id: bad.into() })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{bad:?}: {e:?}");
+        assert!(e.message().starts_with("job_id"), "{}", e.message());
+    }
+    assert!(spool.exists(), "the spool itself is untouched");
+    let none = r
+        .release_job(v1::ReleaseJobRequest {
+            job_id: "never-seen".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((none.shards_removed, none.bytes_freed), (0, 0));
     red.stop().await;
 }

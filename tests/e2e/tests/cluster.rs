@@ -79,6 +79,17 @@ async fn generate_and_label_matches_the_embedded_path() {
             got == want,
             "dataset over gRPC differs from the embedded path ({method})"
         );
+        // Once the dataset is written the redistributor drops the job's spooled shards.
+        let spooled = dir.path().join("spool").join(&done.job_id);
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while spooled.exists() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{} was never released",
+                spooled.display()
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
     let listed = c
         .list_jobs(v1::ListJobsRequest::default())
@@ -390,6 +401,7 @@ async fn a_restarted_coordinator_resumes_its_jobs() {
             msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
                 job_id: job.job_id.clone(),
                 shard_id: lease.shard_id,
+                shm_sequence: None,
             })),
         })
         .chain(rci_proto::batch_to_chunks(&part).into_iter().map(|c| {

@@ -150,6 +150,29 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
     assert_eq!(done.episodes_done, 4096);
 
+    // The shards went through shared memory across containers, and the logs say so.
+    let logs = |service: &str| {
+        let out = Command::new("docker")
+            .args(["logs", &format!("{}_{service}_1", project.name)])
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let actor = logs("actor-2");
+    assert!(
+        actor
+            .lines()
+            .any(|l| l.contains("shard uploaded") && l.contains(r#""bulk_path":"shm""#)),
+        "actor-2 uploaded no shard over shared memory:\n{}",
+        actor.lines().rev().take(20).collect::<Vec<_>>().join("\n")
+    );
+    let red = logs("redistributor");
+    assert!(
+        red.lines()
+            .any(|l| l.contains("shard stored") && l.contains(r#""bulk_path":"shm""#)),
+        "the redistributor stored no shard from shared memory"
+    );
+
     // The dataset, copied out of the coordinator's volume: every episode exactly once, and
     // exactly what the embedded path makes of the same spec.
     let dir = tempfile::tempdir().unwrap();

@@ -96,3 +96,87 @@ async fn a_fitted_model_is_kept_and_applied() {
     );
     red.stop().await;
 }
+
+/// Concurrent requests applying one model are merged by the redistributor's batcher; each
+/// still gets exactly its own trajectories' costs (equal to the model alone, up to float
+/// rounding of a different minibatch), return-equivalent, and a malformed request among them
+/// fails on its own without failing the others.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_requests_share_inference_batches_and_keep_their_own_costs() {
+    let dir = tempfile::tempdir().unwrap();
+    let spool = dir.path().join("spool");
+    let red = rci_cluster::redistributor(rci_redistributor::RedistributorConfig {
+        spool_dir: spool.clone(),
+        grace_s: 1.0,
+        // Long enough that the concurrent requests below land in one batch.
+        batch_max_wait_ms: 50.0,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let mut r = RedistributorClient::new(channel(&red).await);
+    let spec = reach_spec(24, 4, 0);
+    let cfg = rci_service::spec::generate_config(&spec, "g").unwrap();
+    let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let header = |model_id: &str| v1::RedistributeHeader {
+        cost_method: "rci".into(),
+        cost_config_json: r#"{"decomp": {"hidden": 8, "epochs": 2, "batch_size": 8}}"#.into(),
+        seed: 1,
+        model_id: model_id.into(),
+        ..Default::default()
+    };
+    let model_id = r
+        .fit(msgs(header(""), &batch))
+        .await
+        .unwrap()
+        .into_inner()
+        .model_id;
+    let model = rci_decomp::ReturnDecomposer::load(spool.join("models").join(&model_id)).unwrap();
+
+    let mut tasks = Vec::new();
+    for i in 0..24u64 {
+        let mut one_cfg = cfg.clone();
+        one_cfg.shard = Some(i..i + 1);
+        let mut one = rci_rollout::generate(&one_cfg, &|_| {}).unwrap();
+        if i == 7 {
+            // The model was fitted on reach's dimensions; this request has one more.
+            one = rci_wire::testing::synthetic_batch(one.obs_dim + 1, one.act_dim, 1, 5, 9);
+        }
+        let (mut r, h) = (r.clone(), header(&model_id));
+        tasks.push(tokio::spawn(async move {
+            let got = match r.redistribute(msgs(h, &one)).await {
+                Ok(s) => {
+                    let mut s = s.into_inner();
+                    let mut asm = Assembler::new();
+                    loop {
+                        match s.message().await {
+                            Ok(Some(c)) => asm.push(c).unwrap(),
+                            Ok(None) => break Ok(asm.finish().unwrap().unwrap()),
+                            Err(e) => break Err(e),
+                        }
+                    }
+                }
+                Err(e) => Err(e),
+            };
+            (i, one, got)
+        }));
+    }
+    for t in tasks {
+        let (i, sent, got) = t.await.unwrap();
+        if i == 7 {
+            let e = got.expect_err("a batch of the wrong width must be refused");
+            assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+            continue;
+        }
+        let got = got.unwrap_or_else(|e| panic!("request {i}: {e:?}"));
+        let want = model.redistribute(&sent).unwrap().costs;
+        assert_eq!(got.len(), sent.len());
+        for (a, b) in got.costs.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5, "request {i}: {a} vs {b}");
+        }
+        let sum: f64 = got.costs.iter().map(|&c| f64::from(c)).sum();
+        let label = f64::from(got.episode(0).meta.label());
+        assert!((sum - label).abs() < 1e-5, "request {i}: {sum} vs {label}");
+    }
+    red.stop().await;
+}

@@ -20,6 +20,12 @@ pub struct BenchArgs {
     /// Skip the learner rows (BCQ-L, LSTM, PPO, memory).
     #[arg(long)]
     pub no_learners: bool,
+    /// Skip the system rows (bulk transfer, job throughput, redistributor batching).
+    #[arg(long)]
+    pub no_system: bool,
+    /// Only the system rows.
+    #[arg(long)]
+    pub system_only: bool,
     /// Where the Parquet round trip writes its scratch file.
     #[arg(long, default_value = "target/bench-scratch")]
     pub scratch: PathBuf,
@@ -31,6 +37,11 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     t.load_preset(UTF8_FULL_CONDENSED);
     t.set_header(vec!["what", "figure", "unit", "note"]);
 
+    if a.system_only {
+        super::bench_system::rows(&mut t, a.quick);
+        println!("{t}");
+        return Ok(());
+    }
     // The machine's float32 ceiling first, so every GFLOP/s below compares with this run's.
     let g = rci_nn::matmul_gflops(2048, if a.quick { 2 } else { 8 }, rci_nn::default_device());
     t.add_row(vec![
@@ -141,6 +152,9 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
 
     if !a.no_learners {
         super::bench_learners::rows(&mut t, a.quick, g);
+    }
+    if !a.no_system {
+        super::bench_system::rows(&mut t, a.quick);
     }
     println!("{t}");
     Ok(())

@@ -1,4 +1,4 @@
-//! `cargo run --release -p rci-data --example bench -- [steps] [compression] [dir]`
+//! `cargo run --release -p rci-data --example bench_parquet -- [steps] [compression] [dir]`
 //!
 //! compression: `snappy` (default, as `write_dataset`), `zstd1`, `zstd3`, `none`.
 //! Five runs; prints each and the best write and read figures.

@@ -1,6 +1,6 @@
 //! Update throughput of Faithful vs Fused at the paper's Highway shapes and at `quick`.
 //!
-//! `cargo run -p rci-bcql --example bench -- [updates_paper] [updates_quick] [threads]`
+//! `cargo run -p rci-bcql --example bench_bcql -- [updates_paper] [updates_quick] [threads]`
 //! (defaults 10, 40, 2). Prints one JSON line per run.
 
 use rci_bcql::{BcqlConfig, Implementation, bench_updates};
