@@ -20,7 +20,7 @@ use rci_proto::v1::{self, put_shard_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
 use rci_rollout::GenerateConfig;
 pub use rci_service::BulkPath;
-use rci_service::{endpoint_uri, invalid};
+use rci_service::{Meter, endpoint_uri, invalid};
 use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -84,6 +84,7 @@ pub enum ServeError {
 #[derive(Debug)]
 struct Service {
     pool: std::sync::Arc<rayon::ThreadPool>,
+    meter: std::sync::Arc<Meter>,
 }
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>> + Send>>;
@@ -92,12 +93,15 @@ type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>
 async fn roll_out(
     pool: std::sync::Arc<rayon::ThreadPool>,
     cfg: GenerateConfig,
+    meter: std::sync::Arc<Meter>,
 ) -> Result<TrajectoryBatch, Status> {
     tokio::task::spawn_blocking(move || {
         let start = Instant::now();
         let b = pool.install(|| rci_rollout::generate(&cfg, &|_| {}));
         let secs = start.elapsed().as_secs_f64().max(1e-9);
         if let Ok(b) = &b {
+            Meter::add(&meter.env_steps, b.len() as u64);
+            Meter::add(&meter.trajectories, b.num_episodes() as u64);
             tracing::info!(
                 episodes = b.num_episodes(),
                 steps = b.len(),
@@ -150,7 +154,9 @@ impl Actor for Service {
             start = r.episode_start,
             end = r.episode_end
         );
-        let batch = roll_out(self.pool.clone(), cfg).instrument(span).await?;
+        let batch = roll_out(self.pool.clone(), cfg, self.meter.clone())
+            .instrument(span)
+            .await?;
         let chunks = batch_to_chunks(&batch);
         Ok(Response::new(
             Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok))) as ChunkStream,
@@ -197,21 +203,26 @@ pub async fn serve(
     tracing::info!(bulk_path = %cfg.bulk_path, "shards go to the redistributor over {}", cfg.bulk_path);
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    let meter = std::sync::Arc::new(Meter::default());
+    let _reporter = meter.spawn_reporter(METER_EVERY);
     // The work loop runs inside this future (not spawned), so dropping `serve` stops it too:
     // a crashed actor leaves its lease to expire, as a killed process would.
     let worker = {
-        let (cfg, pool, rx) = (cfg.clone(), pool.clone(), stop_rx.clone());
+        let (cfg, pool, rx, meter) = (cfg.clone(), pool.clone(), stop_rx.clone(), meter.clone());
         async move {
             if cfg.pull_work {
-                work_loop(cfg, pool, bulk, rx).await;
+                work_loop(cfg, pool, bulk, meter, rx).await;
             }
         }
     };
     let (reporter, health, reflection) = rci_service::health_and_reflection();
     reporter.set_serving::<ActorServer<Service>>().await;
-    let svc = ActorServer::new(Service { pool })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let svc = ActorServer::new(Service {
+        pool,
+        meter: meter.clone(),
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let router = tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
@@ -229,6 +240,9 @@ pub async fn serve(
     served?;
     Ok(())
 }
+
+/// How often the `throughput` line is logged.
+const METER_EVERY: Duration = Duration::from_secs(10);
 
 /// Wait until `stop` turns true (or its sender is gone).
 async fn stopped(stop: &mut watch::Receiver<bool>) {
@@ -289,14 +303,23 @@ impl ShmSender {
     }
 }
 
+/// What a shard needs besides its lease: the rollout threads, the upload path, the counters.
+struct Worker {
+    pool: std::sync::Arc<rayon::ThreadPool>,
+    bulk: Bulk,
+    meter: std::sync::Arc<Meter>,
+}
+
 async fn work_loop(
     cfg: ActorConfig,
     pool: std::sync::Arc<rayon::ThreadPool>,
     bulk: Bulk,
+    meter: std::sync::Arc<Meter>,
     mut stop: watch::Receiver<bool>,
 ) {
     let poll = Duration::from_millis(cfg.poll_ms.max(10));
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    let worker = Worker { pool, bulk, meter };
     // Connect and register, retrying until the coordinator is up.
     let (mut registry, actor_id, heartbeat) = loop {
         if *stop.borrow() {
@@ -368,8 +391,7 @@ async fn work_loop(
         let outcome = {
             let work = run_shard(
                 &cfg,
-                &pool,
-                &bulk,
+                &worker,
                 &mut redistributor,
                 &mut registry,
                 &actor_id,
@@ -435,8 +457,7 @@ async fn register(
 
 async fn run_shard(
     cfg: &ActorConfig,
-    pool: &std::sync::Arc<rayon::ThreadPool>,
-    bulk: &Bulk,
+    worker: &Worker,
     redistributor: &mut Option<RedistributorClient<Channel>>,
     registry: &mut ActorRegistryClient<Channel>,
     actor_id: &str,
@@ -447,7 +468,8 @@ async fn run_shard(
         lease.episode_start,
         lease.episode_end,
     )?;
-    let mut batch = roll_out(pool.clone(), gen_cfg).await?;
+    let Worker { pool, bulk, meter } = worker;
+    let mut batch = roll_out(pool.clone(), gen_cfg, meter.clone()).await?;
     if redistributor.is_none() {
         let ch = connect(&cfg.redistributor)
             .await
@@ -500,6 +522,9 @@ async fn run_shard(
         *redistributor = None;
     }
     put?;
+    Meter::add(&meter.shards, 1);
+    Meter::add(&meter.grpc_bytes, grpc_bytes);
+    Meter::add(&meter.shm_bytes, shm_bytes);
     let secs = start.elapsed().as_secs_f64().max(1e-9);
     tracing::info!(
         bulk_path = %cfg.bulk_path,

@@ -151,7 +151,22 @@ impl Coordinator for Api {
             cfg.max_shards,
             cfg.learner.is_some(),
         )?;
-        let id = format!("job-{}", uuid::Uuid::new_v4().simple());
+        let id = match r.request_id.as_str() {
+            "" => format!("job-{}", uuid::Uuid::new_v4().simple()),
+            key => {
+                let ok = key.len() <= 48
+                    && key
+                        .chars()
+                        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+                if !ok {
+                    return Err(invalid(
+                        "request_id",
+                        "must be at most 48 characters of [A-Za-z0-9_-]",
+                    ));
+                }
+                format!("job-{key}")
+            }
+        };
         let new = NewJob {
             job_id: id.clone(),
             kind: "generate".into(),
@@ -162,11 +177,27 @@ impl Coordinator for Api {
             episodes: spec.generate.episodes,
         };
         let shards = split_episodes(spec.generate.episodes, spec.shard_episodes);
-        let job = self
-            .state
-            .store
-            .create_job(&new, &shards, now_ms())
-            .map_err(store_status)?;
+        let job = match self.state.store.create_job(&new, &shards, now_ms()) {
+            Ok(job) => job,
+            // A retry of the same keyed submission: the job it made, whatever its state.
+            Err(StoreError::Exists(_)) if !r.request_id.is_empty() => {
+                let existing = self
+                    .state
+                    .store
+                    .get_job(&id)
+                    .map_err(store_status)?
+                    .ok_or_else(|| Status::internal("job vanished"))?;
+                if existing.spec_json != new.spec_json {
+                    return Err(Status::already_exists(format!(
+                        "request_id: `{}` was used for a different submission ({id})",
+                        r.request_id
+                    )));
+                }
+                tracing::info!(job_id = %id, "resubmission of a keyed job; returning it");
+                return Ok(Response::new(job_to_wire(&existing)));
+            }
+            Err(e) => return Err(store_status(e)),
+        };
         tracing::info!(
             job_id = %id,
             env = %new.env,

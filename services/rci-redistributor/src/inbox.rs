@@ -34,8 +34,6 @@ enum Slot {
 #[derive(Default)]
 pub(crate) struct Inbox {
     slots: Mutex<HashMap<Key, Slot>>,
-    /// Bytes received over shared memory since start (a throughput counter for the logs).
-    pub bytes: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for Inbox {
@@ -147,9 +145,6 @@ pub(crate) fn spawn(
                 }
             };
             drop(received);
-            inbox
-                .bytes
-                .fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
             inbox.deliver((h.job_id, h.shard, h.sequence), arrival);
         }
         tracing::info!("shared-memory inbox closed");

@@ -24,7 +24,7 @@ use rci_proto::chunk::Assembler;
 use rci_proto::v1::redistributor_server::{Redistributor, RedistributorServer};
 use rci_proto::v1::{self, put_shard_request, redistribute_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
-use rci_service::{BulkPath, MISSING_PREFIX, invalid};
+use rci_service::{BulkPath, MISSING_PREFIX, Meter, invalid};
 use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio_stream::Stream;
@@ -84,6 +84,7 @@ struct Service {
     inbox: Option<Arc<inbox::Inbox>>,
     shm_wait: Duration,
     batcher: batcher::Batcher,
+    meter: Arc<Meter>,
 }
 
 /// Job ids and shard ids become file names: only `[A-Za-z0-9_-]`, at most 64 characters.
@@ -179,6 +180,11 @@ impl Redistributor for Service {
                 BulkPath::Grpc => (path_bytes, 0),
                 BulkPath::Shm => (0, path_bytes),
             };
+            let m = &self.meter;
+            Meter::add(&m.shards, 1);
+            Meter::add(&m.trajectories, batch.num_episodes() as u64);
+            Meter::add(&m.grpc_bytes, grpc_bytes);
+            Meter::add(&m.shm_bytes, shm_bytes);
             tracing::info!(
                 bulk_path = %via,
                 episodes = batch.num_episodes(),
@@ -260,6 +266,7 @@ impl Redistributor for Service {
             }
         };
         let secs = start.elapsed().as_secs_f64().max(1e-9);
+        Meter::add(&self.meter.redistributed, costed.num_episodes() as u64);
         span.in_scope(|| {
             tracing::info!(
                 episodes = costed.num_episodes(),
@@ -577,8 +584,11 @@ pub async fn serve(
             Some(inbox)
         }
     };
+    let meter = Arc::new(Meter::default());
+    let _reporter = meter.spawn_reporter(Duration::from_secs(10));
     let (reporter, health, reflection) = rci_service::health_and_reflection();
     let svc = RedistributorServer::new(Service {
+        meter,
         spool: cfg.spool_dir.clone(),
         inbox,
         shm_wait: Duration::from_secs_f64(cfg.shm_wait_s.max(0.0)),

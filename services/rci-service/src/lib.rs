@@ -1,9 +1,13 @@
 //! What every RCI service binary shares, so each `main.rs` stays a few lines: JSON logs on
 //! stdout ([`init_tracing`]), one shutdown future for SIGTERM and SIGINT
 //! ([`shutdown_signal`]), optional TOML config files ([`load_toml`]), standard gRPC health
-//! and reflection ([`health_and_reflection`]), and the job spec's wire form ([`spec`]).
+//! and reflection ([`health_and_reflection`]), the job spec's wire form ([`spec`]), and the
+//! throughput counters every data-moving service logs ([`Meter`]).
 
+pub mod meter;
 pub mod spec;
+
+pub use meter::Meter;
 
 /// How bulk trajectory batches travel between services. Chosen in configuration, never by
 /// fallback, and logged at start-up.

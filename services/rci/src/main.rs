@@ -15,9 +15,10 @@ use clap::{Parser, Subcommand};
     about = "RCI: safe offline RL from stop feedback"
 )]
 struct Cli {
-    /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `rci_rollout=debug`.
-    #[arg(long, global = true, default_value = "info", env = "RCI_LOG")]
-    log: String,
+    /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `rci_rollout=debug`. Default
+    /// `info`; `warn` for `rci bench`, whose in-process services would drown the table.
+    #[arg(long, global = true, env = "RCI_LOG")]
+    log: Option<String>,
     /// Log as JSON lines (what dashboards ingest) instead of human-readable text.
     #[arg(long, global = true)]
     log_json: bool,
@@ -61,7 +62,12 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    init_tracing(&cli.log, cli.log_json)?;
+    let default = if matches!(cli.command, Command::Bench(_)) {
+        "warn"
+    } else {
+        "info"
+    };
+    init_tracing(cli.log.as_deref().unwrap_or(default), cli.log_json)?;
     match cli.command {
         Command::Run(a) => cmd::run::run(a),
         Command::Dataset(c) => cmd::dataset::run(c),

@@ -236,3 +236,44 @@ async fn release_job_refuses_paths_and_is_idempotent() {
     assert_eq!((none.shards_removed, none.bytes_freed), (0, 0));
     red.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_keyed_submission_is_idempotent() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let keyed = |seed: u64, key: &str| v1::SubmitJobRequest {
+        generate: Some(reach_spec(8, seed, 0)),
+        cost_method: "sparse".into(),
+        request_id: key.into(),
+        ..Default::default()
+    };
+    let first = c
+        .submit_job(keyed(1, "retry-me"))
+        .await
+        .unwrap()
+        .into_inner();
+    let again = c
+        .submit_job(keyed(1, "retry-me"))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(first.job_id, "job-retry-me");
+    assert_eq!(again.job_id, first.job_id);
+    let e = c.submit_job(keyed(2, "retry-me")).await.unwrap_err();
+    assert_eq!(e.code(), Code::AlreadyExists, "{e:?}");
+    assert!(e.message().starts_with("request_id"), "{}", e.message());
+    let e = c.submit_job(keyed(1, "no/slashes")).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(e.message().starts_with("request_id"), "{}", e.message());
+    let listed = c
+        .list_jobs(v1::ListJobsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.jobs.len(), 1, "one job for three keyed submissions");
+    for s in [coord, red] {
+        s.stop().await;
+    }
+}

@@ -152,27 +152,46 @@ async fn job_throughput(
 
 async fn job_rows(t: &mut Table, quick: bool, dir: &std::path::Path) {
     let episodes = if quick { 256 } else { 2048 };
-    // The same work in one process without services, for the ratio.
+    // The same work in one process without services, on one thread and on every core (best
+    // of two each), for the ratios.
     let cfg = GenerateConfig::new(
         EnvConfig::default_for(EnvKind::Highway),
         PolicyMix::mixed(),
         episodes,
         1,
     );
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build();
-    let embedded = pool.ok().and_then(|p| {
-        let start = Instant::now();
-        p.install(|| rci_rollout::generate(&cfg, &|_| {})).ok()?;
-        Some(episodes as f64 / start.elapsed().as_secs_f64())
-    });
-    if let Some(e) = embedded {
-        t.add_row(vec![
-            "job baseline: embedded generate, 1 thread".into(),
-            format!("{e:.0}"),
-            "traj/s".into(),
-            format!("highway, {episodes} episodes, mixed policy, labeled; no services"),
-        ]);
+    let embedded_rate = |threads: usize| -> Option<f64> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .ok()?;
+        let mut best = 0.0f64;
+        for _ in 0..2 {
+            let start = Instant::now();
+            pool.install(|| rci_rollout::generate(&cfg, &|_| {})).ok()?;
+            best = best.max(episodes as f64 / start.elapsed().as_secs_f64());
+        }
+        Some(best)
+    };
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let embedded = embedded_rate(1);
+    let embedded_all = embedded_rate(cores);
+    for (threads, rate) in [(1, embedded), (cores, embedded_all)] {
+        if let Some(e) = rate {
+            t.add_row(vec![
+                format!(
+                    "job baseline: embedded generate, {threads} thread{}",
+                    if threads > 1 { "s" } else { "" }
+                ),
+                format!("{e:.0}"),
+                "traj/s".into(),
+                format!(
+                    "highway, {episodes} episodes, mixed policy, labeled; no services, no files"
+                ),
+            ]);
+        }
     }
+    let embedded = embedded.zip(embedded_all);
     for path in [BulkPath::Grpc, BulkPath::Shm] {
         if path == BulkPath::Shm
             && let Err(why) = rci_shm::shm_available()
@@ -196,8 +215,14 @@ async fn job_rows(t: &mut Table, quick: bool, dir: &std::path::Path) {
                     format!("{tps:.0}"),
                     "traj/s".into(),
                     format!(
-                        "submit -> dataset on disk: roll out, label, upload, uniform costs, Parquet{}",
-                        embedded.map(|e| format!("; {:.2}x the 1-thread embedded rate", tps / e)).unwrap_or_default()
+                        "submit -> Parquet on disk (1 rollout thread per actor){}",
+                        embedded
+                            .map(|(one, all)| format!(
+                                "; {:.2}x embedded 1 thread, {:.2}x all cores",
+                                tps / one,
+                                tps / all
+                            ))
+                            .unwrap_or_default()
                     ),
                 ]),
                 Err(e) => t.add_row(vec![label, "-".into(), "".into(), format!("failed: {e}")]),

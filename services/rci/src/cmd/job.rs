@@ -24,7 +24,7 @@ pub struct JobArgs {
 #[derive(Debug, Subcommand)]
 enum JobCmd {
     /// Submit a generate-and-label job; prints its id (with --watch, follows it to the end).
-    Submit(SubmitArgs),
+    Submit(Box<SubmitArgs>),
     /// A job's state and progress.
     Status { job_id: String },
     /// Follow a job's progress until it finishes.
@@ -78,6 +78,9 @@ struct SubmitArgs {
     /// Online evaluation episodes after training.
     #[arg(long, default_value_t = 50)]
     eval_episodes: u64,
+    /// Idempotency key: submitting again with the same key returns the same job.
+    #[arg(long)]
+    request_id: Option<String>,
     /// Follow the job until it finishes.
     #[arg(long)]
     watch: bool,
@@ -101,6 +104,7 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
     let mut c = CoordinatorClient::new(channel);
     match a.cmd {
         JobCmd::Submit(s) => {
+            let s = *s;
             let policy_mix = match s.policy.as_str() {
                 "mixed" => Vec::new(),
                 p => vec![v1::PolicyWeight {
@@ -128,6 +132,7 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                         eval_episodes: s.eval_episodes,
                         seed: s.seed,
                     }),
+                    request_id: s.request_id.unwrap_or_default(),
                 })
                 .await
                 .map_err(status_error)?
