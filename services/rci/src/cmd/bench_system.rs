@@ -191,6 +191,29 @@ async fn job_rows(t: &mut Table, quick: bool, dir: &std::path::Path) {
             ]);
         }
     }
+    // One thread, but called shard by shard as an actor does (32 episodes a call): what
+    // generating in shards costs before any service is involved.
+    let sharded = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .ok()
+        .and_then(|pool| {
+            let start = Instant::now();
+            for s in (0..episodes).step_by(32) {
+                let mut c = cfg.clone();
+                c.shard = Some(s..(s + 32).min(episodes));
+                pool.install(|| rci_rollout::generate(&c, &|_| {})).ok()?;
+            }
+            Some(episodes as f64 / start.elapsed().as_secs_f64())
+        });
+    if let Some(e) = sharded {
+        t.add_row(vec![
+            "job baseline: embedded, 1 thread, 32-episode calls".into(),
+            format!("{e:.0}"),
+            "traj/s".into(),
+            "the same episodes generated shard by shard, as one actor does".into(),
+        ]);
+    }
     let embedded = embedded.zip(embedded_all);
     for path in [BulkPath::Grpc, BulkPath::Shm] {
         if path == BulkPath::Shm
