@@ -48,7 +48,7 @@ struct Args {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    rci_service::init_tracing(&a.log)?;
+    let _telemetry = rci_service::init_tracing(&a.log)?;
     let mut cfg: CoordinatorConfig = rci_service::load_toml(a.config.as_deref())?;
     if let Some(v) = a.data_dir {
         cfg.data_dir = v;

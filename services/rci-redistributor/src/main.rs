@@ -47,7 +47,7 @@ struct Args {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    rci_service::init_tracing(&a.log)?;
+    let _telemetry = rci_service::init_tracing(&a.log)?;
     let mut cfg: RedistributorConfig = rci_service::load_toml(a.config.as_deref())?;
     if let Some(d) = a.spool_dir {
         cfg.spool_dir = d;

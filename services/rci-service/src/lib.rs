@@ -5,6 +5,7 @@
 //! throughput counters every data-moving service logs ([`Meter`]).
 
 pub mod meter;
+pub mod otlp;
 pub mod spec;
 
 pub use meter::Meter;
@@ -56,6 +57,8 @@ pub enum ConfigError {
     },
     #[error("bad log filter `{0}`: {1}")]
     LogFilter(String, String),
+    #[error("{0}")]
+    Otlp(String),
 }
 
 /// Parse the TOML file at `path`, or the defaults when there is none. Unknown keys are an
@@ -74,18 +77,53 @@ pub fn load_toml<T: DeserializeOwned + Default>(path: Option<&Path>) -> Result<T
     })
 }
 
-/// JSON lines on stdout (what ops dashboards ingest), filtered by `filter` (EnvFilter syntax).
-pub fn init_tracing(filter: &str) -> Result<(), ConfigError> {
+/// JSON log lines on stdout at `filter`, and, when the `OTEL_*` variables ask for it, OTLP
+/// span export ([`otlp`]). Keep the returned [`Telemetry`] until the process ends: dropping
+/// it flushes the spans not yet exported.
+pub fn init_tracing(filter: &str) -> Result<Telemetry, ConfigError> {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let f = tracing_subscriber::EnvFilter::try_new(filter)
         .map_err(|e| ConfigError::LogFilter(filter.to_string(), e.to_string()))?;
-    tracing_subscriber::fmt()
+    let json = tracing_subscriber::fmt::layer()
         .json()
         .with_current_span(true)
         .with_span_list(false)
-        .with_env_filter(f)
-        .with_writer(std::io::stdout)
+        .with_writer(std::io::stdout);
+    let (provider, otel) = if otlp::requested() {
+        let (provider, tracer) = otlp::provider().map_err(ConfigError::Otlp)?;
+        (
+            Some(provider),
+            Some(tracing_opentelemetry::layer().with_tracer(tracer)),
+        )
+    } else {
+        (None, None)
+    };
+    tracing_subscriber::registry()
+        .with(f)
+        .with(json)
+        .with(otel)
         .init();
-    Ok(())
+    if provider.is_some() {
+        tracing::info!("exporting spans over OTLP (OTEL_* environment)");
+    }
+    Ok(Telemetry { provider })
+}
+
+/// Flushes and stops OTLP export (if any) when dropped.
+#[derive(Debug)]
+pub struct Telemetry {
+    provider: Option<opentelemetry_sdk::trace::SdkTracerProvider>,
+}
+
+impl Drop for Telemetry {
+    fn drop(&mut self) {
+        if let Some(p) = self.provider.take()
+            && let Err(e) = p.shutdown()
+        {
+            eprintln!("OTLP shutdown: {e}");
+        }
+    }
 }
 
 /// Completes on the first SIGTERM or SIGINT (Ctrl-C), logging which.

@@ -203,4 +203,47 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
         got == want,
         "the cluster's dataset differs from the embedded one"
     );
+
+    // The killed actor comes back and is the only one left: its next job crosses shared
+    // memory again, after its dead iceoryx2 node was cleaned up and the channel reopened.
+    let docker = |args: &[&str]| {
+        let out = Command::new("docker").args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "docker {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let actor2 = format!("{}_actor-2_1", project.name);
+    docker(&["stop", "--time", "5", &actor2]);
+    let before = logs("actor-1").lines().count();
+    docker(&["start", &container]);
+    let spec = reach_spec(256, 5, 0);
+    let job = c
+        .submit_job(v1::SubmitJobRequest {
+            generate: Some(spec),
+            cost_method: "uniform".into(),
+            shard_episodes: 64,
+            ..Default::default()
+        })
+        .await
+        .expect("submit")
+        .into_inner();
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(120)).await;
+    assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
+    let restarted = logs("actor-1");
+    let fresh: Vec<&str> = restarted.lines().skip(before).collect();
+    assert!(
+        fresh
+            .iter()
+            .any(|l| l.contains("shard uploaded") && l.contains(r#""bulk_path":"shm""#)),
+        "the restarted actor-1 uploaded nothing over shared memory:\n{}",
+        fresh
+            .iter()
+            .rev()
+            .take(20)
+            .copied()
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
 }
