@@ -1,7 +1,10 @@
 //! The iceoryx2 bulk channel against a plain tonic gRPC loopback stream of the same bytes.
 //!
-//!     cargo run --release -p rci-shm-bench [-- --quick]   (this table alone; `rci bench`
-//!                                                          prints it too)
+//! ```text
+//! cargo run --release -p rci-shm-bench [-- --quick]
+//! ```
+//!
+//! prints this table alone; `rci bench` prints it too.
 //!
 //! Both paths go `TrajectoryBatch` in, validated `TrajectoryBatch` out, in one process with
 //! sender and receiver running concurrently: shared memory encodes into the loan and decodes
