@@ -154,16 +154,8 @@ impl Coordinator for Api {
         let id = match r.request_id.as_str() {
             "" => format!("job-{}", uuid::Uuid::new_v4().simple()),
             key => {
-                let ok = key.len() <= 48
-                    && key
-                        .chars()
-                        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-                if !ok {
-                    return Err(invalid(
-                        "request_id",
-                        "must be at most 48 characters of [A-Za-z0-9_-]",
-                    ));
-                }
+                // `job-` + 48 stays within the 64 characters services allow in file names.
+                rci_service::file_safe_id("request_id", key, 48)?;
                 format!("job-{key}")
             }
         };

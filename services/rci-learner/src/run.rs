@@ -66,12 +66,7 @@ impl Policy for AgentPolicy {
 }
 
 fn run_id_ok(id: &str) -> Result<(), LearnError> {
-    let ok = !id.is_empty()
-        && id.len() <= 64
-        && id
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-    if ok {
+    if rci_service::is_file_safe_id(id, 64) {
         Ok(())
     } else {
         Err(invalid(

@@ -93,10 +93,14 @@ impl Inbox {
                 }
             }
         };
-        match tokio::time::timeout(timeout, rx).await {
+        // Bound to a name so the receiver is dropped before the slot is looked at again.
+        let waited = tokio::time::timeout(timeout, rx).await;
+        match waited {
             Ok(Ok(a)) => Ok(a),
             Ok(Err(_)) => Err(TakeError::Superseded),
             Err(_) => {
+                // Our receiver is gone now, so a closed sender in the slot is ours; a retry's
+                // waiter (still open) stays.
                 let mut slots = self.slots.lock().expect("inbox lock");
                 if let Some(Slot::Waiting(tx)) = slots.get(&key)
                     && tx.is_closed()

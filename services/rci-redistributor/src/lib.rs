@@ -87,18 +87,9 @@ struct Service {
     meter: Arc<Meter>,
 }
 
-/// Job ids and shard ids become file names: only `[A-Za-z0-9_-]`, at most 64 characters.
+/// Job ids become directory names in the spool.
 fn check_job_id(field: &str, id: &str) -> Result<(), Status> {
-    let ok = !id.is_empty()
-        && id.len() <= 64
-        && id
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-    if ok {
-        Ok(())
-    } else {
-        Err(invalid(field, "must be 1..=64 characters of [A-Za-z0-9_-]"))
-    }
+    rci_service::file_safe_id(field, id, 64)
 }
 
 fn shard_path(spool: &Path, job_id: &str, shard_id: u32) -> PathBuf {

@@ -175,6 +175,28 @@ pub fn invalid(field: impl std::fmt::Display, problem: impl std::fmt::Display) -
     tonic::Status::invalid_argument(format!("{field}: {problem}"))
 }
 
+/// Whether `id` may become a file or directory name: 1..=`max` characters of `[A-Za-z0-9_-]`
+/// (no separators, no `..`).
+pub fn is_file_safe_id(id: &str, max: usize) -> bool {
+    !id.is_empty()
+        && id.len() <= max
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
+/// [`is_file_safe_id`] as a validation: INVALID_ARGUMENT naming `field` otherwise.
+pub fn file_safe_id(field: &str, id: &str, max: usize) -> Result<(), tonic::Status> {
+    if is_file_safe_id(id, max) {
+        Ok(())
+    } else {
+        Err(invalid(
+            field,
+            format!("must be 1..={max} characters of [A-Za-z0-9_-]"),
+        ))
+    }
+}
+
 /// A listen or connect address as a URI (`127.0.0.1:50051` -> `http://127.0.0.1:50051`).
 pub fn endpoint_uri(addr: &str) -> String {
     if addr.contains("://") {
