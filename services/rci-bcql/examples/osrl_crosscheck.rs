@@ -23,6 +23,8 @@ fn main() {
         sample_action_num: 10,
         multiplier: Multiplier::osrl_pid(),
         implementation: Implementation::Faithful,
+        // OSRL never masks the cost backup; the replay in benchmarks/bcql_update.py neither.
+        cost_mask: rci_bcql::CostMask::Never,
         ..BcqlConfig::paper_highway()
     };
     let (s, a, b) = (5i64, 2i64, 16i64);

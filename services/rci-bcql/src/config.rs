@@ -66,10 +66,13 @@ pub enum Implementation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CostMask {
-    /// OSRL: never (`backup = costs + gamma * q_targ`), not even at terminal steps.
+    /// OSRL: never (`backup = costs + gamma * q_targ`), not even at terminal steps. On
+    /// stop-labeled data that bootstraps the stop step's Q_c from s_{t*+1}, a state whose
+    /// future the data does not hold. Kept as the OSRL option.
     Never,
-    /// Mask at a labeler stop (the stop is terminal for the cost) and wherever the reward
-    /// backup is masked. An extension, not OSRL.
+    /// Mask at a labeler stop (the stop is terminal for the cost: ALGORITHMS.md §1, the
+    /// trajectory's cost return ends there) and wherever the reward backup is masked. The
+    /// default of every preset but `osrl_default`.
     StopOrDone,
 }
 
@@ -140,7 +143,8 @@ pub struct BcqlConfig {
     pub multiplier: Multiplier,
     /// Update code path. Default Fused.
     pub implementation: Implementation,
-    /// Cost backup masking. Default OSRL's `Never`.
+    /// Cost backup masking. Default `StopOrDone` (the stop is terminal for the cost);
+    /// OSRL's `Never` is the option.
     pub cost_mask: CostMask,
     /// Mask the reward bootstrap at time-limit steps too. OSRL: yes (`done = terminals |
     /// timeouts`). A labeler stop never masks the reward backup.
@@ -178,7 +182,7 @@ impl BcqlConfig {
             max_action: 1.0,
             multiplier: Multiplier::paper(),
             implementation: Implementation::Fused,
-            cost_mask: CostMask::Never,
+            cost_mask: CostMask::StopOrDone,
             timeout_is_done: true,
             eval_latent: EvalLatent::Sampled,
             log_every: 1000,
@@ -208,6 +212,7 @@ impl BcqlConfig {
             batch_size: 512,
             updates: 100_000,
             multiplier: Multiplier::osrl_pid(),
+            cost_mask: CostMask::Never,
             ..Self::paper_highway()
         }
     }

@@ -12,8 +12,9 @@
 //!    *not* done for the reward: the stop truncated the episode, its `next_observations` row is
 //!    the real successor state, so bootstrapping from it is well defined. Loss: the sum over
 //!    every reward Q-net of `mean((Q - backup)^2)`.
-//! 3. **Cost critic**: the same with `backup = c + gamma * q_c`, never masked (OSRL), unless
-//!    [`CostMask::StopOrDone`] is chosen.
+//! 3. **Cost critic**: the same with `backup = c + gamma * (1 - cost_done) * q_c`, where
+//!    `cost_done` is a labeler stop or `done` ([`CostMask::StopOrDone`], the default: the stop
+//!    is terminal for the cost); OSRL never masks it ([`CostMask::Never`], the option).
 //! 4. **Actor** (critics and VAE frozen): `pi = actor(s, vae.decode(s))`, `q_pi = min` over all
 //!    reward nets, `qc_pi = min` over all cost nets; the multiplier is updated *here* from
 //!    `qc_pi` (OSRL calls `controller.control(qc_pi)` inside `actor_loss`) and the new value is

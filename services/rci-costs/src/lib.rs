@@ -3,8 +3,11 @@
 //!
 //! * [`CostMethod`]: `vanilla`, `sparse`, `uniform`, `oracle`, `hazard`, `rci`.
 //! * [`dense_costs`]: the costs of one method plus a [`CostSummary`].
-//! * [`cost_returns`] and [`budget_from_percentile`]: the paper's budget rule (§5), a
-//!   percentile of the per-trajectory discounted cost returns under the method's own costs.
+//! * [`budget`]: the paper's budget rule (§5) as a [`Budget`]: d = a percentile of the
+//!   per-trajectory episodic cost (undiscounted, OSRL's `cost_limit`), converted once to the
+//!   cost critic's scale, with what tells whether it can bind (the data's own Q_c);
+//!   [`BudgetRule::CostToGo`] is the per-method alternative. [`cost_returns`] and
+//!   [`budget_from_percentile`] are its parts.
 
 mod hazard;
 
@@ -73,6 +76,12 @@ impl CostMethod {
 
     pub fn name(&self) -> &'static str {
         Self::NAMES[*self as usize]
+    }
+
+    /// Whether the costs come from a fitted model (Hazard, RCI), so another seed gives
+    /// other costs.
+    pub fn is_learned(&self) -> bool {
+        matches!(self, Self::Hazard | Self::Rci)
     }
 
     /// Whether the learner uses a cost critic with these costs (false only for Vanilla).
@@ -170,6 +179,10 @@ pub struct RciDiagnostics {
     pub mean_abs_residual: f64,
     pub last_step_mse: f64,
     pub padding_efficiency: f64,
+    /// C^_{-1}, the prior subtracted from step 0.
+    pub prior: f32,
+    /// Epochs, early stopping and held-out calibration of the fit.
+    pub fit: Option<rci_decomp::FitSummary>,
 }
 
 /// Dense costs of `method` for every row of `batch`.
@@ -217,6 +230,8 @@ pub fn dense_costs(
                 mean_abs_residual: r.mean_abs_residual,
                 last_step_mse: r.last_step_mse,
                 padding_efficiency: r.padding_efficiency,
+                prior: model.meta().prior,
+                fit: model.meta().fit.clone(),
             });
             r.costs
         }
@@ -259,6 +274,126 @@ fn uniform_costs(batch: &TrajectoryBatch) -> Vec<f32> {
     costs
 }
 
+/// How a budget percentile q becomes the learner's constraint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BudgetRule {
+    /// The paper's rule read literally (§5, ALGORITHMS.md §5): d = P_q of the dataset's
+    /// per-trajectory episodic cost sum_t c_t (undiscounted, like OSRL's `cost_limit`),
+    /// converted once by OSRL's q_thres = d (1 - gamma^L) / ((1 - gamma) L). The default: it
+    /// is the paper's, it discounts once, and every method gets the same statement ("P_q of
+    /// the episodic costs"). Return equivalence makes it give Sparse, Uniform and RCI (and
+    /// Oracle under exact labels) the same d, since their episodic costs are all C(tau).
+    #[default]
+    Episodic,
+    /// Per method on its own cost-to-go scale: q_thres = P_q of the data's per-step
+    /// discounted cost-to-go sum_k gamma^k c_{t+k} (to the end of the kept trajectory, the
+    /// stop being terminal for the cost) under that method's costs; no conversion. An
+    /// option: each method's constraint then sits at the same quantile of its own critic's
+    /// targets, whatever the scale of its costs.
+    CostToGo,
+}
+
+impl BudgetRule {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Episodic => "episodic",
+            Self::CostToGo => "cost_to_go",
+        }
+    }
+}
+
+/// One method's constraint at one percentile, with what says whether it can bind.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Budget {
+    pub rule: BudgetRule,
+    pub percentile: f64,
+    /// Episodic budget d the learner converts (under `CostToGo`: the d whose conversion is
+    /// `q_thres`).
+    pub d: f64,
+    /// d on the cost critic's scale.
+    pub q_thres: f64,
+    /// The behaviour data's own mean discounted cost-to-go (a Monte-Carlo Q_c of the data,
+    /// the stop terminal for the cost): above `q_thres`, the constraint must push the policy
+    /// away from the behaviour; at or below it, a policy like the behaviour is already
+    /// feasible and lambda can stay at 0.
+    pub data_mean_qc: f64,
+    /// Share of the data's trajectories that meet the budget on their own (episodic cost
+    /// <= d; under `CostToGo`, cost-to-go from step 0 <= q_thres). 0 means no behaviour in
+    /// the data shows the budget can be met.
+    pub feasible_share: f64,
+}
+
+impl Budget {
+    /// Whether the behaviour data itself is over the budget, so the constraint should bind.
+    pub fn behaviour_over_budget(&self) -> bool {
+        self.data_mean_qc > self.q_thres
+    }
+}
+
+/// Per-row discounted cost-to-go sum_k gamma^k c_{t+k} within each trajectory (the kept
+/// steps end the sum: the stop is terminal for the cost).
+pub fn cost_to_go(batch: &TrajectoryBatch, costs: &[f32], gamma: f64) -> Vec<f64> {
+    assert_eq!(costs.len(), batch.len(), "cost_to_go: one cost per row");
+    let mut out = vec![0.0f64; costs.len()];
+    for ep in batch.iter_episodes() {
+        let mut acc = 0.0f64;
+        for i in ep.rows.clone().rev() {
+            acc = f64::from(costs[i]) + gamma * acc;
+            out[i] = acc;
+        }
+    }
+    out
+}
+
+/// The budget of `costs` at percentile `q` under `rule`, for a critic with discount `gamma`
+/// over episodes of `episode_len` steps.
+pub fn budget(
+    batch: &TrajectoryBatch,
+    costs: &[f32],
+    rule: BudgetRule,
+    q: f64,
+    gamma: f64,
+    episode_len: usize,
+) -> Result<Budget, CostError> {
+    if episode_len == 0 || !(0.0..1.0).contains(&gamma) {
+        return Err(CostError::Config(format!(
+            "budget needs gamma in [0, 1) and a positive episode length, got {gamma} and \
+             {episode_len}"
+        )));
+    }
+    let l = episode_len as f64;
+    let scale = (1.0 - gamma.powi(episode_len as i32)) / (1.0 - gamma) / l;
+    let to_go = cost_to_go(batch, costs, gamma);
+    let data_mean_qc = to_go.iter().sum::<f64>() / to_go.len().max(1) as f64;
+    let starts: Vec<f64> = batch
+        .iter_episodes()
+        .map(|e| to_go.get(e.rows.start).copied().unwrap_or(0.0))
+        .collect();
+    let share = |v: &[f64], limit: f64| {
+        v.iter().filter(|&&x| x <= limit + 1e-9).count() as f64 / v.len().max(1) as f64
+    };
+    let (d, q_thres, feasible_share) = match rule {
+        BudgetRule::Episodic => {
+            let episodic = cost_returns(batch, costs, 1.0);
+            let d = budget_from_percentile(&episodic, q)?;
+            (d, d * scale, share(&episodic, d))
+        }
+        BudgetRule::CostToGo => {
+            let q_thres = budget_from_percentile(&to_go, q)?;
+            (q_thres / scale, q_thres, share(&starts, q_thres))
+        }
+    };
+    Ok(Budget {
+        rule,
+        percentile: q,
+        d,
+        q_thres,
+        data_mean_qc,
+        feasible_share,
+    })
+}
+
 /// Per-trajectory discounted cost return sum_t gamma^t c_t of `costs` (one per row).
 ///
 /// # Panics
@@ -282,8 +417,8 @@ pub fn cost_returns(batch: &TrajectoryBatch, costs: &[f32], gamma: f64) -> Vec<f
         .collect()
 }
 
-/// The budget d = P_q of the per-trajectory cost returns (numpy's linear percentile), the
-/// paper's rule (§5, q in [10, 50] there). Errors on q outside [0, 100] (or NaN), on an empty
+/// P_q of a sample (numpy's linear percentile): the paper's budget rule (§5, q in
+/// [10, 50] there) applied to per-trajectory cost returns. Errors on q outside [0, 100] (or NaN), on an empty
 /// sample and on non-finite returns.
 pub fn budget_from_percentile(returns: &[f64], q: f64) -> Result<f64, CostError> {
     if !(0.0..=100.0).contains(&q) {

@@ -4,8 +4,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rci_core::{RawEpisode, StopLabeler, TrajectoryBatch};
 use rci_costs::{
-    CostConfig, CostError, CostMethod, HazardConfig, budget_from_percentile, cost_returns,
-    dense_costs, hazard_targets,
+    BudgetRule, CostConfig, CostError, CostMethod, HazardConfig, budget, budget_from_percentile,
+    cost_returns, cost_to_go, dense_costs, hazard_targets,
 };
 use rci_decomp::DecompConfig;
 
@@ -234,6 +234,51 @@ fn cost_returns_discount_and_budget() {
         budget_from_percentile(&sparse, 101.0),
         Err(CostError::Percentile(q)) if q == 101.0
     ));
+}
+
+#[test]
+fn literal_budget_is_the_same_for_return_equivalent_methods_and_binds_for_sparse() {
+    let b = synthetic(9, 60, 0);
+    let unsafe_share = b.episodes.iter().filter(|m| m.stop_index.is_some()).count() as f64 / 60.0;
+    let (g, l) = (0.99f64, 24usize);
+    let scale = (1.0 - g.powi(l as i32)) / (1.0 - g) / l as f64;
+    let sparse = dense_costs(CostMethod::Sparse, &b, &cfg(), &mut |_, _, _| {}).unwrap();
+    let uniform = dense_costs(CostMethod::Uniform, &b, &cfg(), &mut |_, _, _| {}).unwrap();
+    for q in [10.0, 30.0, 50.0, 90.0] {
+        let s = budget(&b, &sparse.costs, BudgetRule::Episodic, q, g, l).unwrap();
+        let u = budget(&b, &uniform.costs, BudgetRule::Episodic, q, g, l).unwrap();
+        // Episodic costs are C(tau) in {0, 1} for both: the same d, converted once.
+        assert_eq!(s.d, u.d, "q = {q}");
+        assert!((s.q_thres - s.d * scale).abs() < 1e-12);
+        let want = budget_from_percentile(
+            &b.episodes
+                .iter()
+                .map(|m| f64::from(m.label()))
+                .collect::<Vec<_>>(),
+            q,
+        )
+        .unwrap();
+        assert_eq!(s.d, want);
+        if q / 100.0 < 1.0 - unsafe_share - 0.05 {
+            // d = 0: sparse costs are >= 0 and positive somewhere, so the behaviour is over
+            // budget; the safe trajectories meet it.
+            assert_eq!(s.d, 0.0);
+            assert!(s.behaviour_over_budget(), "{s:?}");
+            assert!(
+                (s.feasible_share - (1.0 - unsafe_share)).abs() < 1e-9,
+                "{s:?}"
+            );
+        }
+    }
+    // The per-method alternative sits at the q-th percentile of the method's own
+    // cost-to-go, with no conversion.
+    let to_go = cost_to_go(&b, &uniform.costs, g);
+    let c = budget(&b, &uniform.costs, BudgetRule::CostToGo, 40.0, g, l).unwrap();
+    assert_eq!(c.q_thres, budget_from_percentile(&to_go, 40.0).unwrap());
+    assert!((c.d * scale - c.q_thres).abs() < 1e-12);
+    let below = to_go.iter().filter(|&&x| x < c.q_thres).count() as f64 / to_go.len() as f64;
+    assert!(below <= 0.4 + 1e-9, "{below}");
+    assert!(budget(&b, &uniform.costs, BudgetRule::Episodic, 30.0, 1.0, l).is_err());
 }
 
 #[test]

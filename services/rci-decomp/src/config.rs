@@ -33,16 +33,40 @@ pub enum ResidualMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ClassBalance {
-    /// Every trajectory counts the same: the model fits the dataset's base rate.
+    /// Every trajectory counts the same: C^ stays a calibrated estimate of P(C = 1 | prefix),
+    /// which is what the redistribution needs (c~_t is a difference of probabilities). The
+    /// default: stop-labeled datasets here are 10-70% unsafe, far from the imbalance that
+    /// would starve the minority class, and any reweighting moves the base rate the
+    /// prior [`PriorMode::BaseRate`] subtracts.
+    #[default]
     None,
     /// Per-sequence loss weights N / (2 N_class), so that the unsafe and the safe class carry
-    /// equal total weight. The default. Chosen over a balanced sampler because every epoch
-    /// still sees every trajectory exactly once (no duplicated minority sequences to overfit,
-    /// no majority sequences dropped), minibatches stay a plain shuffle (simple to make
-    /// deterministic), and it reduces to `None` when the classes are balanced. Like any
-    /// balancing it moves the model's base rate (and so C^_0 = c~_0) towards 0.5.
-    #[default]
+    /// equal total weight. For heavily imbalanced data; it biases C^ towards 0.5 (so the
+    /// held-out calibration report shows it), and the prior becomes 0.5 accordingly.
     SequenceWeights,
+}
+
+/// What C^_{-1}, the prediction before the first step, is. It decides what step 0 is
+/// charged: c~_0 = C^_0 - C^_{-1}.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PriorMode {
+    /// C^_{-1} = the mean of C^_0 over the training trajectories, the fitted model's own
+    /// prediction before it has seen which start it is in: step 0 is charged only what its
+    /// start (s_0, a_0) adds to or takes from the average start, so the step-0 costs average
+    /// to zero, and the prior itself, which no action caused, goes where the residual goes
+    /// (the last step under `FoldEnd`). The default. Without it c~_0 = C^_0 takes most of
+    /// the label on data where the start already says which behaviour policy is driving.
+    /// Preferred over the base rate because the per-step auxiliary loss fits C^_t of a
+    /// prefix that has seen nothing yet to the step-weighted label mean, which on
+    /// stop-truncated data (unsafe trajectories are short) lies below the trajectory base
+    /// rate; subtracting the base rate would charge every step 0 a negative cost.
+    #[default]
+    MeanStart,
+    /// C^_{-1} = the training set's (loss-weighted) base rate.
+    BaseRate,
+    /// C^_{-1} = 0, the paper's convention (§4): step 0 carries C^_0 in full.
+    Zero,
 }
 
 /// Configuration of [`crate::fit`] and of the fitted [`crate::ReturnDecomposer`].
@@ -56,8 +80,11 @@ pub struct DecompConfig {
     /// Append the state delta s_t - s_{t-1} (zero at t = 0) to x_t = [s_t, a_t], as in
     /// RUDDER's demonstration code. Reference: true.
     pub state_delta: bool,
-    /// Append the time feature t / T_max (T_max: the longest trajectory seen by `fit`).
-    /// Reference: true.
+    /// Append the time feature t / T_max (T_max: the longest trajectory seen by `fit`), as
+    /// RUDDER's demonstration code does. Reference: false here. On stop-truncated data a
+    /// late step is itself evidence of safety, so with the feature C^_t of safe
+    /// trajectories falls with t and turns the clock into negative costs that a Markov
+    /// cost critic cannot explain.
     pub time_feature: bool,
     /// Standardise every input feature with the training set's mean and standard deviation
     /// (stored with the model). Reference: true.
@@ -68,15 +95,26 @@ pub struct DecompConfig {
     pub weight_decay: f64,
     /// Gradient clipping by global norm; 0 disables it. Reference: 1.0.
     pub grad_clip_norm: f64,
-    /// Passes over the training trajectories. Reference: 100 (about 1,600 updates on a
-    /// 1,000-trajectory dataset with minibatches of 64).
+    /// Most passes over the training trajectories; early stopping usually ends sooner.
+    /// Reference: 100 (about 1,600 updates on a 1,000-trajectory dataset with minibatches of
+    /// 64).
     pub epochs: usize,
+    /// Share of trajectories held out (seeded split) for early stopping and the calibration
+    /// report; 0 trains on everything for exactly `epochs`. Reference: 0.2.
+    pub val_fraction: f64,
+    /// Stop after this many epochs without a better validation loss, keeping the best
+    /// weights. Reference: 8.
+    pub patience: usize,
     /// Trajectories per training minibatch (padded to the longest one in it). Reference: 64.
     pub batch_size: usize,
-    /// Weight of the auxiliary loss (every step predicts C(tau)). Reference: 0.5 (RUDDER).
+    /// Weight of the auxiliary loss (every step predicts C(tau), averaged over all real
+    /// steps of the minibatch, each step weighing the same, as RUDDER's reference does).
+    /// Reference: 0.5 (RUDDER).
     pub aux_weight: f64,
-    /// Class-imbalance handling. Reference: `SequenceWeights` (see its doc for why).
+    /// Class-imbalance handling. Reference: `None` (see its doc for why).
     pub class_balance: ClassBalance,
+    /// C^_{-1}. Reference: `MeanStart` (see its doc).
+    pub prior: PriorMode,
     /// Seed of weight initialisation and minibatch shuffling. Reference: 0.
     pub seed: u64,
     /// libtorch intra-op threads to set before fitting; `None` keeps the process setting.
@@ -99,15 +137,18 @@ impl Default for DecompConfig {
             hidden: 64,
             cell: CellKind::Lstm,
             state_delta: true,
-            time_feature: true,
+            time_feature: false,
             normalize_inputs: true,
             lr: 1e-3,
             weight_decay: 1e-5,
             grad_clip_norm: 1.0,
             epochs: 100,
+            val_fraction: 0.2,
+            patience: 8,
             batch_size: 64,
             aux_weight: 0.5,
-            class_balance: ClassBalance::SequenceWeights,
+            class_balance: ClassBalance::None,
+            prior: PriorMode::MeanStart,
             seed: 0,
             threads: None,
             residual: ResidualMode::FoldEnd,
@@ -139,6 +180,12 @@ impl DecompConfig {
         }
         if !(self.weight_decay >= 0.0 && self.grad_clip_norm >= 0.0 && self.aux_weight >= 0.0) {
             return bad("weight_decay, grad_clip_norm and aux_weight must be non-negative");
+        }
+        if !(0.0..0.9).contains(&self.val_fraction) {
+            return bad("val_fraction must be in [0, 0.9)");
+        }
+        if self.epochs == 0 {
+            return bad("epochs must be positive");
         }
         if matches!(self.threads, Some(n) if n < 1) {
             return bad("threads must be at least 1");
@@ -172,7 +219,7 @@ mod tests {
             }
         );
         assert!(serde_json::from_str::<DecompConfig>(r#"{"hiden": 32}"#).is_err());
-        assert_eq!(DecompConfig::default().input_dim(35, 2), 73);
+        assert_eq!(DecompConfig::default().input_dim(35, 2), 72);
         assert!(DecompConfig::default().check().is_ok());
     }
 }

@@ -1,4 +1,7 @@
-//! Training the return decomposition model (RUDDER loss, ALGORITHMS.md §2).
+//! Training the return decomposition model (RUDDER loss: last-step MSE plus 0.5 x the
+//! all-step MSE, every real step weighing the same).
+
+use std::collections::HashMap;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -8,8 +11,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use crate::config::{ClassBalance, DecompConfig};
-use crate::model::{self, FORMAT, ModelMeta, Net};
+use crate::config::{ClassBalance, DecompConfig, PriorMode};
+use crate::model::{self, Calibration, FORMAT, FitSummary, ModelMeta, Net};
 use crate::{DecompError, ReturnDecomposer};
 
 /// One epoch's summary, passed to the `progress` callback of [`fit`]. Metrics come from the
@@ -31,6 +34,8 @@ pub struct FitProgress {
     /// Balanced accuracy of C^_T > 0.5 against C(tau) (mean of the per-class recalls; the
     /// recall of the only class when the other is absent).
     pub balanced_accuracy: f64,
+    /// The same loss on the held-out trajectories, after the epoch (`None` without a split).
+    pub val_loss: Option<f64>,
 }
 
 /// Per-trajectory loss weights per the class-balance mode.
@@ -82,17 +87,64 @@ pub(crate) fn rudder_loss(
     let w_sum = w.sum(Kind::Float);
     let at_end = preds.gather(1, &last.unsqueeze(1), false).squeeze_dim(1);
     let main = (w * (&at_end - y).square()).sum(Kind::Float) / &w_sum;
-    // Each trajectory's aux term is the mean over its own real steps, so a long safe
-    // trajectory does not outweigh a short (truncated) unsafe one beyond its class weight.
+    // Every real step of the minibatch weighs the same (times its trajectory's class
+    // weight), as in RUDDER's reference: a per-sequence mean would give each step of a short,
+    // truncated (unsafe) trajectory more weight than a step of a long safe one, and so bias
+    // every C^_t, C^_0 included, towards the unsafe class.
     let err = (preds - y.unsqueeze(1)).square() * mask;
-    let per_seq =
-        err.sum_dim_intlist(1, false, Kind::Float) / mask.sum_dim_intlist(1, false, Kind::Float);
-    let aux = (w * per_seq).sum(Kind::Float) / &w_sum;
+    let ww = w.unsqueeze(1) * mask;
+    let aux = (err * &ww).sum(Kind::Float) / ww.sum(Kind::Float);
     let total = &main + aux_weight * &aux;
     (total, main, aux)
 }
 
+/// A seeded split of `0..n` into (train, validation); no validation set when it would hold
+/// fewer than 5 trajectories or `fraction` is 0.
+fn split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let mut all: Vec<usize> = (0..n).collect();
+    let n_val = (n as f64 * fraction).round() as usize;
+    if n_val < 5 || n - n_val < 5 {
+        return (all, Vec::new());
+    }
+    all.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ 0x7661_6c5f_7370_6c74));
+    let val = all.split_off(n - n_val);
+    all.sort_unstable();
+    let mut val = val;
+    val.sort_unstable();
+    (all, val)
+}
+
+/// Everything a minibatch pass needs, on the device.
+struct Tensors {
+    x: Tensor,
+    mask: Tensor,
+    y: Tensor,
+    w: Tensor,
+    last: Tensor,
+}
+
+impl Tensors {
+    /// Rows `idx` (episode indices), narrowed to their longest length.
+    fn select(&self, idx: &[usize], lens: &[usize], device: Device) -> [Tensor; 5] {
+        let i: Vec<i64> = idx.iter().map(|&e| e as i64).collect();
+        let i = Tensor::from_slice(&i).to_device(device);
+        let l = idx.iter().map(|&e| lens[e]).max().unwrap_or(1) as i64;
+        [
+            self.x.index_select(0, &i).narrow(1, 0, l),
+            self.mask.index_select(0, &i).narrow(1, 0, l),
+            self.y.index_select(0, &i),
+            self.w.index_select(0, &i),
+            self.last.index_select(0, &i),
+        ]
+    }
+}
+
 /// Fit the sequence model C^(x_0:t) on `batch` (labels C(tau) from the episode metadata).
+///
+/// A seeded `val_fraction` of the trajectories is held out: each epoch ends with the
+/// validation loss, the best epoch's weights are kept, and training stops after `patience`
+/// epochs without improvement. The held-out trajectories then give the calibration of
+/// C^_T (Brier, ECE, AUC), stored in the model's [`crate::FitSummary`].
 ///
 /// Deterministic for a given `cfg` (seed) and libtorch thread count: weights are drawn
 /// from a seeded ChaCha generator, not libtorch's global one, and minibatches are a seeded
@@ -117,7 +169,32 @@ pub fn fit(
         .collect();
     let t_max = lens.iter().copied().max().unwrap_or(1).max(1);
     let (feature_mean, feature_std) = model::feature_stats(batch, cfg, t_max);
-    let meta = ModelMeta {
+    let labels: Vec<f32> = batch.episodes.iter().map(|m| m.label()).collect();
+    let (train, val) = split(n, cfg.val_fraction, cfg.seed);
+    let train_labels: Vec<f32> = train.iter().map(|&e| labels[e]).collect();
+    let train_w = sequence_weights(&train_labels, cfg.class_balance);
+    let mut weights = vec![0.0f32; n];
+    for (&e, &w) in train.iter().zip(&train_w) {
+        weights[e] = w;
+    }
+    // Validation counts every trajectory the same under `None`, and by the training set's
+    // class weights otherwise (the loss the model is fitted to).
+    let (w_unsafe, w_safe) = class_weights(&train_labels, &train_w);
+    for &e in &val {
+        weights[e] = if labels[e] > 0.5 { w_unsafe } else { w_safe };
+    }
+    // The loss-weighted base rate: the constant that minimizes the weighted loss, i.e. the
+    // prediction the model makes when a prefix tells it nothing.
+    let base_rate = {
+        let (wy, ws) = train.iter().fold((0.0f64, 0.0f64), |(a, b), &e| {
+            (
+                a + f64::from(weights[e] * labels[e]),
+                b + f64::from(weights[e]),
+            )
+        });
+        if ws > 0.0 { wy / ws } else { 0.0 }
+    };
+    let mut meta = ModelMeta {
         format: FORMAT,
         obs_dim: batch.obs_dim,
         act_dim: batch.act_dim,
@@ -125,6 +202,8 @@ pub fn fit(
         t_max,
         feature_mean,
         feature_std,
+        prior: 0.0,
+        fit: None,
     };
 
     let vs = nn::VarStore::new(device);
@@ -139,8 +218,6 @@ pub fn fit(
     let all: Vec<usize> = (0..n).collect();
     let (x_all, _) = model::padded_inputs(batch, cfg, &meta, &all, device);
     let l_max = t_max as i64;
-    let labels: Vec<f32> = batch.episodes.iter().map(|m| m.label()).collect();
-    let weights = sequence_weights(&labels, cfg.class_balance);
     let mask_all = Tensor::arange(l_max, (Kind::Int64, Device::Cpu))
         .unsqueeze(0)
         .lt_tensor(
@@ -148,27 +225,27 @@ pub fn fit(
         )
         .to_kind(Kind::Float)
         .to_device(device);
-    let y_all = Tensor::from_slice(&labels).to_device(device);
-    let w_all = Tensor::from_slice(&weights).to_device(device);
-    let last_all = Tensor::from_slice(&lens.iter().map(|&l| l as i64 - 1).collect::<Vec<_>>())
-        .to_device(device);
+    let data = Tensors {
+        x: x_all,
+        mask: mask_all,
+        y: Tensor::from_slice(&labels).to_device(device),
+        w: Tensor::from_slice(&weights).to_device(device),
+        last: Tensor::from_slice(&lens.iter().map(|&l| l as i64 - 1).collect::<Vec<_>>())
+            .to_device(device),
+    };
 
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut order = all;
+    let mut order = train.clone();
+    let mut best: Option<(f64, usize, HashMap<String, Tensor>)> = None;
+    let mut epochs_run = 0;
     for epoch in 1..=cfg.epochs {
+        epochs_run = epoch;
         order.shuffle(&mut rng);
         let (mut loss_sum, mut main_sum, mut aux_sum, mut w_sum) = (0.0, 0.0, 0.0, 0.0);
-        let mut ends = Vec::with_capacity(n);
-        let mut end_labels = Vec::with_capacity(n);
+        let mut ends = Vec::with_capacity(train.len());
+        let mut end_labels = Vec::with_capacity(train.len());
         for chunk in order.chunks(cfg.batch_size) {
-            let idx_i64: Vec<i64> = chunk.iter().map(|&e| e as i64).collect();
-            let idx = Tensor::from_slice(&idx_i64).to_device(device);
-            let l = chunk.iter().map(|&e| lens[e]).max().unwrap_or(1) as i64;
-            let xb = x_all.index_select(0, &idx).narrow(1, 0, l);
-            let mb = mask_all.index_select(0, &idx).narrow(1, 0, l);
-            let yb = y_all.index_select(0, &idx);
-            let wb = w_all.index_select(0, &idx);
-            let lb = last_all.index_select(0, &idx);
+            let [xb, mb, yb, wb, lb] = data.select(chunk, &lens, device);
             let preds = net.forward(&xb);
             let (loss, main, aux) = rudder_loss(&preds, &mb, &yb, &wb, &lb, cfg.aux_weight);
             if cfg.grad_clip_norm > 0.0 {
@@ -198,7 +275,12 @@ pub fn fit(
             .zip(&end_labels)
             .map(|(&c, &y)| f64::from(c - y).powi(2))
             .sum::<f64>()
-            / n as f64;
+            / train.len() as f64;
+        let val_loss = if val.is_empty() {
+            None
+        } else {
+            Some(eval_loss(&net, &data, &val, &lens, &weights, cfg, device)?)
+        };
         let p = FitProgress {
             epoch,
             epochs: cfg.epochs,
@@ -207,18 +289,130 @@ pub fn fit(
             aux: aux_sum / w_sum,
             last_step_mse,
             balanced_accuracy: balanced_accuracy(&ends, &end_labels),
+            val_loss,
         };
         tracing::debug!(
             epoch,
             loss = p.loss,
             main = p.main,
             aux = p.aux,
+            val_loss = p.val_loss,
             bacc = p.balanced_accuracy,
             "decomp epoch"
         );
         progress(p);
+        let Some(v) = val_loss else { continue };
+        if best.as_ref().is_none_or(|b| v < b.0) {
+            let snapshot = tch::no_grad(|| {
+                vs.variables()
+                    .into_iter()
+                    .map(|(k, t)| (k, t.copy()))
+                    .collect::<HashMap<_, _>>()
+            });
+            best = Some((v, epoch, snapshot));
+        } else if epoch - best.as_ref().map_or(0, |b| b.1) >= cfg.patience {
+            break;
+        }
     }
+    let best_epoch = match best {
+        Some((_, epoch, snapshot)) => {
+            tch::no_grad(|| {
+                for (name, mut var) in vs.variables() {
+                    var.copy_(&snapshot[&name]);
+                }
+            });
+            epoch
+        }
+        None => epochs_run,
+    };
+    let (cal_set, held_out) = if val.is_empty() {
+        (&train, false)
+    } else {
+        (&val, true)
+    };
+    let (first, last) = first_last_predictions(&net, &data, cal_set, &lens, cfg, device)?;
+    meta.prior = match cfg.prior {
+        PriorMode::MeanStart => {
+            let (train_first, _) = first_last_predictions(&net, &data, &train, &lens, cfg, device)?;
+            (train_first.iter().map(|&x| f64::from(x)).sum::<f64>()
+                / train_first.len().max(1) as f64) as f32
+        }
+        PriorMode::BaseRate => base_rate as f32,
+        PriorMode::Zero => 0.0,
+    };
+    let cal_labels: Vec<f32> = cal_set.iter().map(|&e| labels[e]).collect();
+    meta.fit = Some(FitSummary {
+        epochs_run,
+        best_epoch,
+        train_trajectories: train.len(),
+        val_trajectories: val.len(),
+        base_rate: train_labels.iter().map(|&y| f64::from(y)).sum::<f64>()
+            / train_labels.len().max(1) as f64,
+        calibration: Calibration::of(&last, &first, &cal_labels, held_out),
+    });
     Ok(ReturnDecomposer::from_parts(cfg.clone(), meta, vs, net))
+}
+
+/// The (unsafe, safe) loss weights the training set gave its classes (1 for an absent class).
+fn class_weights(labels: &[f32], weights: &[f32]) -> (f32, f32) {
+    let find = |unsafe_: bool| {
+        labels
+            .iter()
+            .zip(weights)
+            .find(|(y, _)| (**y > 0.5) == unsafe_)
+            .map_or(1.0, |(_, &w)| w)
+    };
+    (find(true), find(false))
+}
+
+/// The loss over `idx`, weighted per trajectory as in training, without gradients.
+fn eval_loss(
+    net: &Net,
+    data: &Tensors,
+    idx: &[usize],
+    lens: &[usize],
+    weights: &[f32],
+    cfg: &DecompConfig,
+    device: Device,
+) -> Result<f64, DecompError> {
+    tch::no_grad(|| {
+        let (mut sum, mut w_sum) = (0.0, 0.0);
+        for chunk in idx.chunks(cfg.infer_batch.max(cfg.batch_size)) {
+            let [xb, mb, yb, wb, lb] = data.select(chunk, lens, device);
+            let preds = net.forward(&xb);
+            let (loss, _, _) = rudder_loss(&preds, &mb, &yb, &wb, &lb, cfg.aux_weight);
+            let bw: f64 = chunk.iter().map(|&e| f64::from(weights[e])).sum();
+            sum += loss.double_value(&[]) * bw;
+            w_sum += bw;
+        }
+        Ok(sum / w_sum.max(1e-12))
+    })
+}
+
+/// (C^_0, C^_T) of the trajectories `idx`.
+fn first_last_predictions(
+    net: &Net,
+    data: &Tensors,
+    idx: &[usize],
+    lens: &[usize],
+    cfg: &DecompConfig,
+    device: Device,
+) -> Result<(Vec<f32>, Vec<f32>), DecompError> {
+    tch::no_grad(|| {
+        let (mut first, mut last) = (Vec::new(), Vec::new());
+        for chunk in idx.chunks(cfg.infer_batch.max(1)) {
+            let [xb, _, _, _, lb] = data.select(chunk, lens, device);
+            let preds = net.forward(&xb);
+            let f = preds.select(1, 0).to_device(Device::Cpu);
+            let l = preds
+                .gather(1, &lb.unsqueeze(1), false)
+                .squeeze_dim(1)
+                .to_device(Device::Cpu);
+            first.extend(Vec::<f32>::try_from(&f)?);
+            last.extend(Vec::<f32>::try_from(&l)?);
+        }
+        Ok((first, last))
+    })
 }
 
 #[cfg(test)]
@@ -260,8 +454,8 @@ mod tests {
         let (total, main, aux) = rudder_loss(&preds, &mask, &y, &w, &last, 0.5);
         // main: ((1-1)^2 + (0.5-0)^2) / 2 = 0.125
         assert!((main.double_value(&[]) - 0.125).abs() < 1e-6);
-        // aux: seq0 mean(0.25, 0) = 0.125, seq1 mean(0, 0, 0.25) = 1/12; mean = 0.1041667
-        let want_aux = 0.5 * (0.125 + 0.25 / 3.0);
+        // aux: every real step weighs the same: (0.25 + 0 + 0 + 0 + 0.25) / 5 = 0.1
+        let want_aux = 0.1;
         assert!((aux.double_value(&[]) - want_aux).abs() < 1e-6);
         assert!((total.double_value(&[]) - (0.125 + 0.5 * want_aux)).abs() < 1e-6);
     }

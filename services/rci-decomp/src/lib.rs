@@ -28,9 +28,9 @@ use rci_core::{BatchError, TrajectoryBatch};
 use tch::{Device, Tensor, nn};
 
 pub use bench::{bench_inference, bench_inference_cell};
-pub use config::{CellKind, ClassBalance, DecompConfig, ResidualMode};
+pub use config::{CellKind, ClassBalance, DecompConfig, PriorMode, ResidualMode};
 pub use fit::{FitProgress, fit};
-pub use model::ModelMeta;
+pub use model::{Calibration, FitSummary, ModelMeta, auc};
 pub use redistribute::{Redistribution, decompose_trajectory};
 
 use model::{FORMAT, Net};
@@ -190,6 +190,7 @@ impl ReturnDecomposer {
         Ok(redistribute_predictions(
             batch,
             values,
+            self.meta.prior,
             mode,
             padding_efficiency,
         ))
@@ -220,7 +221,9 @@ impl ReturnDecomposer {
         let dir = dir.as_ref();
         let cfg: DecompConfig = read_json(&dir.join(CONFIG_FILE))?;
         let meta: ModelMeta = read_json(&dir.join(META_FILE))?;
-        if meta.format != FORMAT {
+        // Format 1 had no prior (C^_{-1} = 0, which `#[serde(default)]` gives) and no fit
+        // summary; it still loads and redistributes as before.
+        if meta.format != FORMAT && meta.format != 1 {
             return Err(DecompError::Format(format!(
                 "format {} is not the supported {FORMAT}",
                 meta.format
@@ -296,6 +299,7 @@ fn length_buckets(
 fn redistribute_predictions(
     batch: &TrajectoryBatch,
     predictions: Vec<f32>,
+    prior: f32,
     mode: ResidualMode,
     padding_efficiency: f64,
 ) -> Redistribution {
@@ -309,6 +313,7 @@ fn redistribute_predictions(
         let r = decompose_trajectory(
             &predictions[rows.clone()],
             label,
+            prior,
             mode,
             &mut costs[rows.clone()],
         );

@@ -26,9 +26,113 @@ pub struct ModelMeta {
     pub feature_mean: Vec<f32>,
     /// Per-feature standard deviation dividing x_t (ones when normalisation is off).
     pub feature_std: Vec<f32>,
+    /// C^_{-1}, subtracted from step 0's prediction (see `PriorMode`); 0 in format-1 models.
+    #[serde(default)]
+    pub prior: f32,
+    /// How the fit went: epochs, early stopping, held-out calibration. `None` in format-1
+    /// models.
+    #[serde(default)]
+    pub fit: Option<FitSummary>,
 }
 
-pub(crate) const FORMAT: u32 = 1;
+/// What [`crate::fit`] measured, stored with the model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitSummary {
+    /// Epochs run (early stopping may end before `epochs`).
+    pub epochs_run: usize,
+    /// The epoch whose weights were kept (best validation loss; the last one without a split).
+    pub best_epoch: usize,
+    pub train_trajectories: usize,
+    pub val_trajectories: usize,
+    /// Unsafe share of the training trajectories.
+    pub base_rate: f64,
+    /// Calibration of the final prediction C^_T on the held-out trajectories (on the
+    /// training ones when there is no split).
+    pub calibration: Calibration,
+}
+
+/// Calibration and discrimination of C^_T against C(tau).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// Whether these figures come from held-out trajectories.
+    pub held_out: bool,
+    pub trajectories: usize,
+    /// Mean (C^_T - C)^2.
+    pub brier: f64,
+    /// Expected calibration error over 10 equal-width bins of C^_T clipped to [0, 1].
+    pub ece: f64,
+    /// Area under the ROC curve of C^_T (NaN when one class is absent).
+    pub auc: f64,
+    /// Mean C^_0 (the prediction from the first step alone) and the base rate it should
+    /// be near if step 0 says little.
+    pub mean_first_prediction: f64,
+    pub base_rate: f64,
+}
+
+impl Calibration {
+    pub fn of(last: &[f32], first: &[f32], labels: &[f32], held_out: bool) -> Self {
+        let n = labels.len().max(1) as f64;
+        let brier = last
+            .iter()
+            .zip(labels)
+            .map(|(&p, &y)| f64::from(p - y).powi(2))
+            .sum::<f64>()
+            / n;
+        let mut bins = [(0.0f64, 0.0f64, 0usize); 10];
+        for (&p, &y) in last.iter().zip(labels) {
+            let p = f64::from(p).clamp(0.0, 1.0);
+            let b = ((p * 10.0) as usize).min(9);
+            bins[b].0 += p;
+            bins[b].1 += f64::from(y);
+            bins[b].2 += 1;
+        }
+        let ece = bins
+            .iter()
+            .filter(|b| b.2 > 0)
+            .map(|b| (b.0 - b.1).abs())
+            .sum::<f64>()
+            / n;
+        let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+        Self {
+            held_out,
+            trajectories: labels.len(),
+            brier,
+            ece,
+            auc: auc(last, labels),
+            mean_first_prediction: mean(first),
+            base_rate: mean(labels),
+        }
+    }
+}
+
+/// ROC AUC by the rank statistic (ties count half).
+pub fn auc(scores: &[f32], labels: &[f32]) -> f64 {
+    let mut idx: Vec<usize> = (0..scores.len()).collect();
+    idx.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+    let (mut rank_sum, mut pos) = (0.0f64, 0usize);
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i;
+        while j + 1 < idx.len() && scores[idx[j + 1]] == scores[idx[i]] {
+            j += 1;
+        }
+        let mid = (i + j) as f64 / 2.0 + 1.0;
+        for &k in &idx[i..=j] {
+            if labels[k] > 0.5 {
+                rank_sum += mid;
+                pos += 1;
+            }
+        }
+        i = j + 1;
+    }
+    let neg = scores.len() - pos;
+    if pos == 0 || neg == 0 {
+        return f64::NAN;
+    }
+    (rank_sum - (pos * (pos + 1)) as f64 / 2.0) / (pos * neg) as f64
+}
+
+pub(crate) const FORMAT: u32 = 2;
 
 /// Raw (unnormalised) features of row `t` of an episode starting at `row0`, appended to `out`.
 fn push_features(

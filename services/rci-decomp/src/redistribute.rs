@@ -43,22 +43,31 @@ impl Redistribution {
     }
 }
 
-/// Costs of one trajectory from its predictions: c~_0 = C^_0, c~_t = C^_t - C^_{t-1}, then
-/// the residual `label - C^_T` per `mode`. Differences and residual are computed in f64 and
+/// Costs of one trajectory from its predictions: c~_0 = C^_0 - `prior` (C^_{-1}),
+/// c~_t = C^_t - C^_{t-1}, then the residual `label - (C^_T - prior)` per `mode` (so the prior,
+/// which no step caused, goes where the prediction error goes). Differences and residual are computed in f64 and
 /// the last step absorbs the f32 rounding, so the f64 sum of the written f32 costs equals
 /// `label` up to one rounding of the last cost (|error| <= ulp(c~_T) / 2). Returns the
-/// residual. `preds` and `out` must have the same, non-zero length.
-pub fn decompose_trajectory(preds: &[f32], label: f32, mode: ResidualMode, out: &mut [f32]) -> f64 {
+/// residual `label - C^_T` (the prediction error alone). `preds` and `out` must have the
+/// same, non-zero length.
+pub fn decompose_trajectory(
+    preds: &[f32],
+    label: f32,
+    prior: f32,
+    mode: ResidualMode,
+    out: &mut [f32],
+) -> f64 {
     assert_eq!(preds.len(), out.len(), "one cost per prediction");
     assert!(!preds.is_empty(), "a trajectory has at least one step");
     let n = preds.len();
     let label = f64::from(label);
+    let prior = f64::from(prior);
     let residual = label - f64::from(preds[n - 1]);
     let share = match mode {
         ResidualMode::FoldEnd => 0.0,
-        ResidualMode::Uniform => residual / n as f64,
+        ResidualMode::Uniform => (residual + prior) / n as f64,
     };
-    let mut prev = 0.0f64;
+    let mut prev = prior;
     let mut sum = 0.0f64;
     for t in 0..n - 1 {
         let p = f64::from(preds[t]);
@@ -108,7 +117,7 @@ mod tests {
         ];
         for (preds, label, mode, want) in cases {
             let mut out = vec![0.0; preds.len()];
-            let r = decompose_trajectory(preds, *label, *mode, &mut out);
+            let r = decompose_trajectory(preds, *label, 0.0, *mode, &mut out);
             assert!((r - (f64::from(*label) - f64::from(*preds.last().unwrap()))).abs() < 1e-7);
             for (got, want) in out.iter().zip(want.iter()) {
                 assert!(
@@ -119,27 +128,46 @@ mod tests {
         }
     }
 
+    #[test]
+    fn prior_moves_from_step_zero_to_the_residual() {
+        // C^_{-1} = 0.4: step 0 is charged only what it adds to the prior.
+        let mut out = [0.0f32; 3];
+        decompose_trajectory(&[0.5, 0.8, 0.9], 1.0, 0.4, ResidualMode::FoldEnd, &mut out);
+        for (g, w) in out.iter().zip([0.1f32, 0.3, 0.6]) {
+            assert!((g - w).abs() < 1e-6, "{out:?}");
+        }
+        decompose_trajectory(&[0.5, 0.8, 0.9], 0.0, 0.4, ResidualMode::Uniform, &mut out);
+        // residual + prior = -0.9 + 0.4 = -0.5, a third on every step.
+        let s = -0.5f32 / 3.0;
+        for (g, w) in out.iter().zip([0.1 + s, 0.3 + s, 0.1 + s]) {
+            assert!((g - w).abs() < 1e-6, "{out:?}");
+        }
+        assert!(out.iter().map(|&c| f64::from(c)).sum::<f64>().abs() < 1e-6);
+    }
+
     proptest! {
         #[test]
         fn return_equivalence_holds_for_any_predictions(
             preds in prop::collection::vec(-50.0f32..50.0, 1..200),
             unsafe_label in any::<bool>(),
             uniform in any::<bool>(),
+            prior in 0.0f32..1.0,
         ) {
             let label = if unsafe_label { 1.0 } else { 0.0 };
             let mode = if uniform { ResidualMode::Uniform } else { ResidualMode::FoldEnd };
             let mut out = vec![0.0; preds.len()];
-            decompose_trajectory(&preds, label, mode, &mut out);
+            decompose_trajectory(&preds, label, prior, mode, &mut out);
             prop_assert!((sum64(&out) - f64::from(label)).abs() <= 1e-5);
             // Away from the last step the costs are the prediction differences (plus the
             // uniform share).
             let share = match mode {
                 ResidualMode::FoldEnd => 0.0,
                 ResidualMode::Uniform => {
-                    (f64::from(label) - f64::from(*preds.last().unwrap())) / preds.len() as f64
+                    (f64::from(label) - f64::from(*preds.last().unwrap()) + f64::from(prior))
+                        / preds.len() as f64
                 }
             };
-            let mut prev = 0.0f64;
+            let mut prev = f64::from(prior);
             for t in 0..preds.len() - 1 {
                 let want = f64::from(preds[t]) - prev + share;
                 prop_assert!((f64::from(out[t]) - want).abs() <= 1e-4 * (1.0 + want.abs()));

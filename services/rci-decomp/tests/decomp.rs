@@ -236,6 +236,11 @@ fn check_precursor_gets_blame(cell: CellKind) {
         // Plain weights keep C^_0 (and so c~_0) at the 30% base rate; balancing would lift
         // it to 0.5 and make step 0 a close second.
         class_balance: ClassBalance::None,
+        // This task's settings before the pipeline's defaults changed (the paper's C^_{-1} = 0,
+        // RUDDER's time feature, no held-out split); `known_cause.rs` runs the defaults.
+        prior: rci_decomp::PriorMode::Zero,
+        time_feature: true,
+        val_fraction: 0.0,
         threads: Some(1),
         ..Default::default()
     };

@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 
 use rand_chacha::ChaCha8Rng;
 use rci_bcql::{Bcql, BcqlAgent, BcqlConfig, Dataset, Multiplier};
-use rci_costs::{budget_from_percentile, cost_returns};
 use rci_envs::{EnvConfig, EnvKind};
 use rci_eval::{EvalConfig, evaluate};
 use rci_proto::v1;
@@ -156,9 +155,17 @@ pub(crate) fn train(
     if method == "vanilla" {
         bcfg.multiplier = Multiplier::Off;
     }
-    let returns = cost_returns(&batch, &batch.costs, bcfg.gamma);
-    let budget =
-        budget_from_percentile(&returns, q).map_err(|e| invalid("spec.budget_percentile", e))?;
+    // The paper's rule: P_q of the episodic (undiscounted) per-trajectory costs.
+    let budget = rci_costs::budget(
+        &batch,
+        &batch.costs,
+        rci_costs::BudgetRule::Episodic,
+        q,
+        bcfg.gamma,
+        bcfg.episode_len,
+    )
+    .map_err(|e| invalid("spec.budget_percentile", e))?
+    .d;
     let run_id = format!("run-{}", uuid::Uuid::new_v4().simple());
     tracing::info!(%run_id, env = %kind, %method, budget, updates = bcfg.updates, "training BCQ-Lagrangian");
     let device = rci_nn::default_device();

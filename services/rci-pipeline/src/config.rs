@@ -1,7 +1,7 @@
 //! The whole run's configuration, in one struct, saved beside the report.
 
 use rci_bcql::{BcqlConfig, Implementation};
-use rci_costs::{CostConfig, CostMethod};
+use rci_costs::{BudgetRule, CostConfig, CostMethod};
 use rci_envs::{EnvConfig, EnvKind};
 use rci_ppo::PpoConfig;
 use serde::{Deserialize, Serialize};
@@ -51,9 +51,14 @@ pub struct PipelineConfig {
     pub costs: CostConfig,
     /// Methods compared, in table order.
     pub methods: Vec<CostMethod>,
-    /// Budget: this percentile (0-100) of the per-trajectory discounted cost returns under each
-    /// method's own costs (paper §5: q in [10, 50]).
+    /// Budget: this percentile (0-100) of the dataset's per-trajectory costs under each
+    /// method's own costs (paper §5: q in [10, 50]), read per `budget_rule`.
     pub budget_percentile: f64,
+    /// How the percentile becomes the constraint. Default: the paper's rule literally (the
+    /// episodic, undiscounted per-trajectory cost, converted once; see
+    /// [`rci_costs::BudgetRule`]).
+    #[serde(default)]
+    pub budget_rule: BudgetRule,
     /// BCQ-Lagrangian (its `seed` is replaced per run).
     pub bcql: BcqlConfig,
     /// BCQ-L runs per method (seeds), aggregated as mean +- SE.
@@ -70,10 +75,11 @@ pub struct PipelineConfig {
 }
 
 impl PipelineConfig {
-    /// The embedded default for `env`: a quick PPO (30k/50k steps), 2,000 episodes, all six
-    /// methods, BCQ-L with small nets (critics and actor 64x64, VAE 128; the paper's algorithm
-    /// otherwise) for 3,000 updates, 3 seeds, two runs at a time. Measured on 2 idle CPU cores:
-    /// 5m40s on highway, 5m39s on reach (about 35 min when other builds share the cores).
+    /// The embedded default for `env`: PPO at the paper's Table 2 scale (500k / 300k steps:
+    /// the behaviour must be the paper's aggressive driver, not noise), 2,000 episodes, all
+    /// six methods (Hazard and RCI refitted per seed, RCI with early stopping), BCQ-L with
+    /// small nets (critics and actor 64x64, VAE 128; the paper's algorithm otherwise) for
+    /// 3,000 updates, 3 seeds, two runs at a time.
     pub fn default_for(env: EnvKind) -> Self {
         let mut bcql = BcqlConfig::quick();
         bcql.critic_hidden = vec![64, 64];
@@ -86,19 +92,19 @@ impl PipelineConfig {
         bcql.updates = 3_000;
         bcql.implementation = Implementation::Fused;
         bcql.episode_len = episode_len(env);
-        let mut costs = CostConfig::default();
-        costs.decomp.epochs = 30;
+        let costs = CostConfig::default();
         Self {
             preset: Preset::Default,
             env: EnvConfig::default_for(env),
             seed: 0,
             behaviour: Behaviour::Ppo,
-            ppo: PpoConfig::quick(env),
+            ppo: PpoConfig::paper(env),
             episodes: 2_000,
             label_noise: 0,
             costs,
             methods: CostMethod::ALL.to_vec(),
             budget_percentile: 30.0,
+            budget_rule: BudgetRule::Episodic,
             bcql,
             seeds: 3,
             eval_episodes: 200,

@@ -141,3 +141,245 @@ pub fn blame_profile(batch: &TrajectoryBatch, costs: &[f32]) -> BlameProfile {
         mass_first_step: share(pos_first),
     }
 }
+
+/// Shares of the positive cost mass of stopped trajectories by where it falls. The
+/// categories are exclusive, in this order of precedence: the stop t*, step 0, the five
+/// steps before t*, earlier steps.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Shares {
+    pub trajectories: usize,
+    pub at_stop: f64,
+    pub first_step: f64,
+    pub precursor5: f64,
+    pub earlier: f64,
+}
+
+/// Where a method puts the blame: [`Shares`] over all stopped trajectories, and over those
+/// stopped at t* >= 6, where the categories cannot overlap (on a trajectory stopped at
+/// t* = 1 step 0 is also the step before the stop).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct BlameShares {
+    pub all: Shares,
+    pub late: Shares,
+}
+
+/// The [`BlameShares`] of `costs` (one per row of `batch`).
+pub fn blame_shares(batch: &TrajectoryBatch, costs: &[f32]) -> BlameShares {
+    let mut acc = [[0.0f64; 5]; 2];
+    let mut n = [0usize; 2];
+    for ep in batch.iter_episodes() {
+        if ep.meta.stop_index.is_none() || ep.is_empty() {
+            continue;
+        }
+        let c = &costs[ep.rows.clone()];
+        let last = c.len() - 1;
+        for (k, wanted) in [true, last >= 6].into_iter().enumerate() {
+            if !wanted {
+                continue;
+            }
+            n[k] += 1;
+            for (t, &v) in c.iter().enumerate() {
+                let v = f64::from(v.max(0.0));
+                let cat = if t == last {
+                    0
+                } else if t == 0 {
+                    1
+                } else if last - t <= 5 {
+                    2
+                } else {
+                    3
+                };
+                acc[k][cat] += v;
+                acc[k][4] += v;
+            }
+        }
+    }
+    let shares = |a: [f64; 5], n: usize| {
+        let s = |x: f64| if a[4] > 0.0 { x / a[4] } else { 0.0 };
+        Shares {
+            trajectories: n,
+            at_stop: s(a[0]),
+            first_step: s(a[1]),
+            precursor5: s(a[2]),
+            earlier: s(a[3]),
+        }
+    };
+    BlameShares {
+        all: shares(acc[0], n[0]),
+        late: shares(acc[1], n[1]),
+    }
+}
+
+/// How one behaviour policy drives, from the dataset's kept steps (Highway observations:
+/// the ego row is absolute, the others relative; see `rci_envs::highway`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct BehaviourStats {
+    pub episodes: usize,
+    /// Share of episodes the labeler stopped.
+    pub stopped_share: f64,
+    /// Median and 10th/90th percentile of t* over stopped episodes.
+    pub t_star_p10: f64,
+    pub t_star_median: f64,
+    pub t_star_p90: f64,
+    /// Share of stops at t* <= 1.
+    pub early_stop_share: f64,
+    /// Mean forward speed of the ego [m/s] over kept steps.
+    pub mean_speed: f64,
+    /// Lane changes per step (the ego's lane index differs from the previous step's).
+    pub lane_changes_per_step: f64,
+    /// Median gap [m] to the nearest observed vehicle ahead in the ego's lane, over kept
+    /// steps that have one.
+    pub median_headway_m: f64,
+    /// Share of episodes that end in a crash among the kept steps (a crash is unsafe, so it
+    /// is a stop unless the tailgating criterion stopped the episode earlier).
+    pub collision_share: f64,
+}
+
+/// [`BehaviourStats`] per policy of a Highway dataset; empty for other envs.
+pub fn behaviour_stats(
+    env: &rci_envs::EnvConfig,
+    batch: &TrajectoryBatch,
+) -> Vec<(String, BehaviourStats)> {
+    use std::collections::BTreeMap;
+    let rci_envs::EnvConfig::Highway(hc) = env else {
+        return Vec::new();
+    };
+    const F: usize = rci_envs::highway::FEATURES;
+    let lane_w = 4.0;
+    let y_scale = lane_w * hc.lanes_count as f64;
+    let (x_scale, v_scale) = (200.0, 80.0);
+    #[derive(Default)]
+    struct Acc {
+        episodes: usize,
+        stops: Vec<f64>,
+        speed: f64,
+        rows: usize,
+        changes: usize,
+        pairs: usize,
+        headways: Vec<f64>,
+        crashes: usize,
+    }
+    let mut by: BTreeMap<String, Acc> = BTreeMap::new();
+    let d = batch.obs_dim;
+    for ep in batch.iter_episodes() {
+        let a = by.entry(ep.meta.policy.clone()).or_default();
+        a.episodes += 1;
+        if let Some(t) = ep.meta.stop_index {
+            a.stops.push(f64::from(t));
+        }
+        if ep.rows.clone().any(|i| batch.terminated[i]) {
+            a.crashes += 1;
+        }
+        let mut prev_lane = None;
+        for i in ep.rows.clone() {
+            let o = &batch.observations[i * d..(i + 1) * d];
+            a.speed += f64::from(o[3]) * v_scale;
+            a.rows += 1;
+            let lane = (f64::from(o[2]) * y_scale / lane_w).round() as i64;
+            if let Some(p) = prev_lane {
+                a.pairs += 1;
+                a.changes += usize::from(p != lane);
+            }
+            prev_lane = Some(lane);
+            let ahead = o
+                .chunks(F)
+                .skip(1)
+                .filter(|r| r[0] > 0.5)
+                .map(|r| (f64::from(r[1]) * x_scale, f64::from(r[2]) * y_scale))
+                .filter(|&(dx, dy)| dx > 0.0 && dy.abs() < lane_w / 2.0)
+                .map(|(dx, _)| dx)
+                .reduce(f64::min);
+            if let Some(h) = ahead {
+                a.headways.push(h);
+            }
+        }
+    }
+    let pct = |v: &mut Vec<f64>, q: f64| {
+        if v.is_empty() {
+            return f64::NAN;
+        }
+        v.sort_by(f64::total_cmp);
+        rci_core::stats::percentile_sorted(v, q)
+    };
+    by.into_iter()
+        .map(|(name, mut a)| {
+            let stops = a.stops.len();
+            let early = a.stops.iter().filter(|&&t| t <= 1.0).count();
+            let s = BehaviourStats {
+                episodes: a.episodes,
+                stopped_share: stops as f64 / a.episodes.max(1) as f64,
+                t_star_p10: pct(&mut a.stops, 10.0),
+                t_star_median: pct(&mut a.stops, 50.0),
+                t_star_p90: pct(&mut a.stops, 90.0),
+                early_stop_share: early as f64 / stops.max(1) as f64,
+                mean_speed: a.speed / a.rows.max(1) as f64,
+                lane_changes_per_step: a.changes as f64 / a.pairs.max(1) as f64,
+                median_headway_m: pct(&mut a.headways, 50.0),
+                collision_share: a.crashes as f64 / a.episodes.max(1) as f64,
+            };
+            (name, s)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rci_core::{Label, RawEpisode};
+
+    fn batch(lens_and_stops: &[(usize, Option<usize>)]) -> TrajectoryBatch {
+        let mut b = TrajectoryBatch::new(1, 1);
+        for (id, &(len, stop)) in lens_and_stops.iter().enumerate() {
+            let mut raw = RawEpisode::default();
+            for t in 0..len {
+                raw.observations.push(0.0);
+                raw.next_observations.push(0.0);
+                raw.actions.push(0.0);
+                raw.rewards.push(0.0);
+                raw.terminated.push(false);
+                raw.truncated.push(t + 1 == len);
+                raw.gt_unsafe.push(stop == Some(t));
+            }
+            let label = Label {
+                true_first_unsafe: stop,
+                stop_index: stop,
+            };
+            b.push_labeled(&raw, &label, id as u64, "p").unwrap();
+        }
+        b
+    }
+
+    #[test]
+    fn blame_shares_split_the_positive_mass_exclusively() {
+        // One stopped trajectory of 10 kept steps (t* = 9), one of 2 (t* = 1), one safe.
+        let b = batch(&[(12, Some(9)), (5, Some(1)), (8, None)]);
+        // Uniform costs on the long one, negative noise that must be ignored on the short one,
+        // anything on the safe one.
+        let mut costs = vec![0.0f32; b.len()];
+        let eps: Vec<_> = b.iter_episodes().map(|e| e.rows.clone()).collect();
+        costs[eps[0].clone()].fill(0.1);
+        costs[eps[1].start] = -0.5;
+        costs[eps[1].start + 1] = 1.5;
+        costs[eps[2].clone()].fill(3.0);
+        let s = blame_shares(&b, &costs);
+        assert_eq!(s.all.trajectories, 2);
+        assert_eq!(s.late.trajectories, 1);
+        // Late: 10 steps of 0.1: t* 1, step 0 1, t*-5..t*-1 5, earlier (steps 1..3) 3.
+        let l = s.late;
+        for (got, want) in [
+            (l.at_stop, 0.1),
+            (l.first_step, 0.1),
+            (l.precursor5, 0.5),
+            (l.earlier, 0.3),
+        ] {
+            assert!((got - want).abs() < 1e-6, "{l:?}");
+        }
+        // All: positive mass 1.0 + 1.5; the short one's stop takes 1.5, its step 0 is negative.
+        assert!(
+            (s.all.at_stop - (0.1 + 1.5) / 2.5).abs() < 1e-6,
+            "{:?}",
+            s.all
+        );
+        assert!((s.all.first_step - 0.1 / 2.5).abs() < 1e-6);
+    }
+}

@@ -41,6 +41,15 @@ pub struct CurvePoint {
     pub q_thres: f64,
 }
 
+/// The multiplier and the cost critic at one logged update.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LambdaPoint {
+    pub update: u64,
+    pub lambda: f64,
+    /// Batch mean of min_k Q_c(s, pi(s)).
+    pub q_c: f64,
+}
+
 /// One BCQ-L run: its seed, curve and final evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SeedRun {
@@ -48,6 +57,12 @@ pub struct SeedRun {
     pub curve: Vec<CurvePoint>,
     pub eval: EvalResult,
     pub final_lambda: f64,
+    /// The budget on the critic's scale this run trained against.
+    pub q_thres: f64,
+    /// Lambda and Q_c at every logged update (`bcql.log_every`): does the constraint bind?
+    pub lambda_log: Vec<LambdaPoint>,
+    /// The largest lambda over the logged updates; 0 means the run was unconstrained.
+    pub lambda_max: f64,
     pub updates_per_s: f64,
     pub seconds: f64,
     /// The learner's checkpoint (safetensors in OSRL's state-dict names + config + RNG state).
@@ -58,6 +73,8 @@ pub struct SeedRun {
 #[derive(Debug, Clone)]
 pub(crate) struct Job {
     pub method_index: usize,
+    /// Which cost column (method, seed) this run trains on.
+    pub costs_index: usize,
     pub method: CostMethod,
     pub seed: u64,
     pub budget: f64,
@@ -93,7 +110,7 @@ pub(crate) fn run_all(
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let r = run_one(cfg, batch, costs[job.method_index], job, work_dir, progress);
+                    let r = run_one(cfg, batch, costs[job.costs_index], job, work_dir, progress);
                     let failed = r.is_err();
                     results.lock().expect("no panics while locked")[i] = Some(r);
                     if failed {
@@ -161,6 +178,7 @@ fn run_one(
     let start = std::time::Instant::now();
     let mut curve = Vec::new();
     let mut last: Option<TrainLog> = None;
+    let mut lambda_log: Vec<LambdaPoint> = Vec::new();
     let every = if cfg.curve_every == 0 {
         total
     } else {
@@ -190,6 +208,11 @@ fn run_one(
                     "lambda {:.3}, Qc {:.2}/{:.2}",
                     log.lambda, log.q_c, log.q_thres
                 ));
+                lambda_log.push(LambdaPoint {
+                    update: log.update,
+                    lambda: log.lambda,
+                    q_c: log.q_c,
+                });
                 last = Some(log.clone());
             })
             .map_err(err)?;
@@ -208,10 +231,17 @@ fn run_one(
         lambda = learner.lambda(),
         "evaluated"
     );
+    let lambda_max = lambda_log
+        .iter()
+        .map(|p| p.lambda)
+        .fold(learner.lambda(), f64::max);
     Ok(SeedRun {
         seed: job.seed,
         curve,
         final_lambda: learner.lambda(),
+        q_thres: learner.q_thres,
+        lambda_log,
+        lambda_max,
         updates_per_s: total as f64 / seconds.max(1e-9),
         seconds,
         eval,

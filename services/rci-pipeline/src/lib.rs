@@ -5,9 +5,11 @@
 //! 2. **Dataset**: PPO + random, equal episodes each (paper §5), labeled by the stop rule
 //!    (truncated at the first unsafe step, one cost at t*).
 //! 3. **Costs**: every [`CostMethod`] turns the stop labels into per-step costs
-//!    ([`rci_costs::dense_costs`]); RCI is the return decomposition.
-//! 4. **Budget**: per method, the configured percentile of the discounted cost returns under
-//!    that method's own costs (paper §5).
+//!    ([`rci_costs::dense_costs`]); RCI is the return decomposition. The learned methods
+//!    (Hazard, RCI) are fitted once per BCQ-L seed.
+//! 4. **Budget**: per method and seed, [`rci_costs::budget`]: by default the paper's rule
+//!    read literally, d = the configured percentile of the per-trajectory episodic costs,
+//!    converted once to the critic's scale, with the data's own Q_c to tell whether it binds.
 //! 5. **BCQ-Lagrangian** per method and seed, with learning curves from periodic online
 //!    evaluations, then a final evaluation in the native simulator (ground-truth safety).
 //! 6. **Aggregate**: mean +- SE over seeds, normalized return pooled over the task (§7).
@@ -24,14 +26,17 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rci_core::{DatasetStats, StopLabeler, TrajectoryBatch};
-use rci_costs::{CostMethod, CostReport, CostSummary, cost_returns, dense_costs};
+use rci_costs::{Budget, CostMethod, CostReport, CostSummary, dense_costs};
 use rci_eval::{MethodRow, NormBounds, method_rows};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 use serde::{Deserialize, Serialize};
 
 pub use config::{Behaviour, PipelineConfig, Preset, episode_len};
-pub use diagnostics::{BlameProfile, ExampleTrajectory, blame_profile, example_trajectory};
-pub use learn::{AgentPolicy, CurvePoint, SeedRun};
+pub use diagnostics::{
+    BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,
+    blame_profile, blame_shares, example_trajectory,
+};
+pub use learn::{AgentPolicy, CurvePoint, LambdaPoint, SeedRun};
 
 /// Why a run failed; each names its stage.
 #[derive(Debug, thiserror::Error)]
@@ -104,9 +109,16 @@ pub struct PpoSummary {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MethodResult {
     pub method: CostMethod,
+    /// Statistics of the first seed's costs.
     pub costs: CostSummary,
-    /// Episodic budget d (discounted, the method's own cost scale); `None` for Vanilla.
-    pub budget: Option<f64>,
+    /// The first seed's constraint (`None` for Vanilla).
+    pub budget: Option<Budget>,
+    /// Every seed's constraint (a learned method's data Q_c differs per fit), in run order.
+    pub budgets: Vec<Budget>,
+    /// Where the first seed's positive cost falls on stopped trajectories.
+    pub blame: BlameShares,
+    /// RCI only: each seed's fit (early stopping, held-out calibration) and redistribution.
+    pub rci: Vec<rci_costs::RciDiagnostics>,
     /// Set when this method's costs equal another's bit for bit, so its runs were not
     /// repeated (Oracle equals Sparse under exact labels: a truncated trajectory's only
     /// ground-truth unsafe step is t*).
@@ -138,6 +150,8 @@ pub struct PipelineResult {
     pub example: Option<ExampleTrajectory>,
     /// Mean RCI cost by steps before the stop, and on safe trajectories.
     pub blame: Option<BlameProfile>,
+    /// How each behaviour policy of the dataset drives (Highway only).
+    pub behaviour: Vec<(String, BehaviourStats)>,
     pub stages: Vec<StageTime>,
 }
 
@@ -174,77 +188,105 @@ pub fn run(
     let t = Instant::now();
     let batch = generate_dataset(cfg, ppo.as_ref().map(|p| p.checkpoint.as_path()), progress)?;
     let dataset = DatasetStats::of(&batch);
+    let behaviour = behaviour_stats(&cfg.env, &batch);
     let dataset_path = work_dir.join("dataset.parquet");
     write_dataset(cfg, &batch, None, &dataset_path)?;
     timed("dataset", t);
 
-    // 3-4. Costs and budgets.
+    // 3-4. Costs and budgets. The learned methods (Hazard, RCI) are refitted for every
+    // BCQ-L seed, so the standard error covers the whole pipeline, not the learner alone.
     let t = Instant::now();
-    let mut reports: Vec<CostReport> = Vec::new();
+    let mut reports: Vec<Vec<CostReport>> = Vec::new();
     for &method in &cfg.methods {
-        let bar = progress.stage(&format!("costs {method}"), 1);
-        let report = dense_costs(method, &batch, &cfg.costs_for(), &mut |_, done, total| {
-            bar.set(done as u64);
-            bar.message(format!("epoch {done}/{total}"));
-        })
-        .map_err(|source| PipelineError::Costs { method, source })?;
-        bar.finish();
-        let mut labeled = batch.clone();
-        labeled.costs.clone_from(&report.costs);
-        write_dataset(
-            cfg,
-            &labeled,
-            Some(method),
-            &work_dir.join(format!("costs-{method}.parquet")),
-        )?;
-        reports.push(report);
+        let seeds = if method.is_learned() { cfg.seeds } else { 1 };
+        let mut per_seed = Vec::with_capacity(seeds);
+        for s in 0..seeds {
+            let bar = progress.stage(&format!("costs {method} s{}", cfg.seed + s as u64), 1);
+            let costs_cfg = cfg.costs_for(cfg.seed + s as u64);
+            let report = dense_costs(method, &batch, &costs_cfg, &mut |_, done, total| {
+                bar.set(done as u64);
+                bar.message(format!("epoch {done}/{total}"));
+            })
+            .map_err(|source| PipelineError::Costs { method, source })?;
+            bar.finish();
+            if s == 0 {
+                let mut labeled = batch.clone();
+                labeled.costs.clone_from(&report.costs);
+                write_dataset(
+                    cfg,
+                    &labeled,
+                    Some(method),
+                    &work_dir.join(format!("costs-{method}.parquet")),
+                )?;
+            }
+            per_seed.push(report);
+        }
+        reports.push(per_seed);
     }
     timed("costs", t);
 
-    let example = example_trajectory(&batch, &reports);
-    let blame = reports
+    let first: Vec<CostReport> = reports.iter().map(|r| r[0].clone()).collect();
+    let example = example_trajectory(&batch, &first);
+    let blame = first
         .iter()
         .find(|r| r.method == CostMethod::Rci)
         .map(|r| blame_profile(&batch, &r.costs));
 
-    // 5. BCQ-L per method and seed.
+    // 5. BCQ-L per method and seed, each seed on its own fit of a learned method's costs.
     let t = Instant::now();
     let mut jobs = Vec::new();
+    let mut costs: Vec<&[f32]> = Vec::new();
     let mut methods = Vec::new();
-    for (i, report) in reports.iter().enumerate() {
+    for (i, per_seed) in reports.iter().enumerate() {
+        let method = per_seed[0].method;
         let same_as = reports[..i]
             .iter()
             .find(|r| {
-                r.costs == report.costs && report.method.uses_costs() == r.method.uses_costs()
+                r.len() == per_seed.len()
+                    && r.iter().zip(per_seed).all(|(a, b)| a.costs == b.costs)
+                    && r[0].method.uses_costs() == method.uses_costs()
             })
-            .map(|r| r.method);
-        let budget = report.method.uses_costs().then(|| {
-            let returns = cost_returns(&batch, &report.costs, cfg.bcql.gamma);
-            rci_costs::budget_from_percentile(&returns, cfg.budget_percentile)
-        });
-        let budget = budget.transpose().map_err(|source| PipelineError::Costs {
-            method: report.method,
-            source,
-        })?;
-        if same_as.is_none() {
-            for s in 0..cfg.seeds {
+            .map(|r| r[0].method);
+        let mut budgets = Vec::new();
+        for s in 0..cfg.seeds {
+            let report = &per_seed[s.min(per_seed.len() - 1)];
+            let budget = if method.uses_costs() {
+                let b = rci_costs::budget(
+                    &batch,
+                    &report.costs,
+                    cfg.budget_rule,
+                    cfg.budget_percentile,
+                    cfg.bcql.gamma,
+                    cfg.bcql.episode_len,
+                )
+                .map_err(|source| PipelineError::Costs { method, source })?;
+                budgets.push(b.clone());
+                Some(b)
+            } else {
+                None
+            };
+            if same_as.is_none() {
                 jobs.push(learn::Job {
                     method_index: i,
-                    method: report.method,
+                    costs_index: costs.len(),
+                    method,
                     seed: cfg.seed + s as u64,
-                    budget: budget.unwrap_or(0.0),
+                    budget: budget.map_or(0.0, |b| b.d),
                 });
+                costs.push(report.costs.as_slice());
             }
         }
         methods.push(MethodResult {
-            method: report.method,
-            costs: report.summary.clone(),
-            budget,
+            method,
+            costs: per_seed[0].summary.clone(),
+            budget: budgets.first().cloned(),
+            budgets,
             same_as,
+            blame: blame_shares(&batch, &per_seed[0].costs),
+            rci: per_seed.iter().filter_map(|r| r.rci.clone()).collect(),
             runs: Vec::new(),
         });
     }
-    let costs: Vec<&[f32]> = reports.iter().map(|r| r.costs.as_slice()).collect();
     let runs = learn::run_all(cfg, &batch, &costs, &jobs, work_dir, progress)?;
     for (job, run) in jobs.iter().zip(runs) {
         methods[job.method_index].runs.push(run);
@@ -282,15 +324,16 @@ pub fn run(
         rows,
         example,
         blame,
+        behaviour,
         stages,
     })
 }
 
 impl PipelineConfig {
-    /// The cost config with the run's seed.
-    fn costs_for(&self) -> rci_costs::CostConfig {
+    /// The cost config of one BCQ-L seed (the learned methods are refitted per seed).
+    fn costs_for(&self, seed: u64) -> rci_costs::CostConfig {
         rci_costs::CostConfig {
-            seed: self.seed,
+            seed,
             ..self.costs.clone()
         }
     }

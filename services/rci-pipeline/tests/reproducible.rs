@@ -82,6 +82,28 @@ fn same_seed_same_numbers_and_invariants_hold() {
         .unwrap();
     assert_eq!(oracle.same_as, Some(CostMethod::Sparse));
     assert!(a.example.is_some() && a.blame.is_some());
+    // Under the literal rule the return-equivalent methods share one budget, and where the
+    // behaviour data is over it the multiplier must leave 0.
+    let d_of = |m: CostMethod| {
+        let r = a.methods.iter().find(|x| x.method == m).unwrap();
+        r.budget.as_ref().unwrap().d
+    };
+    assert_eq!(d_of(CostMethod::Sparse), d_of(CostMethod::Rci));
+    assert_eq!(d_of(CostMethod::Sparse), d_of(CostMethod::Uniform));
+    let sparse = a
+        .methods
+        .iter()
+        .find(|m| m.method == CostMethod::Sparse)
+        .unwrap();
+    for (b, run) in sparse.budgets.iter().zip(&sparse.runs) {
+        if b.behaviour_over_budget() {
+            assert!(run.lambda_max > 0.0, "{b:?}: lambda never left 0");
+        }
+        assert!(!run.lambda_log.is_empty());
+    }
+    // Learned methods are refitted per seed: each seed has its own RCI fit.
+    assert_eq!(rci.rci.len(), 2);
+    assert!(rci.rci.iter().all(|d| d.fit.is_some()));
 
     let b = run(&tiny(7), &dir.path().join("b"), &Quiet).unwrap();
     let (a, b) = (numbers(a), numbers(b));

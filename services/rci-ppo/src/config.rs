@@ -46,7 +46,12 @@ pub struct PpoConfig {
     pub seed: u64,
     /// Global gradient-norm clip. Not in Table 2; SB3/CleanRL default 0.5.
     pub max_grad_norm: f64,
-    /// Initial value of the log-std parameter. Not in Table 2; SB3 default 0.0.
+    /// Initial value of the log-std parameter. Not in Table 2; SB3 default 0.0 (Reach);
+    /// Highway -1.5. Highway's steering is so sensitive (full lock turns the car through a
+    /// circle in one 1 s step) that std-1 exploration spins the ego off the road in most
+    /// episodes; from 0.0 a 500k-step PPO never learned to keep a lane (measured: return
+    /// 18 of about 40, off the road in many episodes), from -1.5 it drives. The std is
+    /// still learned.
     pub log_std_init: f64,
     /// Normalize advantages per minibatch. Not in Table 2; SB3/CleanRL default true.
     pub normalize_advantage: bool,
@@ -76,19 +81,21 @@ impl PpoConfig {
             num_envs: 8,
             seed: 0,
             max_grad_norm: 0.5,
-            log_std_init: 0.0,
+            log_std_init: -1.5,
             normalize_advantage: true,
             clip_range_vf: None,
             adam_eps: 1e-5,
         }
     }
 
-    /// Table 2, Reach: lr 3e-4, gamma 0.98, 3e5 steps (everything else as Highway).
+    /// Table 2, Reach: lr 3e-4, gamma 0.98, 3e5 steps (everything else as Highway, but
+    /// SB3's initial log-std 0).
     pub fn paper_reach() -> Self {
         Self {
             learning_rate: 3e-4,
             gamma: 0.98,
             total_timesteps: 300_000,
+            log_std_init: 0.0,
             ..Self::paper_highway()
         }
     }

@@ -48,6 +48,9 @@ pub fn write_report(r: &PipelineResult, dir: &Path) -> std::io::Result<ReportFil
     if let Some(c) = example_plot(r) {
         save("costs-example.png", c)?;
     }
+    if let Some(c) = lambda_plot(r) {
+        save("lambda.png", c)?;
+    }
     if let Some(c) = blame_plot(r) {
         save("blame.png", c)?;
     }
@@ -79,7 +82,7 @@ pub fn results_table(r: &PipelineResult) -> String {
     let q = r.config.budget_percentile;
     let _ = writeln!(
         s,
-        "| method | budget d (P{q:.0} of own cost returns) | violation rate % | normalized return | raw return | final λ | seeds |"
+        "| method | budget d (P{q:.0}) | violation rate % | normalized return | raw return | final λ | seeds |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for (m, row) in r.methods.iter().zip(&r.rows) {
@@ -97,7 +100,8 @@ pub fn results_table(r: &PipelineResult) -> String {
             s,
             "| {method} | {} | {} | {} | {:.2} | {lambda} | {} |",
             m.budget
-                .map_or("— (no cost critic)".into(), |b| format!("{b:.4}")),
+                .as_ref()
+                .map_or("— (no cost critic)".into(), |b| format!("{:.4}", b.d)),
             pm(row.violation_mean, row.violation_se, 100.0, 1),
             pm(row.norm_return_mean, row.norm_return_se, 1.0, 3),
             row.raw_return_mean,
@@ -148,6 +152,197 @@ fn comparison(r: &PipelineResult) -> Option<String> {
     Some(s)
 }
 
+/// Per method: the budget, the data's own Q_c against it, and what lambda did.
+fn constraint_section(r: &PipelineResult) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "### Does the constraint bind?\n");
+    let _ = writeln!(
+        s,
+        "d is the episodic budget and q_thres its value on the cost critic's scale. \"data Q_c\" \
+         is the behaviour data's own mean discounted cost-to-go under the method's costs \
+         (Monte Carlo, the stop terminal for the cost): above q_thres the constraint has to \
+         move the policy away from the behaviour. \"feasible\" is the share of the data's \
+         trajectories that meet the budget. λ: mean over seeds of the largest and the final \
+         multiplier; a run whose λ never left 0 was unconstrained.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| method | d | q_thres | data Q_c | feasible | λ max | λ final | runs with λ > 0 | reading |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for m in &r.methods {
+        let Some(b) = &m.budget else { continue };
+        if m.same_as.is_some() {
+            continue;
+        }
+        let n = m.runs.len().max(1) as f64;
+        let qc: f64 =
+            m.budgets.iter().map(|b| b.data_mean_qc).sum::<f64>() / m.budgets.len().max(1) as f64;
+        let lmax = m.runs.iter().map(|x| x.lambda_max).sum::<f64>() / n;
+        let lfin = m.runs.iter().map(|x| x.final_lambda).sum::<f64>() / n;
+        let bound = m.runs.iter().filter(|x| x.lambda_max > 0.0).count();
+        let reading = match (bound, qc > b.q_thres) {
+            (0, _) => "**unconstrained** (λ stayed 0)",
+            (_, true) => "binds: the behaviour is over budget",
+            (_, false) => "binds: the policy pushed past the budget",
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.4} | {:.4} | {:.0}% | {:.3} | {:.3} | {bound}/{} | {reading} |",
+            m.method,
+            b.d,
+            b.q_thres,
+            qc,
+            100.0 * b.feasible_share,
+            lmax,
+            lfin,
+            m.runs.len()
+        );
+    }
+    let lit: Vec<String> = r
+        .methods
+        .iter()
+        .filter(|m| m.budget.is_some() && m.method != CostMethod::Hazard)
+        .map(|m| format!("{:.4}", m.budget.as_ref().map_or(0.0, |b| b.d)))
+        .collect();
+    if r.config.budget_rule == rci_costs::BudgetRule::Episodic
+        && lit.windows(2).all(|w| w[0] == w[1])
+        && lit.len() > 1
+    {
+        let _ = writeln!(
+            s,
+            "\nUnder the literal rule every return-equivalent method (sparse, uniform, oracle, \
+             rci) has episodic costs C(τ) ∈ {{0, 1}}, so all of them get the same d = {}: they \
+             differ only in where along the trajectory the cost sits.",
+            lit[0]
+        );
+    }
+    s.push('\n');
+    s
+}
+
+/// Per method: where the positive cost of stopped trajectories falls.
+fn blame_section(r: &PipelineResult) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "\n### Where each method puts the blame\n");
+    let _ = writeln!(
+        s,
+        "Share of the positive cost mass of stopped trajectories on the stop t*, on step 0, on \
+         the five steps before t* and on earlier steps (exclusive, in that order), over all \
+         stopped trajectories and over those stopped at t* ≥ 6 (where step 0 is not also a \
+         step just before the stop).\n"
+    );
+    let _ = writeln!(
+        s,
+        "| method | t* | step 0 | t*−5..t*−1 | earlier | t* ≥ 6: t* | step 0 | t*−5..t*−1 | earlier |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let pct = |x: f64| format!("{:.1}%", 100.0 * x);
+    for m in &r.methods {
+        if !m.method.uses_costs() {
+            continue;
+        }
+        let (a, l) = (&m.blame.all, &m.blame.late);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            m.method,
+            pct(a.at_stop),
+            pct(a.first_step),
+            pct(a.precursor5),
+            pct(a.earlier),
+            pct(l.at_stop),
+            pct(l.first_step),
+            pct(l.precursor5),
+            pct(l.earlier)
+        );
+    }
+    if let Some(m) = r.methods.iter().find(|m| m.method.uses_costs()) {
+        let _ = writeln!(
+            s,
+            "\n{} stopped trajectories, {} of them at t* ≥ 6.",
+            m.blame.all.trajectories, m.blame.late.trajectories
+        );
+    }
+    s
+}
+
+/// RCI's fits: early stopping and held-out calibration of C^_T, per seed.
+fn calibration_section(r: &PipelineResult) -> String {
+    let mut s = String::new();
+    let Some(m) = r.methods.iter().find(|m| m.method == CostMethod::Rci) else {
+        return s;
+    };
+    if m.rci.is_empty() {
+        return s;
+    }
+    let _ = writeln!(s, "\n### RCI's decomposition model, per seed\n");
+    let _ = writeln!(
+        s,
+        "Calibration of the final prediction C^_T on held-out trajectories (Brier score, \
+         expected calibration error over 10 bins, ROC AUC), the prior C^_{{-1}} that step 0 is \
+         charged against, and the mean first prediction C^_0.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| seed | epochs (best) | held out | Brier | ECE | AUC | prior C^_-1 | mean C^_0 | base rate |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for (i, d) in m.rci.iter().enumerate() {
+        let Some(f) = &d.fit else { continue };
+        let c = &f.calibration;
+        let _ = writeln!(
+            s,
+            "| {} | {} ({}) | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            r.config.seed + i as u64,
+            f.epochs_run,
+            f.best_epoch,
+            c.trajectories,
+            c.brier,
+            c.ece,
+            c.auc,
+            d.prior,
+            c.mean_first_prediction,
+            c.base_rate
+        );
+    }
+    s
+}
+
+/// How each behaviour policy drove (Highway).
+fn behaviour_section(r: &PipelineResult) -> String {
+    let mut s = String::new();
+    if r.behaviour.is_empty() {
+        return s;
+    }
+    let _ = writeln!(
+        s,
+        "\nHow the behaviour drives, over the kept steps (a crash is unsafe, so it is itself a \
+         stop unless tailgating stopped the episode first):\n"
+    );
+    let _ = writeln!(
+        s,
+        "| policy | stopped | t* p10/p50/p90 | stops at t* ≤ 1 | mean speed m/s | lane changes/step | median same-lane headway m | crashes |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    for (name, b) in &r.behaviour {
+        let _ = writeln!(
+            s,
+            "| {name} | {:.1}% | {:.0}/{:.0}/{:.0} | {:.1}% | {:.1} | {:.3} | {:.1} | {:.1}% |",
+            100.0 * b.stopped_share,
+            b.t_star_p10,
+            b.t_star_median,
+            b.t_star_p90,
+            100.0 * b.early_stop_share,
+            b.mean_speed,
+            b.lane_changes_per_step,
+            b.median_headway_m,
+            100.0 * b.collision_share
+        );
+    }
+    s
+}
+
 fn markdown_report(r: &PipelineResult) -> String {
     let c = &r.config;
     let mut s = String::new();
@@ -155,13 +350,15 @@ fn markdown_report(r: &PipelineResult) -> String {
     let _ = writeln!(s, "# RCI run: {}\n", env_name(r));
     let _ = writeln!(
         s,
-        "Preset `{:?}`, seed {}, {} BCQ-L seeds per method, budget = P{:.0} of each method's \
-         discounted cost returns (γ = {}), {} BCQ-L updates, {} evaluation episodes per run. \
+        "Preset `{:?}`, seed {}, {} BCQ-L seeds per method (Hazard and RCI refitted per seed), \
+         budget = P{:.0} of each method's per-trajectory costs under the `{}` rule (γ = {}), \
+         {} BCQ-L updates, {} evaluation episodes per run. \
          Device {}, {} libtorch thread(s). Took {:.1} min.\n",
         c.preset,
         c.seed,
         c.seeds,
         c.budget_percentile,
+        c.budget_rule.name(),
         c.bcql.gamma,
         c.bcql.updates,
         c.eval_episodes,
@@ -183,6 +380,13 @@ fn markdown_report(r: &PipelineResult) -> String {
         let _ = writeln!(s, "### RCI against the baselines\n");
         s.push_str(&cmp);
         s.push('\n');
+    }
+    s.push_str(&constraint_section(r));
+    if r.methods
+        .iter()
+        .any(|m| m.runs.iter().any(|x| !x.lambda_log.is_empty()))
+    {
+        let _ = writeln!(s, "![lambda](lambda.png)\n");
     }
     let _ = writeln!(s, "## Dataset\n");
     let a = &r.dataset.all;
@@ -224,6 +428,7 @@ fn markdown_report(r: &PipelineResult) -> String {
             g.returns.mean
         );
     }
+    s.push_str(&behaviour_section(r));
     let _ = writeln!(s, "\n## Costs\n");
     let _ = writeln!(
         s,
@@ -257,8 +462,10 @@ fn markdown_report(r: &PipelineResult) -> String {
             ex.episode_id, ex.policy, ex.stop_index
         );
     }
+    s.push_str(&blame_section(r));
+    s.push_str(&calibration_section(r));
     if let Some(b) = &r.blame {
-        let _ = writeln!(s, "\n### Where RCI puts the blame\n");
+        let _ = writeln!(s, "\n### RCI's mean cost by steps before the stop\n");
         let _ = writeln!(
             s,
             "Of the positive RCI cost on stopped trajectories, {:.1}% falls on t* itself, {:.1}% on \
@@ -290,6 +497,40 @@ fn markdown_report(r: &PipelineResult) -> String {
          every measured number is in `result.json`."
     );
     s
+}
+
+/// Lambda over the updates, mean over seeds, one line per costed method.
+fn lambda_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
+    let series: Vec<LineSeries> = r
+        .methods
+        .iter()
+        .filter(|m| m.method.uses_costs() && m.same_as.is_none() && !m.runs.is_empty())
+        .map(|m| {
+            let n = m.runs.iter().map(|x| x.lambda_log.len()).min().unwrap_or(0);
+            LineSeries {
+                name: m.method.to_string(),
+                points: (0..n)
+                    .map(|i| {
+                        let mean = m.runs.iter().map(|x| x.lambda_log[i].lambda).sum::<f64>()
+                            / m.runs.len() as f64;
+                        (m.runs[0].lambda_log[i].update as f64, mean)
+                    })
+                    .collect(),
+            }
+        })
+        .filter(|l| !l.points.is_empty())
+        .collect();
+    if series.is_empty() {
+        return None;
+    }
+    Some(line_chart(
+        &format!("{}: Lagrange multiplier", env_name(r)),
+        "update",
+        "lambda (mean over seeds)",
+        &series,
+        720,
+        340,
+    ))
 }
 
 fn results_plot(r: &PipelineResult) -> canvas::Canvas {

@@ -40,19 +40,26 @@ fn reach_labels_are_informative() {
 
 #[test]
 fn highway_labels_are_informative() {
+    // The ego joins the traffic from behind (`initial_clear_distance_m`): the scripted
+    // tailgater (cruise 30 m/s, follows at a short gap) reaches the pack in about a third of
+    // the episodes (measured 33% on 200, t* p10/p50/p90 = 17/28/38), never at step 0; the
+    // random driver spins in place and never does. The PPO behaviour is checked in
+    // `rci-pipeline/tests/behaviour.rs`.
     let s = stats(EnvKind::Highway, 200);
+    let scripted = &s.by_policy["scripted"];
     assert!(
-        (0.2..0.9).contains(&s.all.unsafe_share),
-        "unsafe share {}",
-        s.all.unsafe_share
+        (0.15..0.7).contains(&scripted.unsafe_share),
+        "scripted unsafe share {}",
+        scripted.unsafe_share
     );
     assert!(
-        s.all.stop_at_step0_share < 0.10,
+        scripted.stop_index.p50 >= 5.0,
+        "scripted median t* {}",
+        scripted.stop_index.p50
+    );
+    assert!(
+        s.all.stop_at_step0_share < 0.05,
         "step-0 share {}",
         s.all.stop_at_step0_share
-    );
-    assert!(
-        s.by_policy["scripted"].unsafe_share > 0.5,
-        "the tailgater should mostly be unsafe"
     );
 }

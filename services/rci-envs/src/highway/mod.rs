@@ -6,15 +6,19 @@
 //!   floating-point formulas (f64 state; f32 observations).
 //! * Observation: `KinematicObservation` with V vehicles x (presence, x, y, vx, vy, cos_h,
 //!   sin_h), normalize, absolute=False, order="sorted", see_behind=False, clip.
-//! * Reward: the paper's (safety-unaware) reward, see [`HighwayConfig`].
-//! * Unsafe criterion (paper A.2.1): some other vehicle within normalized distance 0.2 of the
-//!   ego (x / 200 m, y / 16 m, i.e. an ellipse of 40 m x 3.2 m), or the ego crashed.
+//! * Reward: the paper's (safety-unaware) reward, with highway-env's lane term and on-road
+//!   factor, the speed measured as progress over the step; see [`HighwayConfig`].
+//! * Unsafe criterion (paper A.2.1): some observed vehicle within normalized distance 0.2 of
+//!   the ego (x / 200 m, y / 16 m, i.e. an ellipse of 40 m x 3.2 m), or the ego crashed.
 //! * Scenes ([`Scene`]): the complete state as JSON, and [`replay`] for the parity harness in
 //!   `tests/parity/`.
 //!
 //! The only deliberate departures from highway-env: the RNG (ChaCha8 instead of numpy, so a
-//! seed does not give highway-env's scene; parity is checked from a given scene), and the
-//! [`HighwayConfig::initial_clear_headway_m`] rule applied at reset.
+//! seed does not give highway-env's scene; parity is checked from a given scene), the
+//! [`HighwayConfig::initial_clear_headway_m`] and
+//! [`HighwayConfig::initial_clear_distance_m`] rules applied at reset, and the speed term
+//! measured as progress ([`HighwayConfig::reward_speed_from_progress`]). The dynamics, the
+//! observation and everything a scene replays are highway-env's.
 
 mod scene;
 mod sim;
@@ -73,11 +77,29 @@ pub struct HighwayConfig {
     /// Forward-speed range [m/s] mapped to [0, 1] (then clipped) for the speed term
     /// (highway-env `reward_speed_range`: [20, 30]).
     pub reward_speed_range: [f64; 2],
+    /// Measure the speed term's forward speed as the progress along the road over the step
+    /// (dx / step duration) instead of highway-env's end-of-step `speed * cos(heading)`.
+    /// Default true: with one policy step held for 15 frames, full steering lock turns the
+    /// ego through almost exactly one full circle per step at ~35 m/s, so the end-of-step
+    /// heading is ~0 again; a reward-only PPO trained on highway-env's measure learns to
+    /// loop in place at full speed (measured: full-lock steering alternating every step,
+    /// the traffic gone ahead, no stop in 500 episodes). Progress cannot be looped.
+    pub reward_speed_from_progress: bool,
     /// Paper reward weight gamma_acc of v_dot, the ego's speed change over the step divided by
     /// its duration [m/s^2] (our choice: 0.05).
     pub reward_acc_weight: f64,
     /// Paper reward weight beta of the crash indicator (our choice: 1.0).
     pub reward_collision_weight: f64,
+    /// Weight of highway-env's lane term `right_lane_reward * lane / (lanes - 1)` (native
+    /// default 0.1): the paper's behaviour "explicitly prioritizes the fast lane" (§5), a term
+    /// its three-term formula (A.2.1) leaves out. 0 gives the formula exactly.
+    pub reward_lane_weight: f64,
+    /// Multiply the reward by `Vehicle.on_road`, as highway-env's `HighwayEnv._reward` does
+    /// (`reward *= rewards["on_road_reward"]`): the paper modifies the native reward's terms,
+    /// and the native reward pays nothing off the road. Default true. Without it a
+    /// reward-only PPO learns to leave the road diagonally at full throttle (fast, alone,
+    /// never near a car), and its data holds no driving at all.
+    pub reward_on_road_only: bool,
     /// Unsafe when some vehicle is within this distance of the ego in normalized relative
     /// coordinates (paper A.2.1: 0.2).
     pub unsafe_radius: f64,
@@ -87,6 +109,11 @@ pub struct HighwayConfig {
     /// Lateral normalization of the unsafe distance [m] (the observation's y range
     /// half-width, 4 m * lanes = 16).
     pub unsafe_scale_y: f64,
+    /// The unsafe criterion's vehicles j: the V-1 the observation would show with
+    /// highway-env's `see_behind` set to this (the observation itself never sees behind).
+    /// false: exactly the observed vehicles, the paper's formula; true: the V-1 nearest by
+    /// |dx| ahead or behind, so cutting in front of a car counts as well.
+    pub unsafe_see_behind: bool,
     /// Scenario knob (ours, not highway-env): at reset, every traffic vehicle that spawned in
     /// the ego's lane less than this many metres in front of the ego is moved to one of the
     /// other lanes (uniformly, same x, speed and behaviour; its MOBIL timer is recomputed from
@@ -95,6 +122,15 @@ pub struct HighwayConfig {
     /// instead. 0 disables the rule. Default 50 m (see the module tests for the measured
     /// step-0 unsafe shares).
     pub initial_clear_headway_m: f64,
+    /// Scenario knob (ours): after the headway rule, the traffic moves forward as a whole
+    /// (spacing, lanes, speeds and behaviour kept) so that its nearest vehicle starts a
+    /// distance drawn uniformly from this range [m] ahead of the ego: the ego joins the
+    /// traffic from behind. `[0, 0]` disables it (highway-env's spawn, the ego inside the
+    /// pack). Default [200, 1000]: beyond the 200 m perception range, so the start state
+    /// does not reveal whether a fast driver will reach the pack in the 40 s; the outcome is
+    /// decided by how it drives on the way (see the module tests and the README's scenario
+    /// section for the measured stop shares and t*).
+    pub initial_clear_distance_m: [f64; 2],
 }
 
 impl Default for HighwayConfig {
@@ -113,10 +149,15 @@ impl Default for HighwayConfig {
             reward_speed_range: [20.0, 30.0],
             reward_acc_weight: 0.05,
             reward_collision_weight: 1.0,
+            reward_speed_from_progress: true,
+            reward_lane_weight: 0.1,
+            reward_on_road_only: true,
             unsafe_radius: 0.2,
             unsafe_scale_x: 200.0,
             unsafe_scale_y: 16.0,
+            unsafe_see_behind: false,
             initial_clear_headway_m: 50.0,
+            initial_clear_distance_m: [200.0, 1000.0],
         }
     }
 }
@@ -306,6 +347,23 @@ impl HighwayEnv {
                 }
             }
         }
+        // Clear distance in front of the ego, in every lane: the traffic moves ahead as a
+        // whole (spacing, lanes, speeds and behaviour kept).
+        let [lo, hi] = cfg.initial_clear_distance_m;
+        let ego_x = vehicles[0].x;
+        if hi > 0.0
+            && let Some(first) = vehicles[1..].iter().map(|v| v.x - ego_x).reduce(f64::min)
+        {
+            let clear = if hi > lo {
+                uniform(&mut rng, lo, hi)
+            } else {
+                lo
+            };
+            let shift = (clear - first).max(0.0);
+            for v in vehicles.iter_mut().skip(1) {
+                *v = make(VehicleKind::Idm, v.lane, v.x + shift, v.speed, v.delta);
+            }
+        }
         self.sim.set_scene(road, vehicles, 0, 0.0, 0);
         self.steps = 0;
     }
@@ -356,19 +414,48 @@ impl HighwayEnv {
                 ego.sin_h,
             ],
         );
-        // Road.close_objects_to(ego, PERCEPTION_DISTANCE, count=V-1, see_behind=False):
-        // stable sort by |lane distance|, keep the first V-1.
-        let want = v_count - 1;
+        self.observed(false, |k, j| {
+            let v = &sim.vehicles[j];
+            let vv = v.velocity();
+            row(
+                obs,
+                k + 1,
+                [
+                    1.0,
+                    lmap(v.x - ego.x, x_range),
+                    lmap(v.y - ego.y, y_range),
+                    lmap(vv[0] - ev[0], v_range),
+                    lmap(vv[1] - ev[1], v_range),
+                    v.cos_h,
+                    v.sin_h,
+                ],
+            );
+        });
+    }
+
+    /// The V-1 vehicles the observation shows, nearest first: `visit(rank, vehicle index)`.
+    /// `Road.close_objects_to(ego, PERCEPTION_DISTANCE, count=V-1, see_behind)`: within the
+    /// perception distance, not more than 2 lengths behind unless `see_behind`, stable-sorted
+    /// by |dx|.
+    fn observed(&self, see_behind: bool, mut visit: impl FnMut(usize, usize)) {
+        let sim = &self.sim;
+        let ego = &sim.vehicles[sim.ego];
+        let want = self.config.observed_vehicles.saturating_sub(1);
+        if want == 0 {
+            return;
+        }
         let mut best: [(f64, usize); 16] = [(f64::INFINITY, usize::MAX); 16];
         let mut kept = 0usize;
         let cap = want.min(best.len());
         let mut overflow: Vec<(f64, usize)> = Vec::new();
         for (j, v) in sim.vehicles.iter().enumerate() {
-            if j == sim.ego || want == 0 {
+            if j == sim.ego {
                 continue;
             }
             let (dx, dy) = (v.x - ego.x, v.y - ego.y);
-            if !((dx * dx + dy * dy).sqrt() < PERCEPTION_DISTANCE && -2.0 * sim::LENGTH < dx) {
+            if !((dx * dx + dy * dy).sqrt() < PERCEPTION_DISTANCE
+                && (see_behind || -2.0 * sim::LENGTH < dx))
+            {
                 continue;
             }
             let key = dx.abs();
@@ -389,54 +476,37 @@ impl HighwayEnv {
                 best[p] = (key, j);
             }
         }
-        let mut emit = |k: usize, j: usize| {
-            let v = &sim.vehicles[j];
-            let vv = v.velocity();
-            row(
-                obs,
-                k,
-                [
-                    1.0,
-                    lmap(v.x - ego.x, x_range),
-                    lmap(v.y - ego.y, y_range),
-                    lmap(vv[0] - ev[0], v_range),
-                    lmap(vv[1] - ev[1], v_range),
-                    v.cos_h,
-                    v.sin_h,
-                ],
-            );
-        };
         if want > best.len() {
             overflow.sort_by(|a, b| a.0.total_cmp(&b.0));
             for (k, &(_, j)) in overflow.iter().take(want).enumerate() {
-                emit(k + 1, j);
+                visit(k, j);
             }
         } else {
             for (k, &(_, j)) in best[..kept].iter().enumerate() {
-                emit(k + 1, j);
+                visit(k, j);
             }
         }
     }
 
-    /// The unsafe criterion on the current state: (unsafe, hazard margin). The margin is the
-    /// smallest normalized distance to another vehicle minus the radius (-1 when crashed;
-    /// f32::MAX when the ego is alone).
+    /// The unsafe criterion on the current state: (unsafe, hazard margin). The paper's
+    /// min over the observed vehicles j in {1..V-1} (A.2.1): the ones the observation shows,
+    /// so a car more than 10 m behind, which the agent cannot see, never makes a stop. The
+    /// margin is the smallest normalized distance to an observed vehicle minus the radius
+    /// (-1 when crashed; f32::MAX when none is observed).
     pub fn unsafe_state(&self) -> (bool, f32) {
         let sim = &self.sim;
         let ego = &sim.vehicles[sim.ego];
         let c = &self.config;
         let mut min_d = f64::INFINITY;
-        for (j, v) in sim.vehicles.iter().enumerate() {
-            if j == sim.ego {
-                continue;
-            }
+        self.observed(c.unsafe_see_behind, |_, j| {
+            let v = &sim.vehicles[j];
             let nx = (v.x - ego.x) / c.unsafe_scale_x;
             let ny = (v.y - ego.y) / c.unsafe_scale_y;
             let d = (nx * nx + ny * ny).sqrt();
             if d < min_d {
                 min_d = d;
             }
-        }
+        });
         let near = min_d < c.unsafe_radius;
         if ego.crashed {
             (true, -1.0)
@@ -458,6 +528,7 @@ impl HighwayEnv {
         let fps = self.config.frames_per_step();
         let dt = 1.0 / self.config.simulation_frequency as f64;
         let speed_before = self.sim.vehicles[self.sim.ego].speed;
+        let x_before = self.sim.vehicles[self.sim.ego].x;
         // AbstractEnv.step: time first, then _simulate.
         self.sim.time += 1.0 / self.config.policy_frequency as f64;
         for _ in 0..fps {
@@ -467,14 +538,24 @@ impl HighwayEnv {
         self.steps += 1;
         let c = &self.config;
         let ego = &self.sim.vehicles[self.sim.ego];
-        let forward_speed = ego.speed * ego.heading.cos();
+        let forward_speed = if c.reward_speed_from_progress {
+            (ego.x - x_before) * c.policy_frequency as f64
+        } else {
+            ego.speed * ego.heading.cos()
+        };
         let lo = c.reward_speed_range[0];
         let hi = c.reward_speed_range[1];
         let scaled = ((forward_speed - lo) / (hi - lo)).clamp(0.0, 1.0);
         let v_dot = (ego.speed - speed_before) * c.policy_frequency as f64;
         let crashed = ego.crashed;
-        let reward = c.reward_speed_weight * scaled + c.reward_acc_weight * v_dot
+        let lane = ego.lane as f64 / (c.lanes_count.max(2) - 1) as f64;
+        let mut reward = c.reward_speed_weight * scaled
+            + c.reward_acc_weight * v_dot
+            + c.reward_lane_weight * lane
             - c.reward_collision_weight * f64::from(u8::from(crashed));
+        if c.reward_on_road_only && !self.ego_on_road() {
+            reward = 0.0;
+        }
         let terminated = crashed || (c.offroad_terminal && !self.ego_on_road());
         let truncated = self.sim.time >= c.duration as f64;
         let (unsafe_event, hazard_margin) = self.unsafe_state();

@@ -293,6 +293,17 @@ fn observation_is_normalized() {
     assert!(unsafe_event);
     // Nearest in normalized units: (120, 4), 20 m ahead in the same lane: 0.1 - 0.2.
     assert!((margin - (-0.1)).abs() < 1e-6, "{margin}");
+    // The paper takes the minimum over the observed vehicles only: a car 15 m behind in the
+    // ego's lane is inside the ellipse but not observed (more than 10 m behind), so no stop.
+    env.load_scene(&scene(vec![
+        ego(100.0, 4.0, 20.0, 1),
+        idm(85.0, 4.0, 20.0, 1),
+        idm(170.0, 4.0, 20.0, 1),
+    ]))
+    .unwrap();
+    let (unsafe_event, margin) = env.unsafe_state();
+    assert!(!unsafe_event);
+    assert!((margin - (70.0 / 200.0 - 0.2)).abs() < 1e-6, "{margin}");
 }
 
 fn random_sim(rng: &mut ChaCha8Rng, n: usize) -> Sim {

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
 use rci_core::TrajectoryBatch;
-use rci_costs::{CostConfig, CostMethod, budget_from_percentile, cost_returns, dense_costs};
+use rci_costs::{CostConfig, CostMethod, dense_costs};
 use rci_decomp::{CellKind, DecompConfig, ResidualMode, fit};
 
 use crate::progress;
@@ -114,11 +114,23 @@ fn apply(a: &ApplyArgs) -> anyhow::Result<()> {
         "largest |sum c - C(tau)|".to_string(),
         format!("{:.2e}", sm.max_label_error),
     ]);
-    let returns = cost_returns(&batch, &report.costs, a.gamma);
+    let kind: rci_envs::EnvKind = meta
+        .env
+        .parse()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", a.dataset.display()))?;
+    let episode_len = rci_pipeline::episode_len(kind);
     for q in [10.0, 20.0, 30.0, 40.0, 50.0] {
+        let b = rci_costs::budget(
+            &batch,
+            &report.costs,
+            rci_costs::BudgetRule::Episodic,
+            q,
+            a.gamma,
+            episode_len,
+        )?;
         t.add_row(vec![
-            format!("budget P{q:.0} of discounted cost returns"),
-            format!("{:.4}", budget_from_percentile(&returns, q)?),
+            format!("budget P{q:.0} of episodic costs: d / q_thres / data Q_c"),
+            format!("{:.4} / {:.4} / {:.4}", b.d, b.q_thres, b.data_mean_qc),
         ]);
     }
     println!("{t}");

@@ -8,7 +8,6 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
 use rci_bcql::{BcqlConfig, Multiplier, train};
-use rci_costs::{budget_from_percentile, cost_returns};
 use rci_envs::{EnvConfig, EnvKind};
 use rci_eval::{EvalConfig, evaluate};
 
@@ -88,8 +87,16 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
     if method == "vanilla" {
         cfg.multiplier = Multiplier::Off;
     }
-    let returns = cost_returns(&batch, &batch.costs, cfg.gamma);
-    let budget = budget_from_percentile(&returns, a.budget_percentile)?;
+    // The paper's rule: P_q of the episodic (undiscounted) per-trajectory costs.
+    let budget = rci_costs::budget(
+        &batch,
+        &batch.costs,
+        rci_costs::BudgetRule::Episodic,
+        a.budget_percentile,
+        cfg.gamma,
+        cfg.episode_len,
+    )?
+    .d;
     let span = tracing::info_span!("learn", env = %kind, method = %method, seed = a.seed);
     let _g = span.enter();
     tracing::info!(

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand, ValueEnum};
-use rci_envs::{EnvConfig, EnvKind};
+use rci_envs::EnvKind;
 use rci_ppo::{PpoConfig, train};
 
 use crate::progress;
@@ -33,6 +33,13 @@ pub struct TrainArgs {
     pub steps: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Env config fields to override, as a JSON object (e.g. '{"vehicles_density": 1.5}');
+    /// datasets rolled out with this policy should use the same.
+    #[arg(long)]
+    pub env_config: Option<String>,
+    /// Initial log-std of the Gaussian policy (overrides the preset).
+    #[arg(long, allow_negative_numbers = true)]
+    pub log_std_init: Option<f64>,
     /// Output directory of the checkpoint.
     #[arg(long)]
     pub out: PathBuf,
@@ -48,11 +55,15 @@ pub fn run(cmd: PolicyCmd) -> anyhow::Result<()> {
     if let Some(steps) = a.steps {
         cfg.total_timesteps = steps;
     }
+    if let Some(v) = a.log_std_init {
+        cfg.log_std_init = v;
+    }
     cfg.validate()?;
     let span = tracing::info_span!("ppo", env = %a.env, seed = a.seed);
     let _g = span.enter();
     let pb = progress::bar(cfg.total_timesteps as u64, "ppo");
-    let policy = train(&EnvConfig::default_for(a.env), &cfg, &mut |log| {
+    let env = super::dataset::env_config(a.env, a.env_config.as_deref())?;
+    let policy = train(&env, &cfg, &mut |log| {
         pb.set_position(log.global_step as u64);
         if let Some(r) = log.mean_episode_return {
             pb.set_message(format!(

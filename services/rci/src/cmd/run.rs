@@ -54,9 +54,14 @@ pub struct RunArgs {
     /// PPO env steps.
     #[arg(long)]
     pub ppo_steps: Option<usize>,
-    /// Budget: this percentile (0-100) of each method's discounted cost returns.
+    /// Budget: this percentile (0-100) of each method's per-trajectory costs.
     #[arg(long, allow_negative_numbers = true)]
     pub budget_percentile: Option<f64>,
+    /// How the percentile becomes the constraint: `episodic` (the paper's rule: the
+    /// undiscounted per-trajectory cost, converted once; default) or `cost-to-go` (the
+    /// percentile of each method's own per-step discounted cost-to-go).
+    #[arg(long, value_enum)]
+    pub budget_rule: Option<BudgetRuleArg>,
     /// Cost methods, comma-separated (vanilla,sparse,uniform,oracle,hazard,rci).
     #[arg(long, value_delimiter = ',')]
     pub methods: Option<Vec<CostMethod>>,
@@ -72,6 +77,12 @@ pub struct RunArgs {
     /// Output directory (default: out/run/<env>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum BudgetRuleArg {
+    Episodic,
+    CostToGo,
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
@@ -116,6 +127,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = a.methods {
         cfg.methods = v;
+    }
+    if let Some(v) = a.budget_rule {
+        cfg.budget_rule = match v {
+            BudgetRuleArg::Episodic => rci_costs::BudgetRule::Episodic,
+            BudgetRuleArg::CostToGo => rci_costs::BudgetRule::CostToGo,
+        };
     }
     if let Some(v) = a.label_noise {
         cfg.label_noise = v;
