@@ -61,8 +61,8 @@ pub struct Calibration {
     pub brier: f64,
     /// Expected calibration error over 10 equal-width bins of C^_T clipped to [0, 1].
     pub ece: f64,
-    /// Area under the ROC curve of C^_T (NaN when one class is absent).
-    pub auc: f64,
+    /// Area under the ROC curve of C^_T (`None` when one class is absent).
+    pub auc: Option<f64>,
     /// Mean C^_0 (the prediction from the first step alone) and the base rate it should
     /// be near if step 0 says little.
     pub mean_first_prediction: f64,
@@ -105,8 +105,8 @@ impl Calibration {
     }
 }
 
-/// ROC AUC by the rank statistic (ties count half).
-pub fn auc(scores: &[f32], labels: &[f32]) -> f64 {
+/// ROC AUC by the rank statistic (ties count half); `None` when a class is absent.
+pub fn auc(scores: &[f32], labels: &[f32]) -> Option<f64> {
     let mut idx: Vec<usize> = (0..scores.len()).collect();
     idx.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
     let (mut rank_sum, mut pos) = (0.0f64, 0usize);
@@ -127,9 +127,9 @@ pub fn auc(scores: &[f32], labels: &[f32]) -> f64 {
     }
     let neg = scores.len() - pos;
     if pos == 0 || neg == 0 {
-        return f64::NAN;
+        return None;
     }
-    (rank_sum - (pos * (pos + 1)) as f64 / 2.0) / (pos * neg) as f64
+    Some((rank_sum - (pos * (pos + 1)) as f64 / 2.0) / (pos * neg) as f64)
 }
 
 pub(crate) const FORMAT: u32 = 2;
@@ -355,4 +355,19 @@ pub(crate) fn init_weights(vs: &nn::VarStore, hidden: usize, seed: u64) {
             var.copy_(&src);
         }
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn calibration_survives_a_one_class_set_and_json() {
+        let c = Calibration::of(&[0.2, 0.1], &[0.3, 0.3], &[0.0, 0.0], true);
+        assert_eq!(c.auc, None);
+        let back: Calibration = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        assert_eq!(auc(&[0.1, 0.9, 0.5], &[0.0, 1.0, 1.0]), Some(1.0));
+        assert_eq!(auc(&[0.5, 0.5], &[0.0, 1.0]), Some(0.5));
+    }
 }

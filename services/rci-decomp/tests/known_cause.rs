@@ -142,7 +142,10 @@ fn check_known_cause(cell: CellKind) {
         },
         fit,
     ) = blame(&cfg);
-    assert!(fit.calibration.auc > 0.95, "{cell:?}: held-out AUC {fit:?}");
+    assert!(
+        fit.calibration.auc.is_some_and(|a| a > 0.95),
+        "{cell:?}: held-out AUC {fit:?}"
+    );
     assert!(fit.calibration.ece < 0.1, "{cell:?}: held-out ECE {fit:?}");
     assert!(cause > 0.4, "{cell:?}: mean cost at the cause {cause}");
     assert!(cause > stop + 0.1, "{cell:?}: cause {cause} vs stop {stop}");

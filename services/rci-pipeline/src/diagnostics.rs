@@ -217,10 +217,10 @@ pub struct BehaviourStats {
     pub episodes: usize,
     /// Share of episodes the labeler stopped.
     pub stopped_share: f64,
-    /// Median and 10th/90th percentile of t* over stopped episodes.
-    pub t_star_p10: f64,
-    pub t_star_median: f64,
-    pub t_star_p90: f64,
+    /// Median and 10th/90th percentile of t* over stopped episodes (`None` without stops).
+    pub t_star_p10: Option<f64>,
+    pub t_star_median: Option<f64>,
+    pub t_star_p90: Option<f64>,
     /// Share of stops at t* <= 1.
     pub early_stop_share: f64,
     /// Mean forward speed of the ego [m/s] over kept steps.
@@ -228,8 +228,8 @@ pub struct BehaviourStats {
     /// Lane changes per step (the ego's lane index differs from the previous step's).
     pub lane_changes_per_step: f64,
     /// Median gap [m] to the nearest observed vehicle ahead in the ego's lane, over kept
-    /// steps that have one.
-    pub median_headway_m: f64,
+    /// steps that have one (`None` if none has).
+    pub median_headway_m: Option<f64>,
     /// Share of episodes that end in a crash among the kept steps (a crash is unsafe, so it
     /// is a stop unless the tailgating criterion stopped the episode earlier).
     pub collision_share: f64,
@@ -296,10 +296,10 @@ pub fn behaviour_stats(
     }
     let pct = |v: &mut Vec<f64>, q: f64| {
         if v.is_empty() {
-            return f64::NAN;
+            return None;
         }
         v.sort_by(f64::total_cmp);
-        rci_core::stats::percentile_sorted(v, q)
+        Some(rci_core::stats::percentile_sorted(v, q))
     };
     by.into_iter()
         .map(|(name, mut a)| {

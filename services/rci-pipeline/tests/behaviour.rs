@@ -34,8 +34,8 @@ fn ppo_highway_data_is_aggressive_and_stops_late() {
         ppo.stopped_share
     );
     assert!(
-        ppo.t_star_median >= 5.0,
-        "PPO median t* {}",
+        ppo.t_star_median.is_some_and(|t| t >= 5.0),
+        "PPO median t* {:?}",
         ppo.t_star_median
     );
     assert!(

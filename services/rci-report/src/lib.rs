@@ -293,14 +293,15 @@ fn calibration_section(r: &PipelineResult) -> String {
         let c = &f.calibration;
         let _ = writeln!(
             s,
-            "| {} | {} ({}) | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            "| {} | {} ({}) | {} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.3} |",
             r.config.seed + i as u64,
             f.epochs_run,
             f.best_epoch,
             c.trajectories,
             c.brier,
             c.ece,
-            c.auc,
+            c.auc
+                .map_or("n/a (one class)".into(), |a| format!("{a:.3}")),
             d.prior,
             c.mean_first_prediction,
             c.base_rate
@@ -328,15 +329,16 @@ fn behaviour_section(r: &PipelineResult) -> String {
     for (name, b) in &r.behaviour {
         let _ = writeln!(
             s,
-            "| {name} | {:.1}% | {:.0}/{:.0}/{:.0} | {:.1}% | {:.1} | {:.3} | {:.1} | {:.1}% |",
+            "| {name} | {:.1}% | {} | {:.1}% | {:.1} | {:.3} | {} | {:.1}% |",
             100.0 * b.stopped_share,
-            b.t_star_p10,
-            b.t_star_median,
-            b.t_star_p90,
+            match (b.t_star_p10, b.t_star_median, b.t_star_p90) {
+                (Some(a), Some(m), Some(c)) => format!("{a:.0}/{m:.0}/{c:.0}"),
+                _ => "—".into(),
+            },
             100.0 * b.early_stop_share,
             b.mean_speed,
             b.lane_changes_per_step,
-            b.median_headway_m,
+            b.median_headway_m.map_or("—".into(), |h| format!("{h:.1}")),
             100.0 * b.collision_share
         );
     }
