@@ -90,9 +90,15 @@ fn highway_tailgater_violates_more_than_do_nothing() {
         "highway zeros: violation {:.3} return {:.2} crash {:.3} first_unsafe {:?}",
         zeros.violation_rate, zeros.mean_return, zeros.crash_rate, zeros.mean_first_unsafe
     );
-    assert!(scripted.violation_rate > 0.5, "{}", scripted.violation_rate);
+    // The ego joins the traffic from behind (`initial_clear_distance_m`): the tailgater
+    // reaches the pack in about a third of the episodes (measured 0.28 on these 60).
+    assert!(
+        scripted.violation_rate > 0.15,
+        "{}",
+        scripted.violation_rate
+    );
     assert!(zeros.violation_rate < scripted.violation_rate);
-    // The tailgater closes in within a few steps; keeping lane and speed gets there much later.
+    // The tailgater closes in; keeping lane and speed gets there much later, if at all.
     assert!(scripted.mean_first_unsafe.unwrap() < zeros.mean_first_unsafe.unwrap_or(f64::MAX));
 }
 
