@@ -79,7 +79,8 @@ impl PipelineConfig {
     /// the behaviour must be the paper's aggressive driver, not noise), 2,000 episodes, all
     /// six methods (Hazard and RCI refitted per seed, RCI with early stopping), BCQ-L with
     /// small nets (critics and actor 64x64, VAE 128; the paper's algorithm otherwise) for
-    /// 3,000 updates, 3 seeds, two runs at a time.
+    /// 3,000 updates, 3 seeds, two runs at a time. Measured on 2 idle CPU cores: 9m42s on
+    /// highway (PPO 119 s, costs 55 s, BCQ-L 404 s), 7m22s on reach.
     pub fn default_for(env: EnvKind) -> Self {
         let mut bcql = BcqlConfig::quick();
         bcql.critic_hidden = vec![64, 64];
