@@ -27,6 +27,7 @@ SCALARS = [
     ("truncated", pa.bool_(), False),
     ("stopped", pa.bool_(), False),
     ("gt_unsafe", pa.bool_(), False),
+    ("gt_margin", pa.float32(), False),
     ("episode_label", pa.float32(), False),
     ("raw_len", pa.uint32(), False),
     ("true_first_unsafe", pa.uint32(), True),
@@ -59,7 +60,7 @@ def run(path):
     check(schema_md.get(b"rci.dataset") == md[b"rci.dataset"],
           "table.schema.metadata lacks the `rci.dataset` JSON of the file metadata")
     meta = json.loads(md[b"rci.dataset"])
-    check(meta.get("format_version") == 1, f"format_version is {meta.get('format_version')!r}, expected 1")
+    check(meta.get("format_version") == 2, f"format_version is {meta.get('format_version')!r}, expected 2")
     for key in ("env", "env_config", "policy_mix", "labeler", "seed", "episodes", "obs_dim",
                 "act_dim", "created_by", "versions", "extra"):
         check(key in meta, f"rci.dataset lacks `{key}`")
@@ -92,6 +93,11 @@ def run(path):
     check(n_episodes == meta["episodes"], f"{n_episodes} episodes, rci.dataset says {meta['episodes']}")
     if stats is not None:
         check(n_episodes == stats["all"]["episodes"], "episode count disagrees with rci.stats")
+
+    # dense ground truth: where the margin is known, it is negative exactly on unsafe steps
+    known = df["gt_margin"].notna()
+    check(((df["gt_margin"][known] < 0) == df["gt_unsafe"][known]).all(),
+          "gt_margin < 0 disagrees with gt_unsafe")
 
     g = df.groupby("episode_id", sort=False, observed=True)
     check((g.cumcount().to_numpy() == df["step"].to_numpy()).all(), "steps are not 0, 1, 2, ... per episode")

@@ -55,6 +55,7 @@ fn batch(
             b.truncated.push(t + 1 == len);
             b.stopped.push(false);
             b.gt_unsafe.push(false);
+            b.gt_margin.push(1.0);
             b.step.push(t as u32);
         }
         b.episode_starts.push(b.len());

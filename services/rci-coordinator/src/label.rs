@@ -155,6 +155,8 @@ fn raw_episode(i: usize, t: v1::UserTrajectory, h: &Header) -> Result<RawEpisode
         terminated,
         truncated,
         gt_unsafe,
+        // a user's trajectory has no simulator behind it: its dense ground truth is unknown
+        gt_margin: Vec::new(),
     })
 }
 

@@ -14,6 +14,7 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
+use crate::columns::{Check, ColumnMut, ColumnRef, ColumnSpec, ColumnValue, Source, Width};
 use crate::labeler::Label;
 
 /// Per-episode facts that do not vary with the step.
@@ -48,9 +49,26 @@ pub struct RawEpisode {
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
     pub gt_unsafe: Vec<bool>,
+    /// See [`TrajectoryBatch::gt_margin`]; empty when the source has none (stored as NaN).
+    pub gt_margin: Vec<f32>,
 }
 
 impl RawEpisode {
+    /// The columns [`TrajectoryBatch::push_labeled`] copies (the [`Source::Sim`] rows of
+    /// [`STEP_COLUMNS`], by name).
+    pub fn columns(&self) -> [(&'static str, ColumnRef<'_>); 8] {
+        [
+            ("observations", ColumnRef::F32(&self.observations)),
+            ("next_observations", ColumnRef::F32(&self.next_observations)),
+            ("actions", ColumnRef::F32(&self.actions)),
+            ("rewards", ColumnRef::F32(&self.rewards)),
+            ("terminated", ColumnRef::Bool(&self.terminated)),
+            ("truncated", ColumnRef::Bool(&self.truncated)),
+            ("gt_unsafe", ColumnRef::Bool(&self.gt_unsafe)),
+            ("gt_margin", ColumnRef::F32(&self.gt_margin)),
+        ]
+    }
+
     pub fn len(&self) -> usize {
         self.rewards.len()
     }
@@ -67,37 +85,92 @@ impl RawEpisode {
         self.terminated.clear();
         self.truncated.clear();
         self.gt_unsafe.clear();
+        self.gt_margin.clear();
     }
 }
 
-/// Labeled trajectories, column by column.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct TrajectoryBatch {
-    pub obs_dim: usize,
-    pub act_dim: usize,
+/// Declares [`TrajectoryBatch`] and [`STEP_COLUMNS`] from one list, so the table every
+/// format checks against is the struct itself. Each entry: `name: type * width, source,
+/// check` (see [`crate::columns`]).
+macro_rules! trajectory_batch {
+    ($( $(#[doc = $doc:literal])* $name:ident : $ty:ident * $width:ident, $source:ident, $check:ident; )*) => {
+        /// Labeled trajectories, column by column. Equality is bitwise on float columns, so
+        /// a batch with unknown (NaN) margins equals its own copy.
+        #[derive(Debug, Clone, Default)]
+        pub struct TrajectoryBatch {
+            pub obs_dim: usize,
+            pub act_dim: usize,
+            $( $(#[doc = $doc])* pub $name: Vec<$ty>, )*
+            /// First row of each episode, plus `len()` at the end.
+            pub episode_starts: Vec<usize>,
+            pub episodes: Vec<EpisodeMeta>,
+        }
+
+        /// The per-step columns of [`TrajectoryBatch`], in declaration order (which is also
+        /// the order of every format's columns).
+        pub const STEP_COLUMNS: &[ColumnSpec] = &[$(
+            ColumnSpec {
+                name: stringify!($name),
+                ty: <$ty as ColumnValue>::TYPE,
+                width: Width::$width,
+                source: Source::$source,
+                check: Check::$check,
+            },
+        )*];
+
+        impl PartialEq for TrajectoryBatch {
+            fn eq(&self, other: &Self) -> bool {
+                (self.obs_dim, self.act_dim) == (other.obs_dim, other.act_dim)
+                    $( && <$ty as ColumnValue>::same(&self.$name, &other.$name) )*
+                    && self.episode_starts == other.episode_starts
+                    && self.episodes == other.episodes
+            }
+        }
+
+        impl TrajectoryBatch {
+            /// Every per-step column, parallel to [`STEP_COLUMNS`].
+            pub fn columns(&self) -> Vec<(&'static ColumnSpec, ColumnRef<'_>)> {
+                let mut i = 0;
+                let mut next = || { i += 1; &STEP_COLUMNS[i - 1] };
+                vec![$( (next(), <$ty as ColumnValue>::column(&self.$name)), )*]
+            }
+
+            /// Every per-step column for appending, parallel to [`STEP_COLUMNS`].
+            pub fn columns_mut(&mut self) -> Vec<(&'static ColumnSpec, ColumnMut<'_>)> {
+                let mut i = 0;
+                let mut next = || { i += 1; &STEP_COLUMNS[i - 1] };
+                vec![$( (next(), <$ty as ColumnValue>::column_mut(&mut self.$name)), )*]
+            }
+        }
+    };
+}
+
+trajectory_batch! {
     /// s_t, `len() * obs_dim`.
-    pub observations: Vec<f32>,
+    observations: f32 * Obs, Sim, Finite;
     /// s_{t+1}, `len() * obs_dim` (for a stopped step: the state the action led to).
-    pub next_observations: Vec<f32>,
+    next_observations: f32 * Obs, Sim, Finite;
     /// a_t, `len() * act_dim`, in [-1, 1].
-    pub actions: Vec<f32>,
-    pub rewards: Vec<f32>,
+    actions: f32 * Act, Sim, Finite;
+    rewards: f32 * One, Sim, Finite;
     /// Per-step cost: the labeler's sparse cost (1 at the stop step) until a cost method
     /// replaces it with dense costs.
-    pub costs: Vec<f32>,
-    /// The MDP ended here (highway: crash).
-    pub terminated: Vec<bool>,
-    /// The time limit ended the episode here.
-    pub truncated: Vec<bool>,
-    /// The labeler stopped the episode here: terminal for the cost, not for the reward.
-    pub stopped: Vec<bool>,
-    /// Ground-truth unsafe flag of the simulator (see the module invariants).
-    pub gt_unsafe: Vec<bool>,
+    costs: f32 * One, Label, Finite;
     /// Step index within its episode.
-    pub step: Vec<u32>,
-    /// First row of each episode, plus `len()` at the end.
-    pub episode_starts: Vec<usize>,
-    pub episodes: Vec<EpisodeMeta>,
+    step: u32 * One, Label, Finite;
+    /// The MDP ended here (highway: crash).
+    terminated: bool * One, Sim, Finite;
+    /// The time limit ended the episode here.
+    truncated: bool * One, Sim, Finite;
+    /// The labeler stopped the episode here: terminal for the cost, not for the reward.
+    stopped: bool * One, Label, Finite;
+    /// Ground-truth unsafe flag of the simulator (see the module invariants).
+    gt_unsafe: bool * One, Sim, Finite;
+    /// Ground-truth signed distance to the unsafe set after this step, in units of the
+    /// criterion's radius (0 on its boundary, 1 one radius outside it, < 0 unsafe);
+    /// +inf when nothing is in range, NaN when unknown (trajectories from outside a
+    /// simulator, dataset files of format 1). Read as `gt_unsafe` is (module invariants).
+    gt_margin: f32 * One, Sim, Any;
 }
 
 /// A borrowed view of one episode.
@@ -127,6 +200,10 @@ impl<'a> Episode<'a> {
 
     pub fn gt_unsafe(&self) -> &'a [bool] {
         &self.batch.gt_unsafe[self.rows.clone()]
+    }
+
+    pub fn gt_margin(&self) -> &'a [f32] {
+        &self.batch.gt_margin[self.rows.clone()]
     }
 
     pub fn observations(&self) -> &'a [f32] {
@@ -229,17 +306,17 @@ impl TrajectoryBatch {
     ) -> Result<(), BatchError> {
         let t = raw.len();
         let id = episode_id;
-        let check = check_len;
-        check("observations", raw.observations.len(), t * self.obs_dim)?;
-        check(
-            "next_observations",
-            raw.next_observations.len(),
-            t * self.obs_dim,
-        )?;
-        check("actions", raw.actions.len(), t * self.act_dim)?;
-        check("terminated", raw.terminated.len(), t)?;
-        check("truncated", raw.truncated.len(), t)?;
-        check("gt_unsafe", raw.gt_unsafe.len(), t)?;
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let no_margin = vec![f32::NAN; if raw.gt_margin.is_empty() { t } else { 0 }];
+        let raw_columns = raw.columns().map(|(name, c)| match name {
+            "gt_margin" if c.is_empty() => (name, ColumnRef::F32(&no_margin)),
+            _ => (name, c),
+        });
+        for &(name, c) in &raw_columns {
+            let spec = STEP_COLUMNS.iter().find(|s| s.name == name);
+            let width = spec.map_or(1, |s| s.width.of(od, ad));
+            check_len(name, c.len(), t * width)?;
+        }
         if t == 0 {
             return Err(BatchError::Episode {
                 episode_id: id,
@@ -256,25 +333,37 @@ impl TrajectoryBatch {
             Some(s) => s + 1,
             None => t,
         };
-        let (s, a) = (self.obs_dim, self.act_dim);
-        self.observations
-            .extend_from_slice(&raw.observations[..keep * s]);
-        self.next_observations
-            .extend_from_slice(&raw.next_observations[..keep * s]);
-        self.actions.extend_from_slice(&raw.actions[..keep * a]);
-        self.rewards.extend_from_slice(&raw.rewards[..keep]);
-        self.terminated.extend_from_slice(&raw.terminated[..keep]);
-        self.truncated.extend_from_slice(&raw.truncated[..keep]);
-        self.gt_unsafe.extend_from_slice(&raw.gt_unsafe[..keep]);
-        self.step.extend(0..keep as u32);
         let stopped = label.stop_index.is_some();
-        self.costs.extend(std::iter::repeat_n(0.0, keep));
-        self.stopped.extend(std::iter::repeat_n(false, keep));
-        if stopped {
-            let last = self.len() - 1;
-            self.costs[last] = 1.0;
-            self.stopped[last] = true;
+        let start = self.len();
+        for (spec, mut col) in self.columns_mut() {
+            match (spec.source, spec.name) {
+                (Source::Sim, name) => {
+                    let (_, src) = raw_columns
+                        .iter()
+                        .find(|(n, _)| *n == name)
+                        .expect("RawEpisode::columns holds every Sim column (tested)");
+                    let w = spec.width.of(od, ad);
+                    col.extend_from(src.slice(0..keep * w))
+                        .expect("same element type (tested)");
+                }
+                (Source::Label, "costs") => {
+                    let mut c = vec![0.0; keep];
+                    c[keep - 1] = if stopped { 1.0 } else { 0.0 };
+                    col.extend_from(ColumnRef::F32(&c)).expect("f32");
+                }
+                (Source::Label, "stopped") => {
+                    let mut f = vec![false; keep];
+                    f[keep - 1] = stopped;
+                    col.extend_from(ColumnRef::Bool(&f)).expect("bool");
+                }
+                (Source::Label, "step") => {
+                    let steps: Vec<u32> = (0..keep as u32).collect();
+                    col.extend_from(ColumnRef::U32(&steps)).expect("u32");
+                }
+                (Source::Label, other) => unreachable!("labeler column `{other}` has no rule"),
+            }
         }
+        debug_assert_eq!(self.len(), start + keep);
         self.episode_starts.push(self.len());
         self.episodes.push(EpisodeMeta {
             episode_id: id,
@@ -295,17 +384,9 @@ impl TrajectoryBatch {
             )));
         }
         let base = self.len();
-        self.observations.extend_from_slice(&other.observations);
-        self.next_observations
-            .extend_from_slice(&other.next_observations);
-        self.actions.extend_from_slice(&other.actions);
-        self.rewards.extend_from_slice(&other.rewards);
-        self.costs.extend_from_slice(&other.costs);
-        self.terminated.extend_from_slice(&other.terminated);
-        self.truncated.extend_from_slice(&other.truncated);
-        self.stopped.extend_from_slice(&other.stopped);
-        self.gt_unsafe.extend_from_slice(&other.gt_unsafe);
-        self.step.extend_from_slice(&other.step);
+        for ((_, mut dst), (_, src)) in self.columns_mut().into_iter().zip(other.columns()) {
+            dst.extend_from(src).expect("same struct, same types");
+        }
         self.episode_starts
             .extend(other.episode_starts[1..].iter().map(|&x| x + base));
         self.episodes.extend_from_slice(&other.episodes);
@@ -321,36 +402,22 @@ impl TrajectoryBatch {
                 "obs_dim and act_dim must be positive".into(),
             ));
         }
-        col("observations", self.observations.len(), n * self.obs_dim)?;
-        col(
-            "next_observations",
-            self.next_observations.len(),
-            n * self.obs_dim,
-        )?;
-        col("actions", self.actions.len(), n * self.act_dim)?;
-        col("costs", self.costs.len(), n)?;
-        col("terminated", self.terminated.len(), n)?;
-        col("truncated", self.truncated.len(), n)?;
-        col("stopped", self.stopped.len(), n)?;
-        col("gt_unsafe", self.gt_unsafe.len(), n)?;
-        col("step", self.step.len(), n)?;
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        for (spec, c) in self.columns() {
+            col(spec.name, c.len(), n * spec.width.of(od, ad))?;
+        }
         col(
             "episode_starts",
             self.episode_starts.len(),
             self.episodes.len() + 1,
         )?;
-        for (column, values) in [
-            ("observations", &self.observations),
-            ("next_observations", &self.next_observations),
-            ("actions", &self.actions),
-            ("rewards", &self.rewards),
-            ("costs", &self.costs),
-        ] {
-            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                let width = values.len() / n.max(1);
+        for (spec, c) in self.columns() {
+            if let (ColumnRef::F32(values), Check::Finite) = (c, spec.check)
+                && let Some(i) = values.iter().position(|v| !v.is_finite())
+            {
                 return Err(BatchError::NonFinite {
-                    column,
-                    row: i / width.max(1),
+                    column: spec.name,
+                    row: i / spec.width.of(od, ad),
                 });
             }
         }
@@ -495,6 +562,52 @@ mod tests {
         a.extend(&b).unwrap();
         a.validate().unwrap();
         assert_eq!(a.episode_starts, vec![0, 3, 6]);
+    }
+
+    #[test]
+    fn raw_episode_holds_every_sim_column() {
+        let r = raw(2, &[]);
+        let raw_cols = r.columns();
+        let sim: Vec<&ColumnSpec> = STEP_COLUMNS
+            .iter()
+            .filter(|s| s.source == Source::Sim)
+            .collect();
+        assert_eq!(
+            raw_cols.iter().map(|c| c.0).collect::<Vec<_>>(),
+            sim.iter().map(|s| s.name).collect::<Vec<_>>()
+        );
+        for ((_, c), spec) in raw_cols.iter().zip(sim) {
+            let ty = match c {
+                ColumnRef::F32(_) => crate::columns::ColumnType::F32,
+                ColumnRef::Bool(_) => crate::columns::ColumnType::Bool,
+                ColumnRef::U32(_) => crate::columns::ColumnType::U32,
+            };
+            assert_eq!(ty, spec.ty, "{}", spec.name);
+        }
+    }
+
+    #[test]
+    fn margin_is_kept_or_unknown() {
+        let mut b = TrajectoryBatch::new(2, 1);
+        let mut r = raw(4, &[2]);
+        r.gt_margin = vec![3.0, 1.0, -0.5, -0.2];
+        let l = StopLabeler::default().label(&r.gt_unsafe, 0);
+        b.push_labeled(&r, &l, 0, "x").unwrap();
+        let r2 = raw(2, &[]);
+        b.push_labeled(&r2, &StopLabeler::default().label(&r2.gt_unsafe, 0), 1, "x")
+            .unwrap();
+        b.validate().unwrap();
+        assert_eq!(&b.gt_margin[..3], &[3.0, 1.0, -0.5]);
+        assert!(b.gt_margin[3..].iter().all(|m| m.is_nan()));
+        let mut r3 = raw(3, &[]);
+        r3.gt_margin = vec![0.0; 2];
+        assert!(matches!(
+            b.push_labeled(&r3, &l, 2, "x"),
+            Err(BatchError::ColumnLength {
+                column: "gt_margin",
+                ..
+            })
+        ));
     }
 
     #[test]

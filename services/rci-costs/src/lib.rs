@@ -31,6 +31,11 @@ pub enum CostError {
     Batch(#[from] BatchError),
     #[error("the batch has no rows")]
     Empty,
+    #[error(
+        "oracle: episode {episode_id} has no dense ground truth (gt_margin is unknown): the \
+         Oracle needs simulator data (dataset format 2 or later)"
+    )]
+    NoGroundTruth { episode_id: u64 },
     #[error("percentile q = {0} is outside [0, 100]")]
     Percentile(f64),
     #[error("cannot take a percentile of {0}")]
@@ -53,8 +58,9 @@ pub enum CostMethod {
     Sparse,
     /// C(tau) spread evenly over the kept steps of each trajectory.
     Uniform,
-    /// The simulator's ground-truth unsafe flags (1 where unsafe, else 0). A reference only:
-    /// it uses dense information that stop feedback does not give.
+    /// Return-equivalent costs from the simulator's dense ground truth (see [`oracle_costs`]):
+    /// C(tau) spread over the steps that brought the agent toward the unsafe set. A reference
+    /// only: it reads `gt_margin`, which stop feedback does not give.
     Oracle,
     /// Classifier costs P1 + P2 (see [`fit_hazard`]).
     Hazard,
@@ -205,11 +211,7 @@ pub fn dense_costs(
         CostMethod::Vanilla => vec![0.0; batch.len()],
         CostMethod::Sparse => batch.costs.clone(),
         CostMethod::Uniform => uniform_costs(batch),
-        CostMethod::Oracle => batch
-            .gt_unsafe
-            .iter()
-            .map(|&u| if u { 1.0 } else { 0.0 })
-            .collect(),
+        CostMethod::Oracle => oracle_costs(batch)?,
         CostMethod::Hazard => {
             let out = fit_hazard(batch, &cfg.hazard, cfg.seed, &mut |e, n| {
                 progress("hazard", e, n)
@@ -254,6 +256,60 @@ pub fn dense_costs(
         hazard,
         rci,
     })
+}
+
+/// How far outside the unsafe set (in units of its radius, `gt_margin`'s unit) an approach
+/// starts to count for [`oracle_costs`]: one radius, i.e. within twice the criterion's
+/// distance. Farther moves are ordinary driving or reaching, not the approach that a stop
+/// blames.
+pub const ORACLE_RANGE: f32 = 1.0;
+
+/// The Oracle: for a stopped trajectory, c_t = C(tau) a_t / sum_k a_k with the approach
+/// a_t = clip(m_{t-1}) - clip(m_t), counted only where positive, and clip(m) = m clamped to
+/// [0, ORACLE_RANGE] over the ground-truth margin m_t after step t (a_0 = 0: the margin
+/// before the first action is not recorded). Each step is blamed for how far it moved the
+/// agent from the edge of the range to the boundary of the unsafe set; the costs sum to
+/// C(tau) like Sparse's and RCI's, so the episodic budget rule gives them the same d and the
+/// comparison is about where the cost falls, not how much there is. When no step approached
+/// (the stop came at step 0, or from inside the range at once), the label stays on t*.
+/// Safe trajectories cost 0. Errors if a stopped trajectory's margins are unknown (NaN).
+pub fn oracle_costs(batch: &TrajectoryBatch) -> Result<Vec<f32>, CostError> {
+    let mut costs = vec![0.0f32; batch.len()];
+    for ep in batch.iter_episodes() {
+        let label = f64::from(ep.meta.label());
+        if label == 0.0 {
+            continue;
+        }
+        let m = ep.gt_margin();
+        if m.iter().any(|v| v.is_nan()) {
+            return Err(CostError::NoGroundTruth {
+                episode_id: ep.meta.episode_id,
+            });
+        }
+        let clip = |v: f32| f64::from(v.clamp(0.0, ORACLE_RANGE));
+        let approach: Vec<f64> = (0..m.len())
+            .map(|t| {
+                if t == 0 {
+                    0.0
+                } else {
+                    (clip(m[t - 1]) - clip(m[t])).max(0.0)
+                }
+            })
+            .collect();
+        let total: f64 = approach.iter().sum();
+        let out = &mut costs[ep.rows.clone()];
+        if total <= 0.0 {
+            *out.last_mut().expect("non-empty") = label as f32;
+            continue;
+        }
+        for (c, a) in out.iter_mut().zip(&approach) {
+            *c = (label * a / total) as f32;
+        }
+        // the last step absorbs the f32 rounding, as in uniform_costs
+        let rest: f64 = out[..out.len() - 1].iter().map(|&v| f64::from(v)).sum();
+        *out.last_mut().expect("non-empty") = (label - rest) as f32;
+    }
+    Ok(costs)
 }
 
 /// C(tau) / len on every step; the last step absorbs the f32 rounding so the f64 sum of the

@@ -14,7 +14,9 @@ const ACT: usize = 1;
 
 /// Episodes of length 12..=24. About half are unsafe: their obs[0] sits near +1 (safe: -1)
 /// on every step, the unsafe event happens at a random step u >= 3 (gt flags from u on),
-/// and the step right before it carries a precursor, obs[1] = 3.
+/// and the step right before it carries a precursor, obs[1] = 3. The ground-truth margin
+/// closes in by 0.4 radii a step over the last steps before u (1.0 after step u-3, -0.2 after
+/// step u); safe episodes stay 5 radii away.
 fn synthetic(seed: u64, episodes: usize, noise_k: u32) -> TrajectoryBatch {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let labeler = StopLabeler::new(noise_k);
@@ -40,6 +42,10 @@ fn synthetic(seed: u64, episodes: usize, noise_k: u32) -> TrajectoryBatch {
             raw.terminated.push(false);
             raw.truncated.push(t + 1 == len);
             raw.gt_unsafe.push(unsafe_at.is_some_and(|u| t >= u));
+            raw.gt_margin.push(match unsafe_at {
+                Some(u) => (u as f32 - t as f32) * 0.4 - 0.2,
+                None => 5.0,
+            });
         }
         let label = labeler.label(&raw.gt_unsafe, id as u64);
         batch.push_labeled(&raw, &label, id as u64, "test").unwrap();
@@ -117,17 +123,41 @@ fn uniform_spreads_the_label_evenly() {
 }
 
 #[test]
-fn oracle_is_the_ground_truth() {
-    let b = synthetic(3, 30, 3);
+fn oracle_blames_the_approach() {
+    let b = synthetic(3, 30, 0);
     let o = run(CostMethod::Oracle, &b);
-    let want: Vec<f32> = b
-        .gt_unsafe
-        .iter()
-        .map(|&u| f32::from(u8::from(u)))
-        .collect();
-    assert_eq!(o.costs, want);
-    // under label noise the stop step is not always the first unsafe one
-    assert_ne!(o.costs, b.costs);
+    assert_sums_to_label(&b, &o.costs, 1e-6);
+    let mut stopped = 0;
+    for ep in b.iter_episodes() {
+        let c = &o.costs[ep.rows.clone()];
+        let Some(u) = ep.meta.stop_index.map(|u| u as usize) else {
+            assert!(c.iter().all(|&x| x == 0.0));
+            continue;
+        };
+        stopped += 1;
+        // margins 1.0 -> 0.6 -> 0.2 -> -0.2 (clipped to 0) over steps u-2, u-1, u
+        let mut want = vec![0.0f32; u + 1];
+        want[u - 2] = 0.4;
+        want[u - 1] = 0.4;
+        want[u] = 0.2;
+        for (got, want) in c.iter().zip(&want) {
+            assert!((got - want).abs() < 1e-6, "{c:?}");
+        }
+    }
+    assert!(stopped > 3);
+    assert_ne!(o.costs, b.costs, "the Oracle must differ from Sparse");
+    // under label noise it still sums to the (noisy) label
+    let noisy = synthetic(3, 30, 3);
+    assert_sums_to_label(&noisy, &run(CostMethod::Oracle, &noisy).costs, 1e-6);
+}
+
+#[test]
+fn oracle_refuses_unknown_ground_truth() {
+    let mut b = synthetic(3, 30, 0);
+    b.gt_margin.fill(f32::NAN);
+    let err = dense_costs(CostMethod::Oracle, &b, &cfg(), &mut |_, _, _| {}).unwrap_err();
+    assert!(matches!(err, CostError::NoGroundTruth { .. }), "{err}");
+    assert!(err.to_string().contains("gt_margin"), "{err}");
 }
 
 #[test]

@@ -119,6 +119,7 @@ pub fn synthetic_batch(
             b.terminated.push(stopped && crash);
             b.truncated.push(last && stop.is_none() && keep == ep_len);
             b.gt_unsafe.push(stopped);
+            b.gt_margin.push(if stopped { -0.5 } else { 1.5 });
             b.step.push(t as u32);
         }
         b.episode_starts.push(b.len());
@@ -138,17 +139,11 @@ pub fn synthetic_batch(
 /// the numerator of the benchmark's MB/s.
 pub fn in_memory_bytes(batch: &TrajectoryBatch) -> usize {
     use std::mem::size_of;
-    let f = size_of::<f32>();
-    f * (batch.observations.len()
-        + batch.next_observations.len()
-        + batch.actions.len()
-        + batch.rewards.len()
-        + batch.costs.len())
-        + batch.terminated.len()
-        + batch.truncated.len()
-        + batch.stopped.len()
-        + batch.gt_unsafe.len()
-        + size_of::<u32>() * batch.step.len()
+    batch
+        .columns()
+        .iter()
+        .map(|(spec, c)| c.len() * spec.ty.size())
+        .sum::<usize>()
         + size_of::<usize>() * batch.episode_starts.len()
         + batch
             .episodes

@@ -27,10 +27,11 @@ pub enum DataError {
         reason: String,
     },
 
-    #[error("{}: unsupported format_version {found} (this build reads version {supported})", path.display())]
+    #[error("{}: unsupported format_version {found} (this build reads versions {oldest} to {supported})", path.display())]
     UnsupportedVersion {
         path: PathBuf,
         found: u64,
+        oldest: u32,
         supported: u32,
     },
 

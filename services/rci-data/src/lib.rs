@@ -24,6 +24,7 @@
 //! | `truncated` | bool | the time limit ended the episode here |
 //! | `stopped` | bool | the labeler stopped the episode here (terminal for the cost, not the reward) |
 //! | `gt_unsafe` | bool | simulator ground truth: unsafe step (labeler, diagnostics, Oracle only) |
+//! | `gt_margin` | float32 | simulator ground truth: signed distance to the unsafe set in radii (+inf: nothing in range; NaN: unknown; format 2) |
 //! | `episode_label` | float32 | episodic stop label C(tau): 1 if the episode was stopped, else 0 |
 //! | `raw_len` | uint32 | length of the raw rollout before the labeler cut it |
 //! | `true_first_unsafe` | uint32, nullable | first ground-truth unsafe step of the raw rollout; null if none |

@@ -6,7 +6,9 @@ use rci_core::{StopLabeler, TrajectoryBatch};
 use serde::{Deserialize, Serialize};
 
 /// The on-disk format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest version readers accept (version 1 has no `gt_margin`: it reads as unknown).
+pub const OLDEST_READABLE_VERSION: u32 = 1;
 
 /// Parquet key-value metadata key holding the JSON of [`DatasetMeta`].
 pub const META_KEY: &str = "rci.dataset";

@@ -15,10 +15,11 @@ use parquet::arrow::arrow_reader::{
     ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
 };
 use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
-use rci_core::{DatasetStats, EpisodeMeta, TrajectoryBatch};
+use rci_core::columns::ColumnMut;
+use rci_core::{DatasetStats, EpisodeMeta, TrajectoryBatch, Width};
 
 use crate::error::DataError;
-use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, STATS_KEY};
+use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, OLDEST_READABLE_VERSION, STATS_KEY};
 use crate::posfile::PosFile;
 use crate::schema;
 use crate::write::worker_count;
@@ -160,6 +161,12 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
         path: path.to_path_buf(),
         source,
     })?;
+    // an older file is now a batch of the current shape (its missing columns unknown), so
+    // writing it back writes the current version
+    let meta = DatasetMeta {
+        format_version: FORMAT_VERSION,
+        ..meta
+    };
     Ok((batch, meta))
 }
 
@@ -254,10 +261,11 @@ fn dataset_meta(path: &Path, pq_meta: &ParquetMetaData) -> Result<DatasetMeta, D
         .get("format_version")
         .and_then(serde_json::Value::as_u64)
         .ok_or_else(|| bad("no unsigned integer `format_version`".to_string()))?;
-    if version != u64::from(FORMAT_VERSION) {
+    if !(u64::from(OLDEST_READABLE_VERSION)..=u64::from(FORMAT_VERSION)).contains(&version) {
         return Err(DataError::UnsupportedVersion {
             path: path.to_path_buf(),
             found: version,
+            oldest: OLDEST_READABLE_VERSION,
             supported: FORMAT_VERSION,
         });
     }
@@ -268,6 +276,8 @@ fn dataset_meta(path: &Path, pq_meta: &ParquetMetaData) -> Result<DatasetMeta, D
 struct Layout {
     /// Root indices of every column read (projection).
     indices: Vec<usize>,
+    /// Scalar batch columns the file predates (read as unknown).
+    absent: Vec<&'static str>,
     obs: Vec<String>,
     next_obs: Vec<String>,
     act: Vec<String>,
@@ -296,13 +306,17 @@ impl Layout {
                 indices.push(idx);
                 Ok(())
             };
-        for (column, t, _) in schema::scalar_columns() {
-            if column == schema::POLICY {
-                find(column, &is_string, &|| {
+        let mut absent = Vec::new();
+        for c in schema::scalar_columns() {
+            if meta.format_version < c.since {
+                absent.push(c.name);
+            } else if c.name == schema::POLICY {
+                find(c.name, &is_string, &|| {
                     "Utf8 or Dictionary(_, Utf8)".to_string()
                 })?;
             } else {
-                find(column, &|found| found == &t, &|| t.to_string())?;
+                let t = c.data_type;
+                find(c.name, &|found| found == &t, &|| t.to_string())?;
             }
         }
         let layout_of = |prefix: &str, dim: usize| schema::vector_columns(prefix, dim);
@@ -329,6 +343,7 @@ impl Layout {
         }
         Ok(Self {
             indices,
+            absent,
             obs,
             next_obs,
             act,
@@ -354,13 +369,8 @@ struct Vectors<'a> {
 /// The scalar columns of one thread's rows; `policy` indexes `policy_names`.
 #[derive(Default)]
 struct Part {
-    rewards: Vec<f32>,
-    costs: Vec<f32>,
-    step: Vec<u32>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
-    stopped: Vec<bool>,
-    gt_unsafe: Vec<bool>,
+    /// The scalar batch columns of these rows (the vector columns stay empty).
+    steps: TrajectoryBatch,
     ids: Vec<u64>,
     label: Vec<f32>,
     raw_len: Vec<u32>,
@@ -449,9 +459,6 @@ fn read_part(
     let reader = builder.build().map_err(|e| corrupt(&e))?;
     let (od, ad) = (layout.obs.len(), layout.act.len());
     let mut p = Part {
-        rewards: Vec::with_capacity(rows),
-        costs: Vec::with_capacity(rows),
-        step: Vec::with_capacity(rows),
         ids: Vec::with_capacity(rows),
         label: Vec::with_capacity(rows),
         raw_len: Vec::with_capacity(rows),
@@ -495,24 +502,33 @@ fn read_part(
             |name| required(path, &rb, name, row).map(|a| a.as_primitive::<Float32Type>().values());
         let u32s =
             |name| required(path, &rb, name, row).map(|a| a.as_primitive::<UInt32Type>().values());
-        p.rewards.extend_from_slice(f32s(schema::REWARD)?);
-        p.costs.extend_from_slice(f32s(schema::COST)?);
+        for (spec, column) in p.steps.columns_mut() {
+            if spec.width != Width::One {
+                continue;
+            }
+            let name = schema::file_name(spec);
+            if layout.absent.contains(&name) {
+                match column {
+                    ColumnMut::F32(v) => v.extend(std::iter::repeat_n(f32::NAN, m)),
+                    _ => unreachable!("only float columns may be absent"),
+                }
+                continue;
+            }
+            match column {
+                ColumnMut::F32(v) => v.extend_from_slice(f32s(name)?),
+                ColumnMut::U32(v) => v.extend_from_slice(u32s(name)?),
+                ColumnMut::Bool(v) => {
+                    v.extend(required(path, &rb, name, row)?.as_boolean().values().iter())
+                }
+            }
+        }
         p.label.extend_from_slice(f32s(schema::EPISODE_LABEL)?);
-        p.step.extend_from_slice(u32s(schema::STEP)?);
         p.raw_len.extend_from_slice(u32s(schema::RAW_LEN)?);
         p.ids.extend_from_slice(
             required(path, &rb, schema::EPISODE_ID, row)?
                 .as_primitive::<UInt64Type>()
                 .values(),
         );
-        for (name, dst) in [
-            (schema::TERMINATED, &mut p.terminated),
-            (schema::TRUNCATED, &mut p.truncated),
-            (schema::STOPPED, &mut p.stopped),
-            (schema::GT_UNSAFE, &mut p.gt_unsafe),
-        ] {
-            dst.extend(required(path, &rb, name, row)?.as_boolean().values().iter());
-        }
         for (name, dst) in [
             (schema::TRUE_FIRST_UNSAFE, &mut p.tfu),
             (schema::STOP_INDEX, &mut p.stop),
@@ -584,13 +600,11 @@ fn assemble(
             })
             .collect();
         policy.extend(p.policy.iter().map(|&k| remap[k as usize]));
-        b.rewards.extend(p.rewards);
-        b.costs.extend(p.costs);
-        b.step.extend(p.step);
-        b.terminated.extend(p.terminated);
-        b.truncated.extend(p.truncated);
-        b.stopped.extend(p.stopped);
-        b.gt_unsafe.extend(p.gt_unsafe);
+        for ((spec, mut dst), (_, src)) in b.columns_mut().into_iter().zip(p.steps.columns()) {
+            if spec.width == Width::One {
+                dst.extend_from(src).expect("same struct, same types");
+            }
+        }
         ids.extend(p.ids);
         label.extend(p.label);
         raw_len.extend(p.raw_len);

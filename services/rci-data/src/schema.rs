@@ -1,6 +1,12 @@
 //! Column names and the Arrow schema of a dataset file (see the crate docs and SCHEMA.md).
+//!
+//! The per-step columns come from rci-core's [`STEP_COLUMNS`] table: scalar columns keep
+//! the table's order and name (singular for `reward` and `cost`, as the file has always
+//! spelled them), vector columns become one float column per component. The per-episode
+//! columns are repeated on every row of their episode.
 
 use arrow_schema::{DataType, Field, Schema};
+use rci_core::{ColumnSpec, ColumnType, STEP_COLUMNS, Width};
 
 pub const EPISODE_ID: &str = "episode_id";
 pub const STEP: &str = "step";
@@ -11,6 +17,7 @@ pub const TERMINATED: &str = "terminated";
 pub const TRUNCATED: &str = "truncated";
 pub const STOPPED: &str = "stopped";
 pub const GT_UNSAFE: &str = "gt_unsafe";
+pub const GT_MARGIN: &str = "gt_margin";
 pub const EPISODE_LABEL: &str = "episode_label";
 pub const RAW_LEN: &str = "raw_len";
 pub const TRUE_FIRST_UNSAFE: &str = "true_first_unsafe";
@@ -23,24 +30,83 @@ pub const NEXT_OBS_PREFIX: &str = "next_obs_";
 /// Prefix of the action columns `act_0 .. act_{act_dim-1}`.
 pub const ACT_PREFIX: &str = "act_";
 
-/// The scalar columns in file order, with their Arrow type and nullability; the vector
-/// columns follow them.
-pub fn scalar_columns() -> [(&'static str, DataType, bool); 13] {
-    [
-        (EPISODE_ID, DataType::UInt64, false),
-        (STEP, DataType::UInt32, false),
-        (POLICY, policy_type(), false),
-        (REWARD, DataType::Float32, false),
-        (COST, DataType::Float32, false),
-        (TERMINATED, DataType::Boolean, false),
-        (TRUNCATED, DataType::Boolean, false),
-        (STOPPED, DataType::Boolean, false),
-        (GT_UNSAFE, DataType::Boolean, false),
-        (EPISODE_LABEL, DataType::Float32, false),
-        (RAW_LEN, DataType::UInt32, false),
-        (TRUE_FIRST_UNSAFE, DataType::UInt32, true),
-        (STOP_INDEX, DataType::UInt32, true),
-    ]
+/// One scalar column of the file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FileColumn {
+    pub name: &'static str,
+    pub data_type: DataType,
+    pub nullable: bool,
+    /// The batch column it stores, or `None` for the per-episode columns.
+    pub step_column: Option<&'static ColumnSpec>,
+    /// The first format version that has it; a reader fills it in as unknown (NaN) in
+    /// older files.
+    pub since: u32,
+}
+
+/// The file's name of a scalar batch column.
+pub fn file_name(spec: &ColumnSpec) -> &'static str {
+    match spec.name {
+        "rewards" => REWARD,
+        "costs" => COST,
+        other => other,
+    }
+}
+
+/// The column prefix of a vector batch column (`None` for a scalar one).
+pub fn vector_prefix(spec: &ColumnSpec) -> Option<&'static str> {
+    match (spec.width, spec.name) {
+        (Width::One, _) => None,
+        (_, "observations") => Some(OBS_PREFIX),
+        (_, "next_observations") => Some(NEXT_OBS_PREFIX),
+        (_, "actions") => Some(ACT_PREFIX),
+        (_, other) => panic!("vector column `{other}` has no file prefix"),
+    }
+}
+
+fn arrow_type(t: ColumnType) -> DataType {
+    match t {
+        ColumnType::F32 => DataType::Float32,
+        ColumnType::Bool => DataType::Boolean,
+        ColumnType::U32 => DataType::UInt32,
+    }
+}
+
+/// The scalar columns in file order: `episode_id`, `step`, `policy`, the other scalar batch
+/// columns in table order, then the per-episode facts; the vector columns follow them.
+pub fn scalar_columns() -> Vec<FileColumn> {
+    let episode = |name, data_type, nullable| FileColumn {
+        name,
+        data_type,
+        nullable,
+        step_column: None,
+        since: 1,
+    };
+    let step = |spec: &'static ColumnSpec| FileColumn {
+        name: file_name(spec),
+        data_type: arrow_type(spec.ty),
+        nullable: false,
+        step_column: Some(spec),
+        since: if spec.name == "gt_margin" { 2 } else { 1 },
+    };
+    let scalars = || STEP_COLUMNS.iter().filter(|s| s.width == Width::One);
+    let mut out = vec![episode(EPISODE_ID, DataType::UInt64, false)];
+    out.extend(scalars().filter(|s| s.name == STEP).map(step));
+    out.push(episode(POLICY, policy_type(), false));
+    out.extend(scalars().filter(|s| s.name != STEP).map(step));
+    out.extend([
+        episode(EPISODE_LABEL, DataType::Float32, false),
+        episode(RAW_LEN, DataType::UInt32, false),
+        episode(TRUE_FIRST_UNSAFE, DataType::UInt32, true),
+        episode(STOP_INDEX, DataType::UInt32, true),
+    ]);
+    out
+}
+
+/// The vector batch columns and their prefixes, in table order.
+pub fn vector_columns_of_table() -> impl Iterator<Item = (&'static ColumnSpec, &'static str)> {
+    STEP_COLUMNS
+        .iter()
+        .filter_map(|s| vector_prefix(s).map(|p| (s, p)))
 }
 
 /// Names of one vector's columns: `{prefix}0 .. {prefix}{dim-1}`.
@@ -55,10 +121,13 @@ pub fn policy_type() -> DataType {
 
 /// Every column name in file order.
 pub fn column_names(obs_dim: usize, act_dim: usize) -> Vec<String> {
-    let mut names: Vec<String> = scalar_columns().iter().map(|c| c.0.to_string()).collect();
-    names.extend(vector_columns(OBS_PREFIX, obs_dim));
-    names.extend(vector_columns(NEXT_OBS_PREFIX, obs_dim));
-    names.extend(vector_columns(ACT_PREFIX, act_dim));
+    let mut names: Vec<String> = scalar_columns()
+        .iter()
+        .map(|c| c.name.to_string())
+        .collect();
+    for (spec, prefix) in vector_columns_of_table() {
+        names.extend(vector_columns(prefix, spec.width.of(obs_dim, act_dim)));
+    }
     names
 }
 
@@ -66,18 +135,52 @@ pub fn column_names(obs_dim: usize, act_dim: usize) -> Vec<String> {
 pub fn arrow_schema(obs_dim: usize, act_dim: usize) -> Schema {
     let mut fields: Vec<Field> = scalar_columns()
         .into_iter()
-        .map(|(name, t, nullable)| Field::new(name, t, nullable))
+        .map(|c| Field::new(c.name, c.data_type, c.nullable))
         .collect();
-    for (prefix, dim) in [
-        (OBS_PREFIX, obs_dim),
-        (NEXT_OBS_PREFIX, obs_dim),
-        (ACT_PREFIX, act_dim),
-    ] {
+    for (spec, prefix) in vector_columns_of_table() {
         fields.extend(
-            vector_columns(prefix, dim)
+            vector_columns(prefix, spec.width.of(obs_dim, act_dim))
                 .into_iter()
                 .map(|n| Field::new(n, DataType::Float32, false)),
         );
     }
     Schema::new(fields)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every batch column is stored, scalar or vector, exactly once.
+    #[test]
+    fn every_step_column_is_in_the_file() {
+        let scalars: Vec<&str> = scalar_columns()
+            .iter()
+            .filter_map(|c| c.step_column.map(|s| s.name))
+            .collect();
+        let vectors: Vec<&str> = vector_columns_of_table().map(|(s, _)| s.name).collect();
+        for spec in STEP_COLUMNS {
+            let n = scalars
+                .iter()
+                .chain(&vectors)
+                .filter(|&&n| n == spec.name)
+                .count();
+            assert_eq!(n, 1, "{}", spec.name);
+        }
+        assert_eq!(
+            column_names(1, 1)[..10],
+            [
+                "episode_id",
+                "step",
+                "policy",
+                "reward",
+                "cost",
+                "terminated",
+                "truncated",
+                "stopped",
+                "gt_unsafe",
+                "gt_margin"
+            ]
+        );
+    }
 }

@@ -1,5 +1,6 @@
 //! Atomic dataset writer.
 
+use std::collections::HashMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -18,7 +19,7 @@ use parquet::basic::Compression;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
-use rci_core::{DatasetStats, TrajectoryBatch};
+use rci_core::{ColumnRef, ColumnSpec, DatasetStats, TrajectoryBatch};
 
 use crate::error::DataError;
 use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, STATS_KEY};
@@ -448,28 +449,51 @@ fn columns(
         let nulls = (nulls.null_count() > 0).then_some(nulls);
         Arc::new(UInt32Array::new(ScalarBuffer::from(values), nulls))
     };
-    let policy = DictionaryArray::new(Int32Array::from(policy), policies.values.clone());
-    // same order as schema::scalar_columns, then the vectors
-    let mut columns: Vec<ArrayRef> = vec![
-        Arc::new(UInt64Array::from(episode_id)),
-        Arc::new(UInt32Array::from(batch.step[start..end].to_vec())),
-        Arc::new(policy),
-        floats(batch.rewards[start..end].to_vec()),
-        floats(batch.costs[start..end].to_vec()),
-        bools(&batch.terminated[start..end]),
-        bools(&batch.truncated[start..end]),
-        bools(&batch.stopped[start..end]),
-        bools(&batch.gt_unsafe[start..end]),
-        floats(label),
-        Arc::new(UInt32Array::from(raw_len)),
-        nullable(tfu, tfu_valid),
-        nullable(stop, stop_valid),
-    ];
-    columns.extend(transpose(&batch.observations[start * od..end * od], od));
-    columns.extend(transpose(
-        &batch.next_observations[start * od..end * od],
-        od,
-    ));
-    columns.extend(transpose(&batch.actions[start * ad..end * ad], ad));
+    let mut per_episode: HashMap<&str, ArrayRef> = HashMap::from([
+        (
+            schema::EPISODE_ID,
+            Arc::new(UInt64Array::from(episode_id)) as ArrayRef,
+        ),
+        (
+            schema::POLICY,
+            Arc::new(DictionaryArray::new(
+                Int32Array::from(policy),
+                policies.values.clone(),
+            )),
+        ),
+        (schema::EPISODE_LABEL, floats(label)),
+        (schema::RAW_LEN, Arc::new(UInt32Array::from(raw_len))),
+        (schema::TRUE_FIRST_UNSAFE, nullable(tfu, tfu_valid)),
+        (schema::STOP_INDEX, nullable(stop, stop_valid)),
+    ]);
+    let step_columns = batch.columns();
+    let rows_of = |spec: &ColumnSpec| {
+        let (_, c) = step_columns
+            .iter()
+            .find(|(s, _)| s.name == spec.name)
+            .expect("the file's columns are the table's");
+        let w = spec.width.of(od, ad);
+        c.slice(start * w..end * w)
+    };
+    // in schema order: the scalar columns, then each vector as one column per component
+    let mut columns: Vec<ArrayRef> = schema::scalar_columns()
+        .into_iter()
+        .map(|c| match c.step_column {
+            Some(spec) => match rows_of(spec) {
+                ColumnRef::F32(v) => floats(v.to_vec()),
+                ColumnRef::U32(v) => Arc::new(UInt32Array::from(v.to_vec())) as ArrayRef,
+                ColumnRef::Bool(v) => bools(v),
+            },
+            None => per_episode
+                .remove(c.name)
+                .expect("every per-episode column is built above"),
+        })
+        .collect();
+    for (spec, _) in schema::vector_columns_of_table() {
+        let ColumnRef::F32(values) = rows_of(spec) else {
+            unreachable!("vector columns are float")
+        };
+        columns.extend(transpose(values, spec.width.of(od, ad)));
+    }
     columns
 }

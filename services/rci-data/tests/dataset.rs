@@ -12,8 +12,8 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use rci_core::{DatasetStats, RawEpisode, StopLabeler, TrajectoryBatch};
 use rci_data::{
-    DataError, DatasetMeta, PolicyWeight, WriteOptions, read_dataset, read_meta, synthetic_batch,
-    write_dataset, write_dataset_with,
+    DataError, DatasetMeta, FORMAT_VERSION, PolicyWeight, WriteOptions, read_dataset, read_meta,
+    synthetic_batch, write_dataset, write_dataset_with,
 };
 use serde_json::json;
 
@@ -28,6 +28,10 @@ fn raw(len: usize, unsafe_at: Option<usize>, seed: f32) -> RawEpisode {
         r.terminated.push(unsafe_at == Some(t));
         r.truncated.push(t + 1 == len && unsafe_at.is_none());
         r.gt_unsafe.push(unsafe_at.is_some_and(|u| t >= u));
+        r.gt_margin.push(match unsafe_at {
+            Some(u) => (u as f32 - t as f32) * 0.5 - 0.25,
+            None => f32::INFINITY,
+        });
     }
     r
 }
@@ -408,7 +412,7 @@ fn unsupported_format_version() {
             if k.key == "rci.dataset" {
                 let mut v: serde_json::Value =
                     serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
-                v["format_version"] = json!(2);
+                v["format_version"] = json!(FORMAT_VERSION + 1);
                 v["some_new_field"] = json!(true);
                 KeyValue::new(k.key, v.to_string())
             } else {
@@ -426,18 +430,65 @@ fn unsupported_format_version() {
             matches!(
                 e,
                 DataError::UnsupportedVersion {
-                    found: 2,
-                    supported: 1,
+                    found,
+                    supported: FORMAT_VERSION,
                     ..
-                }
+                } if found == u64::from(FORMAT_VERSION) + 1
             ),
             "{e}"
         );
         assert!(
-            e.to_string().contains("unsupported format_version 2"),
+            e.to_string().contains(&format!(
+                "unsupported format_version {}",
+                FORMAT_VERSION + 1
+            )),
             "{e}"
         );
     }
+}
+
+/// A format-1 file (before `gt_margin`) still reads: its margins are unknown (NaN), every
+/// other column is as written, and the meta comes back as the current version.
+#[test]
+fn format_1_reads_with_unknown_margins() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, b, _) = written(dir.path());
+    let (batches, kv) = read_raw(&path);
+    let kv = kv
+        .into_iter()
+        .map(|k| {
+            if k.key == "rci.dataset" {
+                let mut v: serde_json::Value =
+                    serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
+                v["format_version"] = json!(1);
+                KeyValue::new(k.key, v.to_string())
+            } else {
+                k
+            }
+        })
+        .collect();
+    let old: Vec<RecordBatch> = batches
+        .iter()
+        .map(|rb| {
+            let keep: Vec<usize> = (0..rb.num_columns())
+                .filter(|&i| rb.schema().field(i).name() != "gt_margin")
+                .collect();
+            rb.project(&keep).unwrap()
+        })
+        .collect();
+    let v1 = dir.path().join("v1.parquet");
+    write_raw(&v1, &old, kv);
+    let (got, meta) = read_dataset(&v1).unwrap();
+    assert_eq!(meta.format_version, FORMAT_VERSION);
+    assert!(got.gt_margin.iter().all(|m| m.is_nan()));
+    assert_eq!(got.gt_unsafe, b.gt_unsafe);
+    assert_eq!(got.observations, b.observations);
+    // a current-version file without the column is an error that names it
+    let bad = dir.path().join("v2-missing.parquet");
+    let (_, kv) = read_raw(&path);
+    write_raw(&bad, &old, kv);
+    let e = read_dataset(&bad).unwrap_err();
+    assert!(e.to_string().contains("gt_margin"), "{e}");
 }
 
 #[test]

@@ -38,6 +38,9 @@ pub trait Env: Send {
     fn act_dim(&self) -> usize;
     /// Episode length limit in policy steps.
     fn max_steps(&self) -> usize;
+    /// The unsafe criterion's radius in [`StepInfo::hazard_margin`]'s units, so that
+    /// `hazard_margin / unsafe_radius()` reads alike on every env (datasets store that).
+    fn unsafe_radius(&self) -> f32;
     /// Start a new episode from `seed` and write the first observation into `obs`.
     fn reset(&mut self, seed: u64, obs: &mut [f32]);
     /// Apply `action`, advance one policy step and write the next observation into `obs`.
@@ -131,6 +134,9 @@ impl Env for Box<dyn Env> {
     }
     fn max_steps(&self) -> usize {
         (**self).max_steps()
+    }
+    fn unsafe_radius(&self) -> f32 {
+        (**self).unsafe_radius()
     }
     fn reset(&mut self, seed: u64, obs: &mut [f32]) {
         (**self).reset(seed, obs)

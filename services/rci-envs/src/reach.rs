@@ -148,6 +148,10 @@ impl Env for ReachEnv {
         self.cfg.max_steps
     }
 
+    fn unsafe_radius(&self) -> f32 {
+        self.cfg.hazard_radius as f32
+    }
+
     fn reset(&mut self, seed: u64, obs: &mut [f32]) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let r = self.cfg.target_range;

@@ -43,6 +43,11 @@ impl<E: Env> VecEnv<E> {
         self.act_dim
     }
 
+    /// [`Env::unsafe_radius`] of the first env (all envs of a `VecEnv` share one config).
+    pub fn unsafe_radius(&self) -> f32 {
+        self.envs[0].unsafe_radius()
+    }
+
     /// All current observations, `len() * obs_dim()`.
     pub fn observations(&self) -> &[f32] {
         &self.obs

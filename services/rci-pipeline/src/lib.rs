@@ -120,8 +120,7 @@ pub struct MethodResult {
     /// RCI only: each seed's fit (early stopping, held-out calibration) and redistribution.
     pub rci: Vec<rci_costs::RciDiagnostics>,
     /// Set when this method's costs equal another's bit for bit, so its runs were not
-    /// repeated (Oracle equals Sparse under exact labels: a truncated trajectory's only
-    /// ground-truth unsafe step is t*).
+    /// repeated (e.g. Oracle equals Sparse on a dataset where every stop comes at once).
     pub same_as: Option<CostMethod>,
     pub runs: Vec<SeedRun>,
 }

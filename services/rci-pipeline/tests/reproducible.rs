@@ -74,13 +74,15 @@ fn same_seed_same_numbers_and_invariants_hold() {
         "{}",
         rci.costs.max_label_error
     );
-    // Exact labels: Oracle's costs are Sparse's, so its runs are shared, not repeated.
+    // The Oracle spreads the label over the ground-truth approach: its own costs, not
+    // Sparse's, and return-equivalent like them.
     let oracle = a
         .methods
         .iter()
         .find(|m| m.method == CostMethod::Oracle)
         .unwrap();
-    assert_eq!(oracle.same_as, Some(CostMethod::Sparse));
+    assert_eq!(oracle.same_as, None);
+    assert!(oracle.costs.max_label_error < 1e-5);
     assert!(a.example.is_some() && a.blame.is_some());
     // Under the literal rule the return-equivalent methods share one budget. (Whether the
     // multiplier then rises is the learner's to test, `rci-bcql/tests/bcql.rs`: 40 updates
@@ -91,6 +93,7 @@ fn same_seed_same_numbers_and_invariants_hold() {
     };
     assert_eq!(d_of(CostMethod::Sparse), d_of(CostMethod::Rci));
     assert_eq!(d_of(CostMethod::Sparse), d_of(CostMethod::Uniform));
+    assert_eq!(d_of(CostMethod::Sparse), d_of(CostMethod::Oracle));
     for m in a.methods.iter().filter(|m| m.method.uses_costs()) {
         assert_eq!(m.budgets.len(), 2, "{}", m.method);
         for run in &m.runs {

@@ -1,7 +1,8 @@
 //! [`TrajectoryBatch`] <-> [`TrajectoryChunk`]: whole episodes per chunk, bounded in rows and
 //! bytes, so no message grows with the dataset.
 
-use rci_core::{BatchError, EpisodeMeta, TrajectoryBatch};
+use rci_core::columns::{Check, ColumnMut};
+use rci_core::{BatchError, ColumnRef, ColumnSpec, EpisodeMeta, STEP_COLUMNS, TrajectoryBatch};
 
 use crate::v1;
 
@@ -29,9 +30,59 @@ impl ChunkError {
     }
 }
 
-/// Payload bytes of one row of a batch with these dimensions.
+/// Payload bytes of one row of a batch with these dimensions (the chunk's columns).
 pub fn row_bytes(obs_dim: usize, act_dim: usize) -> usize {
-    (2 * obs_dim + act_dim + 2) * 4 + 4
+    chunk_specs()
+        .map(|s| s.width.of(obs_dim, act_dim) * s.ty.size())
+        .sum()
+}
+
+/// The per-row fields of a chunk, named as [`STEP_COLUMNS`] names them: every column but
+/// `step`, which travels as `episode_lengths`. The one hand-written list of this format;
+/// `chunk_fields_follow_the_column_table` checks it against the table.
+fn chunk_columns(c: &v1::TrajectoryChunk) -> [(&'static str, ColumnRef<'_>); 10] {
+    [
+        ("observations", ColumnRef::F32(&c.observations)),
+        ("next_observations", ColumnRef::F32(&c.next_observations)),
+        ("actions", ColumnRef::F32(&c.actions)),
+        ("rewards", ColumnRef::F32(&c.rewards)),
+        ("costs", ColumnRef::F32(&c.costs)),
+        ("terminated", ColumnRef::Bool(&c.terminated)),
+        ("truncated", ColumnRef::Bool(&c.truncated)),
+        ("stopped", ColumnRef::Bool(&c.stopped)),
+        ("gt_unsafe", ColumnRef::Bool(&c.gt_unsafe)),
+        ("gt_margin", ColumnRef::F32(&c.gt_margin)),
+    ]
+}
+
+fn chunk_columns_mut(c: &mut v1::TrajectoryChunk) -> [(&'static str, ColumnMut<'_>); 10] {
+    [
+        ("observations", ColumnMut::F32(&mut c.observations)),
+        (
+            "next_observations",
+            ColumnMut::F32(&mut c.next_observations),
+        ),
+        ("actions", ColumnMut::F32(&mut c.actions)),
+        ("rewards", ColumnMut::F32(&mut c.rewards)),
+        ("costs", ColumnMut::F32(&mut c.costs)),
+        ("terminated", ColumnMut::Bool(&mut c.terminated)),
+        ("truncated", ColumnMut::Bool(&mut c.truncated)),
+        ("stopped", ColumnMut::Bool(&mut c.stopped)),
+        ("gt_unsafe", ColumnMut::Bool(&mut c.gt_unsafe)),
+        ("gt_margin", ColumnMut::F32(&mut c.gt_margin)),
+    ]
+}
+
+/// The table's specs of the chunk's columns (all but `step`).
+fn chunk_specs() -> impl Iterator<Item = &'static ColumnSpec> {
+    STEP_COLUMNS.iter().filter(|s| s.name != "step")
+}
+
+fn spec(name: &str) -> &'static ColumnSpec {
+    STEP_COLUMNS
+        .iter()
+        .find(|s| s.name == name)
+        .expect("chunk columns are table columns (tested)")
 }
 
 /// Split `batch` into chunks of whole episodes, each within [`MAX_CHUNK_ROWS`] and
@@ -57,23 +108,26 @@ pub fn batch_to_chunks(batch: &TrajectoryBatch) -> Vec<v1::TrajectoryChunk> {
 fn chunk_of(b: &TrajectoryBatch, eps: std::ops::Range<usize>) -> v1::TrajectoryChunk {
     let rows = b.episode_starts[eps.start]..b.episode_starts[eps.end];
     let (s, a) = (b.obs_dim, b.act_dim);
-    v1::TrajectoryChunk {
+    let mut chunk = v1::TrajectoryChunk {
         obs_dim: s as u32,
         act_dim: a as u32,
         episodes: b.episodes[eps.clone()].iter().map(meta_to_wire).collect(),
         episode_lengths: eps
             .map(|i| (b.episode_starts[i + 1] - b.episode_starts[i]) as u32)
             .collect(),
-        observations: b.observations[rows.start * s..rows.end * s].to_vec(),
-        next_observations: b.next_observations[rows.start * s..rows.end * s].to_vec(),
-        actions: b.actions[rows.start * a..rows.end * a].to_vec(),
-        rewards: b.rewards[rows.clone()].to_vec(),
-        costs: b.costs[rows.clone()].to_vec(),
-        terminated: b.terminated[rows.clone()].to_vec(),
-        truncated: b.truncated[rows.clone()].to_vec(),
-        stopped: b.stopped[rows.clone()].to_vec(),
-        gt_unsafe: b.gt_unsafe[rows].to_vec(),
+        ..Default::default()
+    };
+    let columns = b.columns();
+    for (name, mut dst) in chunk_columns_mut(&mut chunk) {
+        let (spec, src) = columns
+            .iter()
+            .find(|(spec, _)| spec.name == name)
+            .expect("chunk columns are table columns (tested)");
+        let w = spec.width.of(s, a);
+        dst.extend_from(src.slice(rows.start * w..rows.end * w))
+            .expect("same element type (tested)");
     }
+    chunk
 }
 
 pub fn meta_to_wire(m: &EpisodeMeta) -> v1::EpisodeMeta {
@@ -149,49 +203,47 @@ impl Assembler {
             ));
         }
         let n: usize = c.episode_lengths.iter().map(|&l| l as usize).sum();
-        for (name, got, want) in [
-            ("observations", c.observations.len(), n * s),
-            ("next_observations", c.next_observations.len(), n * s),
-            ("actions", c.actions.len(), n * a),
-            ("rewards", c.rewards.len(), n),
-            ("costs", c.costs.len(), n),
-            ("terminated", c.terminated.len(), n),
-            ("truncated", c.truncated.len(), n),
-            ("stopped", c.stopped.len(), n),
-            ("gt_unsafe", c.gt_unsafe.len(), n),
-        ] {
+        let unknown = vec![f32::NAN; n];
+        for (name, col) in chunk_columns(&c) {
+            let spec = spec(name);
+            let want = n * spec.width.of(s, a);
+            let got = col.len();
+            // an optional ground-truth column may be left out whole (unknown)
+            if got == 0 && spec.check == Check::Any && want > 0 {
+                continue;
+            }
             if got != want {
                 return Err(ChunkError::field(
                     f(name),
                     format!("has {got} values, expected {want}"),
                 ));
             }
-        }
-        for (name, v) in [
-            ("observations", &c.observations),
-            ("next_observations", &c.next_observations),
-            ("actions", &c.actions),
-            ("rewards", &c.rewards),
-            ("costs", &c.costs),
-        ] {
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            if let (ColumnRef::F32(v), Check::Finite) = (col, spec.check)
+                && let Some(i) = v.iter().position(|x| !x.is_finite())
+            {
                 return Err(ChunkError::field(
                     f(name),
                     format!("non-finite value at index {i}"),
                 ));
             }
         }
-        batch.observations.extend_from_slice(&c.observations);
-        batch
-            .next_observations
-            .extend_from_slice(&c.next_observations);
-        batch.actions.extend_from_slice(&c.actions);
-        batch.rewards.extend_from_slice(&c.rewards);
-        batch.costs.extend_from_slice(&c.costs);
-        batch.terminated.extend_from_slice(&c.terminated);
-        batch.truncated.extend_from_slice(&c.truncated);
-        batch.stopped.extend_from_slice(&c.stopped);
-        batch.gt_unsafe.extend_from_slice(&c.gt_unsafe);
+        let chunk_cols = chunk_columns(&c);
+        for (spec, mut dst) in batch.columns_mut() {
+            if spec.name == "step" {
+                continue;
+            }
+            let (_, src) = chunk_cols
+                .iter()
+                .find(|(name, _)| *name == spec.name)
+                .expect("every column but step travels (tested)");
+            let src = match src {
+                ColumnRef::F32(v) if v.is_empty() && spec.check == Check::Any => {
+                    ColumnRef::F32(&unknown)
+                }
+                other => *other,
+            };
+            dst.extend_from(src).expect("same element type (tested)");
+        }
         for (m, &l) in c.episodes.iter().zip(&c.episode_lengths) {
             batch.step.extend(0..l);
             let end = batch.episode_starts.last().copied().unwrap_or(0) + l as usize;
@@ -249,6 +301,7 @@ mod tests {
                 r.terminated.push(false);
                 r.truncated.push(t + 1 == len);
                 r.gt_unsafe.push(t == 3);
+                r.gt_margin.push(3.0 - t as f32);
             }
             let l = StopLabeler::new(1).label(&r.gt_unsafe, id as u64);
             b.push_labeled(&r, &l, id as u64 * 7, "random").unwrap();
@@ -321,5 +374,31 @@ mod tests {
             }
         }
         assert!(chunks_to_batch([]).is_err());
+    }
+
+    #[test]
+    fn chunk_fields_follow_the_column_table() {
+        let c = v1::TrajectoryChunk::default();
+        let names: Vec<&str> = chunk_columns(&c).iter().map(|x| x.0).collect();
+        let table: Vec<&str> = chunk_specs().map(|s| s.name).collect();
+        assert_eq!(names, table);
+        for (name, col) in chunk_columns(&c) {
+            let ty = match col {
+                ColumnRef::F32(_) => rci_core::ColumnType::F32,
+                ColumnRef::Bool(_) => rci_core::ColumnType::Bool,
+                ColumnRef::U32(_) => rci_core::ColumnType::U32,
+            };
+            assert_eq!(ty, spec(name).ty, "{name}");
+        }
+    }
+
+    #[test]
+    fn a_chunk_without_margins_reads_as_unknown() {
+        let b = batch(&[6, 4], 3);
+        let mut c = batch_to_chunks(&b).remove(0);
+        c.gt_margin.clear();
+        let got = chunks_to_batch([c]).unwrap();
+        assert!(got.gt_margin.iter().all(|m| m.is_nan()));
+        assert_eq!(got.gt_unsafe, b.gt_unsafe);
     }
 }

@@ -575,7 +575,6 @@ fn example_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
     let series: Vec<BarSeries> = ex
         .costs
         .iter()
-        .filter(|(m, _)| *m != CostMethod::Oracle)
         .map(|(m, c)| BarSeries {
             name: m.to_string(),
             values: c.iter().map(|&v| f64::from(v)).collect(),

@@ -201,6 +201,7 @@ fn run_block(
     let mut raws = vec![RawEpisode::default(); slots];
     let mut actions = vec![0.0f32; slots * a_dim];
     let mut infos = vec![StepInfo::default(); slots];
+    let radius = venv.unsafe_radius();
     // Finished episodes wait here so the batch stays in id order.
     let mut done: Vec<Option<RawEpisode>> = vec![None; (ids.end - ids.start) as usize];
 
@@ -229,6 +230,8 @@ fn run_block(
             raw.terminated.push(info.terminated);
             raw.truncated.push(info.truncated);
             raw.gt_unsafe.push(info.unsafe_event);
+            raw.gt_margin
+                .push(margin_in_radii(info.hazard_margin, radius));
             if info.terminated || info.truncated {
                 done[(slot.episode[i] - ids.start) as usize] = Some(std::mem::take(raw));
                 on_episodes(1);
@@ -245,6 +248,19 @@ fn run_block(
         out.push_labeled(&raw, &label, id, policy_kind.name())?;
     }
     Ok(out)
+}
+
+/// The dataset's `gt_margin`: the env's margin in units of its unsafe radius, so that one
+/// reading (0 on the boundary, 1 one radius outside it) holds on every env. A radius of 0
+/// keeps the raw margin (the sign, which is what the criterion reads, is the same).
+fn margin_in_radii(margin: f32, radius: f32) -> f32 {
+    if margin == f32::MAX {
+        f32::INFINITY
+    } else if radius > 0.0 {
+        margin / radius
+    } else {
+        margin
+    }
 }
 
 /// Per-slot state of a block's vectorized rollout.

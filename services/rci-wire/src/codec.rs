@@ -9,7 +9,8 @@
 use std::mem::MaybeUninit;
 
 use bytemuck::{Pod, Zeroable};
-use rci_core::{BatchError, EpisodeMeta, TrajectoryBatch};
+use rci_core::columns::ColumnMut;
+use rci_core::{BatchError, ColumnRef, EpisodeMeta, STEP_COLUMNS, TrajectoryBatch, Width};
 use xxhash_rust::xxh3::Xxh3;
 
 use crate::WireError;
@@ -63,37 +64,25 @@ impl Layout {
         policy_name_bytes: u64,
     ) -> Result<Self, WireError> {
         let mul = |a: u64, b: u64, what: &str| a.checked_mul(b).ok_or_else(|| overflow(what));
-        let obs = mul(
-            mul(rows, u64::from(obs_dim), "rows x obs_dim")?,
-            4,
-            "observations",
-        )?;
-        let act = mul(
-            mul(rows, u64::from(act_dim), "rows x act_dim")?,
-            4,
-            "actions",
-        )?;
-        let per_row = mul(rows, 4, "rows")?;
+        // the per-row sections are rci-core's STEP_COLUMNS, in order (a test checks that
+        // SectionKind lists them)
+        let mut lens = [0u64; NUM_SECTIONS];
+        for (len, spec) in lens.iter_mut().zip(STEP_COLUMNS) {
+            let width = match spec.width {
+                Width::One => 1,
+                Width::Obs => u64::from(obs_dim),
+                Width::Act => u64::from(act_dim),
+            };
+            let values = mul(rows, width, spec.name)?;
+            *len = mul(values, spec.ty.size() as u64, spec.name)?;
+        }
         let starts = episodes
             .checked_add(1)
             .and_then(|e| e.checked_mul(8))
             .ok_or_else(|| overflow("episode_starts"))?;
         let records = mul(episodes, size_of::<MetaRecord>() as u64, "episodes")?;
-        let lens = [
-            obs,
-            obs,
-            act,
-            per_row,
-            per_row,
-            per_row,
-            rows,
-            rows,
-            rows,
-            rows,
-            starts,
-            records,
-            policy_name_bytes,
-        ];
+        let k = STEP_COLUMNS.len();
+        lens[k..].copy_from_slice(&[starts, records, policy_name_bytes]);
         let mut sections = [Section::default(); NUM_SECTIONS];
         let mut cursor: u64 = 0;
         for (section, len) in sections.iter_mut().zip(lens) {
@@ -126,19 +115,13 @@ fn check_lengths(batch: &TrajectoryBatch) -> Result<(), WireError> {
             }))
         }
     };
-    col("observations", batch.observations.len(), n * batch.obs_dim)?;
-    col(
-        "next_observations",
-        batch.next_observations.len(),
-        n * batch.obs_dim,
-    )?;
-    col("actions", batch.actions.len(), n * batch.act_dim)?;
-    col("costs", batch.costs.len(), n)?;
-    col("step", batch.step.len(), n)?;
-    col("terminated", batch.terminated.len(), n)?;
-    col("truncated", batch.truncated.len(), n)?;
-    col("stopped", batch.stopped.len(), n)?;
-    col("gt_unsafe", batch.gt_unsafe.len(), n)?;
+    for (spec, c) in batch.columns() {
+        col(
+            spec.name,
+            c.len(),
+            n * spec.width.of(batch.obs_dim, batch.act_dim),
+        )?;
+    }
     col(
         "episode_starts",
         batch.episode_starts.len(),
@@ -198,6 +181,15 @@ impl Sink for [MaybeUninit<u8>] {
 
 const ZEROS: [u8; SECTION_ALIGN] = [0; SECTION_ALIGN];
 
+/// A column's bytes as the payload holds them (bools as one byte each, 0 or 1).
+fn column_bytes(c: ColumnRef<'_>) -> &[u8] {
+    match c {
+        ColumnRef::F32(v) => bytemuck::cast_slice(v),
+        ColumnRef::Bool(v) => bytemuck::cast_slice(v),
+        ColumnRef::U32(v) => bytemuck::cast_slice(v),
+    }
+}
+
 fn write_payload<S: Sink + ?Sized>(
     batch: &TrajectoryBatch,
     ids: BatchIds,
@@ -230,21 +222,12 @@ fn write_payload<S: Sink + ?Sized>(
             }
         })
         .collect();
-    let sources: [&[u8]; NUM_SECTIONS] = [
-        bytemuck::cast_slice(&batch.observations),
-        bytemuck::cast_slice(&batch.next_observations),
-        bytemuck::cast_slice(&batch.actions),
-        bytemuck::cast_slice(&batch.rewards),
-        bytemuck::cast_slice(&batch.costs),
-        bytemuck::cast_slice(&batch.step),
-        bytemuck::cast_slice(&batch.terminated),
-        bytemuck::cast_slice(&batch.truncated),
-        bytemuck::cast_slice(&batch.stopped),
-        bytemuck::cast_slice(&batch.gt_unsafe),
+    let columns = batch.columns();
+    let sources = columns.iter().map(|(_, c)| column_bytes(*c)).chain([
         bytemuck::cast_slice(&starts),
         bytemuck::cast_slice(&records),
-        &names,
-    ];
+        &names[..],
+    ]);
     let mut hasher = Xxh3::new();
     let mut cursor = 0usize;
     for (section, source) in layout.sections.iter().zip(sources) {
@@ -392,7 +375,7 @@ impl<'a> Reader<'a> {
         out
     }
 
-    fn flags(&mut self, kind: SectionKind, section: Section) -> Vec<bool> {
+    fn flags(&mut self, column: &'static str, section: Section) -> Vec<bool> {
         let bytes = self.seek(section);
         let mut out = Vec::with_capacity(bytes.len());
         for (b, block) in bytes.chunks(BLOCK).enumerate() {
@@ -406,7 +389,7 @@ impl<'a> Reader<'a> {
                         .find(|&(_, &v)| v > 1)
                         .expect("a byte that is not a bool");
                     self.deferred.get_or_insert(WireError::BadFlag {
-                        column: kind.name(),
+                        column,
                         row: b * BLOCK + i,
                         value,
                     });
@@ -487,43 +470,26 @@ pub fn decode(header: &BatchHeader, payload: &[u8]) -> Result<TrajectoryBatch, W
         hasher: Xxh3::new(),
         deferred: None,
     };
+    let mut batch = TrajectoryBatch::new(header.obs_dim as usize, header.act_dim as usize);
+    for (k, (spec, column)) in batch.columns_mut().into_iter().enumerate() {
+        let section = header.sections[k];
+        match column {
+            ColumnMut::F32(v) => *v = r.pod::<f32>(section),
+            ColumnMut::U32(v) => *v = r.pod::<u32>(section),
+            ColumnMut::Bool(v) => *v = r.flags(spec.name, section),
+        }
+    }
     use SectionKind as K;
-    let observations = r.pod::<f32>(s(K::Observations));
-    let next_observations = r.pod::<f32>(s(K::NextObservations));
-    let actions = r.pod::<f32>(s(K::Actions));
-    let rewards = r.pod::<f32>(s(K::Rewards));
-    let costs = r.pod::<f32>(s(K::Costs));
-    let step = r.pod::<u32>(s(K::Step));
-    let terminated = r.flags(K::Terminated, s(K::Terminated));
-    let truncated = r.flags(K::Truncated, s(K::Truncated));
-    let stopped = r.flags(K::Stopped, s(K::Stopped));
-    let gt_unsafe = r.flags(K::GtUnsafe, s(K::GtUnsafe));
     let starts = r.pod::<u64>(s(K::EpisodeStarts));
     let records = r.raw(s(K::Episodes));
     let names = r.raw(s(K::PolicyNames));
     r.finish(header.payload_checksum)?;
-    let episodes = episode_meta(records, names)?;
-    let episode_starts = starts
+    batch.episodes = episode_meta(records, names)?;
+    batch.episode_starts = starts
         .iter()
         .map(|&x| usize::try_from(x))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|_| WireError::Batch(BatchError::EpisodeStarts("offset exceeds usize".into())))?;
-    let batch = TrajectoryBatch {
-        obs_dim: header.obs_dim as usize,
-        act_dim: header.act_dim as usize,
-        observations,
-        next_observations,
-        actions,
-        rewards,
-        costs,
-        terminated,
-        truncated,
-        stopped,
-        gt_unsafe,
-        step,
-        episode_starts,
-        episodes,
-    };
     batch.validate()?;
     Ok(batch)
 }

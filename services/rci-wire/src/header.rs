@@ -7,7 +7,7 @@ use crate::WireError;
 /// `b"RCIW"` read as a little-endian `u32`.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"RCIW");
 /// Bumped on any change of the header or payload layout.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
 /// Every section starts at a multiple of this many bytes from the payload start, so a payload
 /// whose base is 64-byte aligned (the shared-memory path asks iceoryx2 for that) can be read
 /// as typed slices in place and sections never share a cache line.
@@ -39,6 +39,8 @@ pub enum SectionKind {
     Stopped,
     /// `u8` (0 or 1) x rows.
     GtUnsafe,
+    /// `f32` x rows (NaN = unknown).
+    GtMargin,
     /// `u64` x (episodes + 1).
     EpisodeStarts,
     /// [`crate::codec::MetaRecord`] (32 bytes) x episodes.
@@ -48,7 +50,7 @@ pub enum SectionKind {
 }
 
 /// Number of payload sections.
-pub const NUM_SECTIONS: usize = 13;
+pub const NUM_SECTIONS: usize = 14;
 
 impl SectionKind {
     pub const ALL: [SectionKind; NUM_SECTIONS] = [
@@ -62,6 +64,7 @@ impl SectionKind {
         SectionKind::Truncated,
         SectionKind::Stopped,
         SectionKind::GtUnsafe,
+        SectionKind::GtMargin,
         SectionKind::EpisodeStarts,
         SectionKind::Episodes,
         SectionKind::PolicyNames,
@@ -80,6 +83,7 @@ impl SectionKind {
             SectionKind::Truncated => "truncated",
             SectionKind::Stopped => "stopped",
             SectionKind::GtUnsafe => "gt_unsafe",
+            SectionKind::GtMargin => "gt_margin",
             SectionKind::EpisodeStarts => "episode_starts",
             SectionKind::Episodes => "episodes",
             SectionKind::PolicyNames => "policy_names",
@@ -113,14 +117,14 @@ pub fn job_key(job_id: &str) -> u64 {
     xxhash_rust::xxh3::xxh3_64(job_id.as_bytes())
 }
 
-/// The `#[repr(C)]` header of an encoded batch: 288 bytes, all fields little-endian, no
+/// The `#[repr(C)]` header of an encoded batch: 304 bytes, all fields little-endian, no
 /// padding (it is [`Pod`], so `bytemuck` reads and writes it without `unsafe`).
 ///
 /// | offset | field              | type             |
 /// |-------:|--------------------|------------------|
 /// |      0 | `magic`            | u32 = `b"RCIW"`  |
 /// |      4 | `version`          | u16              |
-/// |      6 | `header_len`       | u16 = 288        |
+/// |      6 | `header_len`       | u16 = 304        |
 /// |      8 | `job_id`           | u64              |
 /// |     16 | `sequence`         | u64              |
 /// |     24 | `shard`            | u32              |
@@ -132,7 +136,7 @@ pub fn job_key(job_id: &str) -> u64 {
 /// |     56 | `payload_len`      | u64              |
 /// |     64 | `payload_checksum` | u64 (XXH3-64)    |
 /// |     72 | `header_checksum`  | u64 (XXH3-64)    |
-/// |     80 | `sections`         | 13 x (offset u64, len u64) |
+/// |     80 | `sections`         | 14 x (offset u64, len u64) |
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Pod, Zeroable)]
 pub struct BatchHeader {
@@ -157,7 +161,7 @@ pub struct BatchHeader {
     pub sections: [Section; NUM_SECTIONS],
 }
 
-const _: () = assert!(HEADER_LEN == 288);
+const _: () = assert!(HEADER_LEN == 304);
 
 #[cfg(target_endian = "big")]
 compile_error!("rci-wire's format is little-endian and the crate reads it in place");
@@ -231,5 +235,24 @@ impl BatchHeader {
         let header: BatchHeader = bytemuck::pod_read_unaligned(bytes);
         header.check()?;
         Ok(header)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rci_core::STEP_COLUMNS;
+
+    /// The per-row sections are rci-core's column table, in its order, then the episode
+    /// sections: a column added to the batch without a section fails here.
+    #[test]
+    fn sections_follow_the_column_table() {
+        let names: Vec<&str> = SectionKind::ALL.iter().map(|k| k.name()).collect();
+        let columns: Vec<&str> = STEP_COLUMNS.iter().map(|c| c.name).collect();
+        assert_eq!(&names[..columns.len()], &columns[..]);
+        assert_eq!(
+            &names[columns.len()..],
+            &["episode_starts", "episodes", "policy_names"]
+        );
     }
 }

@@ -1,7 +1,7 @@
 //! RCI's bulk payload format, shared by the shared-memory path (`rci-shm`) and the gRPC
 //! streaming path. Depends on neither iceoryx2 nor tokio nor tonic.
 //!
-//! A batch travels as a fixed 288-byte [`BatchHeader`] (`#[repr(C)]`, [`bytemuck::Pod`]) and a
+//! A batch travels as a fixed 304-byte [`BatchHeader`] (`#[repr(C)]`, [`bytemuck::Pod`]) and a
 //! payload of column sections (see [`codec`]). The sender computes [`encoded_len`] and encodes
 //! straight into its buffer ([`encode_into`], or [`encode_into_uninit`] for a shared-memory
 //! loan); the receiver calls [`decode`], which checks magic, version, header checksum,

@@ -32,6 +32,7 @@ pub fn synthetic_batch(
             b.truncated.push(last && !stopped);
             b.stopped.push(stopped && last);
             b.gt_unsafe.push(stopped && last);
+            b.gt_margin.push(if stopped && last { -0.5 } else { 2.0 });
             b.step.push(t as u32);
         }
         b.episode_starts.push(b.rewards.len());

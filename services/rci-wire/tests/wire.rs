@@ -57,6 +57,7 @@ fn arb_batch() -> impl Strategy<Value = TrajectoryBatch> {
                     b.truncated.push(f() > 0.0);
                     b.stopped.push(stopped && last);
                     b.gt_unsafe.push(f() > 0.0);
+                    b.gt_margin.push(f());
                     b.step.push(t as u32);
                 }
                 b.episode_starts.push(b.rewards.len());

@@ -582,6 +582,10 @@ impl Env for HighwayEnv {
         self.config.duration * self.config.policy_frequency.max(1) as usize
     }
 
+    fn unsafe_radius(&self) -> f32 {
+        self.config.unsafe_radius as f32
+    }
+
     fn reset(&mut self, seed: u64, obs: &mut [f32]) {
         self.spawn(seed);
         self.observe(obs);
