@@ -32,6 +32,7 @@ bench: setup
 lint: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(CARGO) test -p rci-e2e --test architecture
 
 parity: setup
 	bash tests/parity/run.sh

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use prost::Message;
 use rci_core::TrajectoryBatch;
+use rci_proto::FieldError;
 use rci_proto::v1::actor_registry_client::ActorRegistryClient;
 use rci_proto::v1::actor_server::{Actor, ActorServer};
 use rci_proto::v1::redistributor_client::RedistributorClient;
@@ -20,7 +21,7 @@ use rci_proto::v1::{self, put_shard_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
 use rci_rollout::GenerateConfig;
 pub use rci_service::BulkPath;
-use rci_service::{Meter, endpoint_uri, invalid};
+use rci_service::{Meter, endpoint_uri};
 use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -122,16 +123,16 @@ fn shard_config(
     start: u64,
     end: u64,
 ) -> Result<GenerateConfig, Status> {
-    let spec = generate.ok_or_else(|| invalid("generate", "is required"))?;
+    let spec = generate.ok_or_else(|| Status::from(FieldError::new("generate", "is required")))?;
     let mut cfg = rci_service::spec::generate_config(spec, "generate")?;
     if start >= end || end > cfg.episodes {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             "episode_start",
             format!(
                 "range {start}..{end} is empty or outside 0..{}",
                 cfg.episodes
             ),
-        ));
+        )));
     }
     cfg.shard = Some(start..end);
     Ok(cfg)

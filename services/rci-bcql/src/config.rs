@@ -70,7 +70,7 @@ pub enum CostMask {
     /// stop-labeled data that bootstraps the stop step's Q_c from s_{t*+1}, a state whose
     /// future the data does not hold. Kept as the OSRL option.
     Never,
-    /// Mask at a labeler stop (the stop is terminal for the cost: ALGORITHMS.md §1, the
+    /// Mask at a labeler stop (the stop is terminal for the cost: docs/ALGORITHMS.md §1, the
     /// trajectory's cost return ends there) and wherever the reward backup is masked. The
     /// default of every preset but `osrl_default`.
     StopOrDone,
@@ -101,7 +101,7 @@ pub struct BcqlConfig {
     pub vae_hidden: usize,
     /// OSRL `num_q`: the reward critic is an `EnsembleDoubleQCritic` with `num_q` nets in
     /// `q1_nets` and `num_q` in `q2_nets` (2*num_q nets). Paper "Number of Q-networks" 2
-    /// (read as OSRL's `num_q = 2`, i.e. 4 reward Q-nets, as ALGORITHMS.md §4 says); OSRL 1.
+    /// (read as OSRL's `num_q = 2`, i.e. 4 reward Q-nets, as docs/ALGORITHMS.md §4 says); OSRL 1.
     pub num_q: usize,
     /// OSRL `num_qc`, the same for the cost critic. Paper 2; OSRL 1.
     pub num_qc: usize,

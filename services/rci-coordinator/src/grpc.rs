@@ -9,8 +9,8 @@ use rci_jobs::{Completion, JobRecord, JobState, NewJob, StoreError, split_episod
 use rci_proto::v1::actor_registry_server::ActorRegistry;
 use rci_proto::v1::coordinator_server::Coordinator;
 use rci_proto::v1::{self};
-use rci_service::spec::{FieldError, field_error};
-use rci_service::{invalid, now_ms};
+use rci_service::now_ms;
+use rci_service::spec::FieldError;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
@@ -74,17 +74,17 @@ pub(crate) fn validate_submission(
     let g = r
         .generate
         .as_ref()
-        .ok_or_else(|| field_error("generate", "is required"))?;
+        .ok_or_else(|| FieldError::new("generate", "is required"))?;
     let generate = rci_service::spec::generate_config(g, "generate")?;
     let method: CostMethod = r
         .cost_method
         .parse()
-        .map_err(|e: rci_costs::CostError| field_error("cost_method", e.to_string()))?;
+        .map_err(|e: rci_costs::CostError| FieldError::new("cost_method", e.to_string()))?;
     let cost_config: CostConfig = if r.cost_config_json.trim().is_empty() {
         CostConfig::default()
     } else {
         serde_json::from_str(&r.cost_config_json)
-            .map_err(|e| field_error("cost_config_json", e.to_string()))?
+            .map_err(|e| FieldError::new("cost_config_json", e.to_string()))?
     };
     let shard_episodes = if r.shard_episodes == 0 {
         default_shard.max(1)
@@ -93,7 +93,7 @@ pub(crate) fn validate_submission(
     };
     let shards = generate.episodes.div_ceil(shard_episodes);
     if shards > max_shards {
-        return Err(field_error(
+        return Err(FieldError::new(
             "shard_episodes",
             format!("{shard_episodes} gives {shards} shards, more than the limit of {max_shards}"),
         ));
@@ -103,7 +103,7 @@ pub(crate) fn validate_submission(
         Some(t) => {
             let preset = rci_service::spec::check_train(t, "train")?;
             if !has_learner {
-                return Err(field_error(
+                return Err(FieldError::new(
                     "train",
                     "this coordinator has no learner configured (--learner)",
                 ));
@@ -128,7 +128,7 @@ pub(crate) fn validate_submission(
 
 fn job_id(field: &str, id: &str) -> Result<(), Status> {
     if id.is_empty() {
-        Err(invalid(field, "is required"))
+        Err(Status::from(FieldError::new(field, "is required")))
     } else {
         Ok(())
     }

@@ -10,12 +10,13 @@ use rci_core::{RawEpisode, StopLabeler, TrajectoryBatch};
 use rci_costs::{CostConfig, CostMethod};
 use rci_data::DatasetMeta;
 use rci_jobs::NewJob;
+use rci_proto::FieldError;
 use rci_proto::chunk::Assembler;
 use rci_proto::v1::redistributor_client::RedistributorClient;
 use rci_proto::v1::{self, label_request, redistribute_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
 use rci_service::spec::MAX_NOISE_K;
-use rci_service::{endpoint_uri, invalid, now_ms};
+use rci_service::{endpoint_uri, now_ms};
 use tonic::{Status, Streaming};
 use tracing::Instrument;
 
@@ -41,30 +42,32 @@ struct Header {
 fn header(h: &v1::LabelHeader) -> Result<Header, Status> {
     for (name, d) in [("header.obs_dim", h.obs_dim), ("header.act_dim", h.act_dim)] {
         if d == 0 || d > MAX_DIM {
-            return Err(invalid(name, format!("{d} is outside 1..={MAX_DIM}")));
+            return Err(Status::from(FieldError::new(
+                name,
+                format!("{d} is outside 1..={MAX_DIM}"),
+            )));
         }
     }
-    let method: CostMethod = h
-        .cost_method
-        .parse()
-        .map_err(|e: rci_costs::CostError| invalid("header.cost_method", e))?;
+    let method: CostMethod = h.cost_method.parse().map_err(|e: rci_costs::CostError| {
+        Status::from(FieldError::new("header.cost_method", e))
+    })?;
     if method == CostMethod::Oracle {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             "header.cost_method",
             "oracle needs the ground truth after t*, which a stop label does not carry",
-        ));
+        )));
     }
     let cost_config = if h.cost_config_json.trim().is_empty() {
         CostConfig::default()
     } else {
         serde_json::from_str(&h.cost_config_json)
-            .map_err(|e| invalid("header.cost_config_json", e))?
+            .map_err(|e| Status::from(FieldError::new("header.cost_config_json", e)))?
     };
     if h.label_noise_k > MAX_NOISE_K {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             "header.label_noise_k",
             format!("{} exceeds the limit of {MAX_NOISE_K}", h.label_noise_k),
-        ));
+        )));
     }
     Ok(Header {
         obs_dim: h.obs_dim as usize,
@@ -81,13 +84,13 @@ fn raw_episode(i: usize, t: v1::UserTrajectory, h: &Header) -> Result<RawEpisode
     let f = |name: &str| format!("trajectory[{i}].{name}");
     let n = t.rewards.len();
     if n == 0 {
-        return Err(invalid(f("rewards"), "is empty"));
+        return Err(Status::from(FieldError::new(f("rewards"), "is empty")));
     }
     if n > MAX_TRAJECTORY_STEPS {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             f("rewards"),
             format!("{n} steps exceed the limit of {MAX_TRAJECTORY_STEPS}"),
-        ));
+        )));
     }
     let next_given = !t.next_observations.is_empty();
     for (name, got, want) in [
@@ -104,10 +107,10 @@ fn raw_episode(i: usize, t: v1::UserTrajectory, h: &Header) -> Result<RawEpisode
         ),
     ] {
         if got != want {
-            return Err(invalid(
+            return Err(Status::from(FieldError::new(
                 f(name),
                 format!("has {got} values, expected {want} ({n} steps)"),
-            ));
+            )));
         }
     }
     for (name, v) in [
@@ -117,16 +120,19 @@ fn raw_episode(i: usize, t: v1::UserTrajectory, h: &Header) -> Result<RawEpisode
         ("rewards", &t.rewards),
     ] {
         if let Some(k) = v.iter().position(|x| !x.is_finite()) {
-            return Err(invalid(f(name), format!("non-finite value at index {k}")));
+            return Err(Status::from(FieldError::new(
+                f(name),
+                format!("non-finite value at index {k}"),
+            )));
         }
     }
     if let Some(u) = t.first_unsafe
         && u as usize >= n
     {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             f("first_unsafe"),
             format!("{u} is past the last step {}", n - 1),
-        ));
+        )));
     }
     let next_observations = if next_given {
         t.next_observations
@@ -168,23 +174,28 @@ async fn read_request(
         Some(v1::LabelRequest {
             msg: Some(label_request::Msg::Header(h)),
         }) => header(&h)?,
-        _ => return Err(invalid("header", "the first message must be the header")),
+        _ => {
+            return Err(Status::from(FieldError::new(
+                "header",
+                "the first message must be the header",
+            )));
+        }
     };
     let mut batch = TrajectoryBatch::new(h.obs_dim, h.act_dim);
     let mut i = 0usize;
     while let Some(m) = stream.message().await? {
         let Some(label_request::Msg::Trajectory(t)) = m.msg else {
-            return Err(invalid(
+            return Err(Status::from(FieldError::new(
                 format!("trajectory[{i}]"),
                 "expected a trajectory after the header",
-            ));
+            )));
         };
         let raw = raw_episode(i, t, &h)?;
         if batch.len() + raw.len() > MAX_REQUEST_STEPS {
-            return Err(invalid(
+            return Err(Status::from(FieldError::new(
                 format!("trajectory[{i}]"),
                 format!("the request exceeds {MAX_REQUEST_STEPS} steps in all"),
-            ));
+            )));
         }
         let id = i as u64;
         let label = h
@@ -192,11 +203,14 @@ async fn read_request(
             .label(&raw.gt_unsafe, derive(h.seed, Stream::LabelNoise, id));
         batch
             .push_labeled(&raw, &label, id, "user")
-            .map_err(|e| invalid(format!("trajectory[{i}]"), e))?;
+            .map_err(|e| Status::from(FieldError::new(format!("trajectory[{i}]"), e)))?;
         i += 1;
     }
     if i == 0 {
-        return Err(invalid("trajectory", "no trajectory received"));
+        return Err(Status::from(FieldError::new(
+            "trajectory",
+            "no trajectory received",
+        )));
     }
     Ok((h, batch))
 }

@@ -1,5 +1,5 @@
 //! Stop feedback: the labeler that halts a trajectory at its first unsafe action
-//! (ALGORITHMS.md §1), and the label-noise model of the paper's Figure 6.
+//! (docs/ALGORITHMS.md §1), and the label-noise model of the paper's Figure 6.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -1,4 +1,4 @@
-//! The Hazard baseline (ALGORITHMS.md §3): two per-step classifiers over x_t = [s_t, a_t].
+//! The Hazard baseline (docs/ALGORITHMS.md §3): two per-step classifiers over x_t = [s_t, a_t].
 //!
 //! * P1(s_t, a_t): probability that the pair belongs to an unsafe trajectory. Every kept step
 //!   is a training example, labelled with its trajectory's stop label C(tau).

@@ -1,4 +1,4 @@
-//! Cost methods over stop labels (ALGORITHMS.md §1-§3, §5): every method turns a labeled
+//! Cost methods over stop labels (docs/ALGORITHMS.md §1-§3, §5): every method turns a labeled
 //! [`TrajectoryBatch`] into one cost per row, for the same offline learner.
 //!
 //! * [`CostMethod`]: `vanilla`, `sparse`, `uniform`, `oracle`, `hazard`, `rci`.
@@ -334,7 +334,7 @@ fn uniform_costs(batch: &TrajectoryBatch) -> Vec<f32> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BudgetRule {
-    /// The paper's rule read literally (§5, ALGORITHMS.md §5): d = P_q of the dataset's
+    /// The paper's rule read literally (§5, docs/ALGORITHMS.md §5): d = P_q of the dataset's
     /// per-trajectory episodic cost sum_t c_t (undiscounted, like OSRL's `cost_limit`),
     /// converted once by OSRL's q_thres = d (1 - gamma^L) / ((1 - gamma) L). The default: it
     /// is the paper's, it discounts once, and every method gets the same statement ("P_q of
@@ -426,8 +426,12 @@ pub fn budget(
         .iter_episodes()
         .map(|e| to_go.get(e.rows.start).copied().unwrap_or(0.0))
         .collect();
+    // Return-equivalent f32 costs sum to C(tau) only up to rounding (about 1e-7 over a
+    // trajectory; the return-equivalence tests allow 1e-5): a safe trajectory's "0" must
+    // count as meeting a budget of 0.
+    const SUM_TOLERANCE: f64 = 1e-5;
     let share = |v: &[f64], limit: f64| {
-        v.iter().filter(|&&x| x <= limit + 1e-9).count() as f64 / v.len().max(1) as f64
+        v.iter().filter(|&&x| x <= limit + SUM_TOLERANCE).count() as f64 / v.len().max(1) as f64
     };
     let (d, q_thres, feasible_share) = match rule {
         BudgetRule::Episodic => {

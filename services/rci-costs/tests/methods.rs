@@ -298,6 +298,21 @@ fn literal_budget_is_the_same_for_return_equivalent_methods_and_binds_for_sparse
                 (s.feasible_share - (1.0 - unsafe_share)).abs() < 1e-9,
                 "{s:?}"
             );
+            // f32 rounding leaves a redistributed safe trajectory's "0" at +-1e-8: it
+            // still meets a budget of 0
+            let mut rounded = b.costs.clone();
+            for (k, ep) in b
+                .iter_episodes()
+                .filter(|e| e.meta.stop_index.is_none())
+                .enumerate()
+            {
+                rounded[ep.rows.start] = if k % 2 == 0 { 3e-8 } else { -3e-8 };
+            }
+            let r = budget(&b, &rounded, BudgetRule::Episodic, q, g, 40).unwrap();
+            assert!(
+                (r.feasible_share - (1.0 - unsafe_share)).abs() < 1e-9,
+                "{r:?}"
+            );
         }
     }
     // The per-method alternative sits at the q-th percentile of the method's own

@@ -3,6 +3,8 @@
 use std::path::Path;
 use std::time::Instant;
 
+use rand::{Rng as _, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rci_core::{EpisodeMeta, StopLabeler, TrajectoryBatch};
 
 use crate::error::DataError;
@@ -10,30 +12,17 @@ use crate::meta::DatasetMeta;
 use crate::read::read_dataset;
 use crate::write::{WriteOptions, write_dataset_with};
 
-/// SplitMix64: tiny, deterministic, good enough for synthetic data.
+/// The synthetic data's random stream (ChaCha8, as everywhere else in the workspace).
 #[derive(Debug, Clone)]
-struct Rng(u64);
+struct Rng(ChaCha8Rng);
 
 impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    fn unit(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-
     fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.unit()
+        self.0.random_range(lo..hi)
     }
 
     fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n as u64) as usize
+        self.0.random_range(0..n)
     }
 }
 
@@ -68,15 +57,18 @@ pub fn synthetic_batch(
     let mut params = Vec::with_capacity(obs_dim.max(act_dim));
     let mut id = 0u64;
     while b.len() < steps {
-        let mut rng = Rng(seed ^ id.wrapping_mul(0xA076_1D64_78BD_642F));
+        let mut rng = Rng(ChaCha8Rng::seed_from_u64(
+            seed ^ id.wrapping_mul(0xA076_1D64_78BD_642F),
+        ));
         let remaining = steps - b.len();
-        let unsafe_at = (rng.unit() < 0.3).then(|| ep_len / 4 + rng.below(ep_len - ep_len / 4));
+        let unsafe_at =
+            (rng.range(0.0, 1.0) < 0.3).then(|| ep_len / 4 + rng.below(ep_len - ep_len / 4));
         let (keep, raw_len, stop) = match unsafe_at {
             Some(t) if t < remaining => (t + 1, ep_len, Some(t)),
             _ if remaining < ep_len => (remaining, remaining, None),
             _ => (ep_len, ep_len, None),
         };
-        let crash = stop.is_some() && rng.unit() < 0.5;
+        let crash = stop.is_some() && rng.range(0.0, 1.0) < 0.5;
         let policy = POLICIES[(id % 3) as usize];
 
         params.clear();

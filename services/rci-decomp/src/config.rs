@@ -1,4 +1,4 @@
-//! Hyperparameters of the return decomposition, in one struct (ALGORITHMS.md §2).
+//! Hyperparameters of the return decomposition, in one struct (docs/ALGORITHMS.md §2).
 
 use serde::{Deserialize, Serialize};
 

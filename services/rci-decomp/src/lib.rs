@@ -1,4 +1,4 @@
-//! Return decomposition for RCI (paper §4, A.1; ALGORITHMS.md §2): an LSTM C^(x_0:t) learns
+//! Return decomposition for RCI (paper §4, A.1; docs/ALGORITHMS.md §2): an LSTM C^(x_0:t) learns
 //! to predict a trajectory's stop label C(tau) from every prefix, and the differences of
 //! successive predictions become dense per-step costs c~_t that sum to C(tau) exactly.
 //!

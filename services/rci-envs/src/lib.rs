@@ -106,6 +106,15 @@ impl EnvConfig {
         }
     }
 
+    /// Episode length limit in policy steps: [`Env::max_steps`] of an env built from this
+    /// configuration, without building one (the horizon of a dataset's budget conversion).
+    pub fn max_steps(&self) -> usize {
+        match self {
+            EnvConfig::Highway(c) => c.duration * c.policy_frequency.max(1) as usize,
+            EnvConfig::Reach(c) => c.max_steps,
+        }
+    }
+
     /// Build one env of this configuration.
     pub fn build(&self) -> Box<dyn Env> {
         match self {
@@ -143,5 +152,34 @@ impl Env for Box<dyn Env> {
     }
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
         (**self).step(action, obs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The config's episode length is the built env's, for the defaults and for a
+    /// non-default length on either env.
+    #[test]
+    fn config_max_steps_matches_the_env() {
+        let mut configs: Vec<EnvConfig> = EnvKind::ALL
+            .iter()
+            .map(|&k| EnvConfig::default_for(k))
+            .collect();
+        configs.push(EnvConfig::Highway(highway::HighwayConfig {
+            duration: 25,
+            policy_frequency: 2,
+            ..Default::default()
+        }));
+        configs.push(EnvConfig::Reach(reach::ReachConfig {
+            max_steps: 17,
+            ..Default::default()
+        }));
+        let want = [40, 50, 50, 17];
+        for (c, want) in configs.iter().zip(want) {
+            assert_eq!(c.max_steps(), want, "{c:?}");
+            assert_eq!(c.build().max_steps(), want, "{c:?}");
+        }
     }
 }

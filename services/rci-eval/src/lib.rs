@@ -1,4 +1,4 @@
-//! Online evaluation of policies in the native simulators (ALGORITHMS.md §7).
+//! Online evaluation of policies in the native simulators (docs/ALGORITHMS.md §7).
 //!
 //! * [`evaluate`] rolls a [`Policy`] out in the simulator for a fixed number of episodes and
 //!   records, per episode, the undiscounted return over the *whole* episode (evaluation

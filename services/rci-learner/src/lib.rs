@@ -60,7 +60,7 @@ struct Service {
 impl From<LearnError> for Status {
     fn from(e: LearnError) -> Self {
         match e {
-            LearnError::Invalid { .. } => Status::invalid_argument(e.to_string()),
+            LearnError::Invalid(_) => Status::invalid_argument(e.to_string()),
             LearnError::NotFound(_) => Status::not_found(e.to_string()),
             LearnError::Internal(_) => Status::internal(e.to_string()),
         }
@@ -88,7 +88,7 @@ impl Learner for Service {
         let r = request.into_inner();
         let spec = r
             .spec
-            .ok_or_else(|| rci_service::invalid("spec", "is required"))?;
+            .ok_or_else(|| Status::from(rci_proto::FieldError::new("spec", "is required")))?;
         let span = tracing::info_span!(
             "train",
             dataset = %r.dataset_path,

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rci_bcql::{Bcql, BcqlAgent, BcqlConfig, Dataset, Multiplier};
 use rci_envs::{EnvConfig, EnvKind};
 use rci_eval::{EvalConfig, evaluate};
-use rci_proto::v1;
+use rci_proto::{FieldError, v1};
 use rci_rollout::Policy;
 use serde::{Deserialize, Serialize};
 
@@ -19,19 +19,12 @@ const CHUNK_BYTES: usize = 1024 * 1024;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LearnError {
-    #[error("{field}: {problem}")]
-    Invalid { field: String, problem: String },
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
     #[error("{0} not found")]
     NotFound(String),
     #[error("{0}")]
     Internal(String),
-}
-
-fn invalid(field: &str, problem: impl std::fmt::Display) -> LearnError {
-    LearnError::Invalid {
-        field: field.into(),
-        problem: problem.to_string(),
-    }
 }
 
 fn internal(e: impl std::fmt::Display) -> LearnError {
@@ -68,17 +61,20 @@ fn run_id_ok(id: &str) -> Result<(), LearnError> {
     if rci_service::is_file_safe_id(id, 64) {
         Ok(())
     } else {
-        Err(invalid(
+        Err(LearnError::from(FieldError::new(
             "run_id",
             "must be 1..=64 characters of [A-Za-z0-9_-]",
-        ))
+        )))
     }
 }
 
 /// `path` resolved, and inside the dataset root.
 fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> {
     if path.is_empty() {
-        return Err(invalid("dataset_path", "is required"));
+        return Err(LearnError::from(FieldError::new(
+            "dataset_path",
+            "is required",
+        )));
     }
     let root = cfg
         .dataset_root
@@ -86,12 +82,12 @@ fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> 
         .map_err(|e| internal(format!("dataset root {}: {e}", cfg.dataset_root.display())))?;
     let p = Path::new(path)
         .canonicalize()
-        .map_err(|e| invalid("dataset_path", format!("{path}: {e}")))?;
+        .map_err(|e| LearnError::from(FieldError::new("dataset_path", format!("{path}: {e}"))))?;
     if !p.starts_with(&root) {
-        return Err(invalid(
+        return Err(LearnError::from(FieldError::new(
             "dataset_path",
             format!("{path} is outside the dataset root {}", root.display()),
-        ));
+        )));
     }
     Ok(p)
 }
@@ -118,21 +114,23 @@ pub(crate) fn train(
     dataset: &str,
     spec: &v1::TrainSpec,
 ) -> Result<v1::TrainResponse, LearnError> {
-    let preset = rci_service::spec::check_train(spec, "spec").map_err(|e| LearnError::Invalid {
-        field: e.field,
-        problem: e.problem,
-    })?;
+    let preset = rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
     let q = spec.budget_percentile;
     let path = dataset_path(cfg, dataset)?;
-    let (batch, meta) = rci_data::read_dataset(&path).map_err(|e| invalid("dataset_path", e))?;
+    let (batch, meta) = rci_data::read_dataset(&path)
+        .map_err(|e| LearnError::from(FieldError::new("dataset_path", e)))?;
     let kind: EnvKind = meta.env.parse().map_err(|_| {
-        invalid(
+        LearnError::from(FieldError::new(
             "dataset_path",
             format!("env `{}` has no simulator to evaluate in", meta.env),
-        )
+        ))
     })?;
-    let env: EnvConfig = serde_json::from_value(meta.env_config.clone())
-        .map_err(|e| invalid("dataset_path", format!("stored env config: {e}")))?;
+    let env: EnvConfig = serde_json::from_value(meta.env_config.clone()).map_err(|e| {
+        LearnError::from(FieldError::new(
+            "dataset_path",
+            format!("stored env config: {e}"),
+        ))
+    })?;
     let method = meta
         .extra
         .get("cost_method")
@@ -145,10 +143,9 @@ pub(crate) fn train(
         _ => BcqlConfig::quick(),
     };
     bcfg.seed = spec.seed;
-    bcfg.episode_len = match kind {
-        EnvKind::Highway => 40,
-        EnvKind::Reach => 50,
-    };
+    // the dataset's own horizon: a dataset generated with another episode length gets its
+    // own q_thres conversion
+    bcfg.episode_len = env.max_steps();
     if spec.updates > 0 {
         bcfg.updates = spec.updates as usize;
     }
@@ -164,12 +161,13 @@ pub(crate) fn train(
         bcfg.gamma,
         bcfg.episode_len,
     )
-    .map_err(|e| invalid("spec.budget_percentile", e))?
+    .map_err(|e| LearnError::from(FieldError::new("spec.budget_percentile", e)))?
     .d;
     let run_id = format!("run-{}", uuid::Uuid::new_v4().simple());
     tracing::info!(%run_id, env = %kind, %method, budget, updates = bcfg.updates, "training BCQ-Lagrangian");
     let device = rci_nn::default_device();
-    let data = Dataset::new(&batch, &bcfg, device).map_err(|e| invalid("dataset_path", e))?;
+    let data = Dataset::new(&batch, &bcfg, device)
+        .map_err(|e| LearnError::from(FieldError::new("dataset_path", e)))?;
     let mut learner =
         Bcql::new(bcfg.clone(), batch.obs_dim, batch.act_dim, budget, device).map_err(internal)?;
     learner
@@ -227,10 +225,10 @@ pub(crate) fn evaluate_run(
     seed: u64,
 ) -> Result<v1::EvalResult, LearnError> {
     if episodes == 0 || episodes > MAX_EVAL_EPISODES {
-        return Err(invalid(
+        return Err(LearnError::from(FieldError::new(
             "episodes",
             format!("{episodes} is outside 1..={MAX_EVAL_EPISODES}"),
-        ));
+        )));
     }
     let dir = run_dir(cfg, run_id)?;
     let info: RunInfo =

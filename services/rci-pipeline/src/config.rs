@@ -201,10 +201,8 @@ impl PipelineConfig {
     }
 }
 
-/// Steps of a full episode (the horizon the budget's q_thres conversion uses).
+/// Steps of a full episode of the env's default configuration (the horizon the budget's
+/// q_thres conversion uses); a run uses its own configuration's [`EnvConfig::max_steps`].
 pub fn episode_len(env: EnvKind) -> usize {
-    match env {
-        EnvKind::Highway => 40,
-        EnvKind::Reach => 50,
-    }
+    EnvConfig::default_for(env).max_steps()
 }

@@ -161,6 +161,11 @@ pub fn run(
     progress: &dyn Progress,
 ) -> Result<PipelineResult, PipelineError> {
     cfg.validate()?;
+    // The learner's horizon (the budget's q_thres conversion) is the episode length of the
+    // env this run simulates, whatever a preset assumed.
+    let mut own = cfg.clone();
+    own.bcql.episode_len = cfg.env.max_steps();
+    let cfg = &own;
     std::fs::create_dir_all(work_dir)?;
     let kind = cfg.env_kind();
     let span = tracing::info_span!("pipeline", env = %kind, seed = cfg.seed);

@@ -4,6 +4,7 @@
 use rci_core::columns::{Check, ColumnMut};
 use rci_core::{BatchError, ColumnRef, ColumnSpec, EpisodeMeta, STEP_COLUMNS, TrajectoryBatch};
 
+use crate::FieldError;
 use crate::v1;
 
 /// Rows a sender packs into one chunk at most (unless one episode alone is longer).
@@ -15,19 +16,10 @@ pub const MAX_CHUNK_BYTES: usize = 1024 * 1024;
 /// offending message field, for INVALID_ARGUMENT statuses.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ChunkError {
-    #[error("{field}: {problem}")]
-    Field { field: String, problem: String },
+    #[error(transparent)]
+    Field(#[from] FieldError),
     #[error("invalid batch: {0}")]
     Batch(#[from] BatchError),
-}
-
-impl ChunkError {
-    fn field(field: impl Into<String>, problem: impl Into<String>) -> Self {
-        Self::Field {
-            field: field.into(),
-            problem: problem.into(),
-        }
-    }
 }
 
 /// Payload bytes of one row of a batch with these dimensions (the chunk's columns).
@@ -167,40 +159,46 @@ impl Assembler {
         let k = self.chunks;
         let f = |name: &str| format!("chunk[{k}].{name}");
         if c.obs_dim == 0 {
-            return Err(ChunkError::field(f("obs_dim"), "must be positive"));
+            return Err(ChunkError::from(FieldError::new(
+                f("obs_dim"),
+                "must be positive",
+            )));
         }
         if c.act_dim == 0 {
-            return Err(ChunkError::field(f("act_dim"), "must be positive"));
+            return Err(ChunkError::from(FieldError::new(
+                f("act_dim"),
+                "must be positive",
+            )));
         }
         let (s, a) = (c.obs_dim as usize, c.act_dim as usize);
         let batch = self.batch.get_or_insert_with(|| TrajectoryBatch::new(s, a));
         if (batch.obs_dim, batch.act_dim) != (s, a) {
-            return Err(ChunkError::field(
+            return Err(ChunkError::from(FieldError::new(
                 f("obs_dim"),
                 format!(
                     "dims {s}/{a} differ from the first chunk's {}/{}",
                     batch.obs_dim, batch.act_dim
                 ),
-            ));
+            )));
         }
         if c.episodes.is_empty() {
-            return Err(ChunkError::field(f("episodes"), "is empty"));
+            return Err(ChunkError::from(FieldError::new(f("episodes"), "is empty")));
         }
         if c.episode_lengths.len() != c.episodes.len() {
-            return Err(ChunkError::field(
+            return Err(ChunkError::from(FieldError::new(
                 f("episode_lengths"),
                 format!(
                     "has {} entries for {} episodes",
                     c.episode_lengths.len(),
                     c.episodes.len()
                 ),
-            ));
+            )));
         }
         if let Some(i) = c.episode_lengths.iter().position(|&l| l == 0) {
-            return Err(ChunkError::field(
+            return Err(ChunkError::from(FieldError::new(
                 f(&format!("episode_lengths[{i}]")),
                 "is zero",
-            ));
+            )));
         }
         let n: usize = c.episode_lengths.iter().map(|&l| l as usize).sum();
         let unknown = vec![f32::NAN; n];
@@ -213,18 +211,18 @@ impl Assembler {
                 continue;
             }
             if got != want {
-                return Err(ChunkError::field(
+                return Err(ChunkError::from(FieldError::new(
                     f(name),
                     format!("has {got} values, expected {want}"),
-                ));
+                )));
             }
             if let (ColumnRef::F32(v), Check::Finite) = (col, spec.check)
                 && let Some(i) = v.iter().position(|x| !x.is_finite())
             {
-                return Err(ChunkError::field(
+                return Err(ChunkError::from(FieldError::new(
                     f(name),
                     format!("non-finite value at index {i}"),
-                ));
+                )));
             }
         }
         let chunk_cols = chunk_columns(&c);
@@ -280,7 +278,7 @@ pub fn chunks_to_batch(
         a.push(c)?;
     }
     a.finish()?
-        .ok_or_else(|| ChunkError::field("chunks", "no chunk received"))
+        .ok_or_else(|| ChunkError::from(FieldError::new("chunks", "no chunk received")))
 }
 
 #[cfg(test)]
@@ -369,7 +367,7 @@ mod tests {
             let mut c = good.clone();
             mutate(&mut c);
             match chunks_to_batch([c]) {
-                Err(ChunkError::Field { field: f, .. }) => assert_eq!(f, field),
+                Err(ChunkError::Field(FieldError { field: f, .. })) => assert_eq!(f, field),
                 other => panic!("{field}: {other:?}"),
             }
         }

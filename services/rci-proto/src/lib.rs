@@ -3,6 +3,7 @@
 //! [`rci_core::TrajectoryBatch`]. No service logic lives here.
 
 pub mod chunk;
+pub mod error;
 
 /// Generated messages, clients (`*_client`) and servers (`*_server`) of package `rci.v1`.
 #[allow(missing_debug_implementations, clippy::all)]
@@ -15,6 +16,7 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/rci_v1_descriptor.bin"));
 
 pub use chunk::{ChunkError, MAX_CHUNK_BYTES, MAX_CHUNK_ROWS, batch_to_chunks, chunks_to_batch};
+pub use error::FieldError;
 
 /// gRPC message-size limit every RCI server and client sets on decoding and encoding: a
 /// chunk is at most about 1 MiB ([`MAX_CHUNK_BYTES`]), so 8 MiB leaves room for one long

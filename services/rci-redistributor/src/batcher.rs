@@ -32,11 +32,36 @@ pub struct BatchPolicy {
     pub max_wait: Duration,
 }
 
+/// Why a request got no costs. Only [`RedistributeError::Trajectories`] is the caller's
+/// fault (INVALID_ARGUMENT); the others are the service's (INTERNAL).
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum RedistributeError {
+    /// The request's trajectories do not fit the model (dimensions, lengths, values).
+    #[error("trajectories: {0}")]
+    Trajectories(String),
+    /// The model saved for the job could not be loaded.
+    #[error("loading the model: {0}")]
+    Model(String),
+    #[error("the inference thread has stopped")]
+    Stopped,
+    #[error("the inference thread dropped the request")]
+    Dropped,
+}
+
+impl From<RedistributeError> for tonic::Status {
+    fn from(e: RedistributeError) -> Self {
+        match e {
+            RedistributeError::Trajectories(_) => tonic::Status::invalid_argument(e.to_string()),
+            _ => tonic::Status::internal(e.to_string()),
+        }
+    }
+}
+
 /// Models kept loaded; beyond this the least recently used is dropped.
 const MODEL_CACHE: usize = 8;
 
 /// The request's batch comes back with its costs (or why there are none).
-type Reply = oneshot::Sender<(TrajectoryBatch, Result<Vec<f32>, String>)>;
+type Reply = oneshot::Sender<(TrajectoryBatch, Result<Vec<f32>, RedistributeError>)>;
 
 struct Request {
     model_dir: PathBuf,
@@ -67,7 +92,7 @@ impl Batcher {
         &self,
         model_dir: PathBuf,
         batch: TrajectoryBatch,
-    ) -> Result<TrajectoryBatch, String> {
+    ) -> Result<TrajectoryBatch, RedistributeError> {
         let (reply, rx) = oneshot::channel();
         self.tx
             .send(Request {
@@ -75,10 +100,8 @@ impl Batcher {
                 batch,
                 reply,
             })
-            .map_err(|_| "the inference thread has stopped".to_string())?;
-        let (mut batch, costs) = rx
-            .await
-            .map_err(|_| "the inference thread dropped the request".to_string())?;
+            .map_err(|_| RedistributeError::Stopped)?;
+        let (mut batch, costs) = rx.await.map_err(|_| RedistributeError::Dropped)?;
         batch.costs = costs?;
         Ok(batch)
     }
@@ -138,13 +161,13 @@ fn run(rx: mpsc::Receiver<Request>, policy: BatchPolicy) {
 fn cached<'a>(
     models: &'a mut Vec<(PathBuf, ReturnDecomposer)>,
     dir: &PathBuf,
-) -> Result<&'a ReturnDecomposer, String> {
+) -> Result<&'a ReturnDecomposer, RedistributeError> {
     if let Some(i) = models.iter().position(|(d, _)| d == dir) {
         // Most recently used goes last.
         let m = models.remove(i);
         models.push(m);
     } else {
-        let m = ReturnDecomposer::load(dir).map_err(|e| format!("loading the model: {e}"))?;
+        let m = ReturnDecomposer::load(dir).map_err(|e| RedistributeError::Model(e.to_string()))?;
         if models.len() >= MODEL_CACHE {
             models.remove(0);
         }
@@ -160,7 +183,7 @@ fn serve_group(model: &ReturnDecomposer, group: Vec<Request>) {
         let out = model
             .redistribute(&r.batch)
             .map(|d| d.costs)
-            .map_err(|e| format!("trajectories: {e}"));
+            .map_err(|e| RedistributeError::Trajectories(e.to_string()));
         let _ = r.reply.send((r.batch, out));
         return;
     }

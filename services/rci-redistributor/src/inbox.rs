@@ -20,7 +20,7 @@ use tokio::sync::{oneshot, watch};
 pub(crate) type Key = (u64, u32, u64);
 
 /// A decoded batch and its payload size in bytes, or why it could not be decoded.
-pub(crate) type Arrival = Result<(TrajectoryBatch, usize), String>;
+pub(crate) type Arrival = Result<(TrajectoryBatch, usize), rci_wire::WireError>;
 
 /// Arrivals nobody claims (an actor that died between publish and announce) are dropped
 /// after this long.
@@ -145,7 +145,7 @@ pub(crate) fn spawn(
                 Ok(b) => Ok((b, bytes)),
                 Err(e) => {
                     tracing::warn!(job_key = h.job_id, shard = h.shard, sequence = h.sequence, error = %e, "refused a shared-memory batch");
-                    Err(e.to_string())
+                    Err(e)
                 }
             };
             drop(received);

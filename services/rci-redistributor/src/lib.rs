@@ -20,11 +20,12 @@ use std::time::{Duration, Instant};
 use prost::Message;
 use rci_core::TrajectoryBatch;
 use rci_costs::{CostConfig, CostMethod};
+use rci_proto::FieldError;
 use rci_proto::chunk::Assembler;
 use rci_proto::v1::redistributor_server::{Redistributor, RedistributorServer};
 use rci_proto::v1::{self, put_shard_request, redistribute_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
-use rci_service::{BulkPath, MISSING_PREFIX, Meter, invalid};
+use rci_service::{BulkPath, MISSING_PREFIX, Meter};
 use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio_stream::Stream;
@@ -144,7 +145,12 @@ impl Redistributor for Service {
             Some(v1::PutShardRequest {
                 msg: Some(put_shard_request::Msg::Key(k)),
             }) => k,
-            _ => return Err(invalid("key", "the first message must be the shard key")),
+            _ => {
+                return Err(Status::from(FieldError::new(
+                    "key",
+                    "the first message must be the shard key",
+                )));
+            }
         };
         check_job_id("key.job_id", &key.job_id)?;
         let span = tracing::info_span!("put_shard", job_id = %key.job_id, shard_id = key.shard_id);
@@ -232,13 +238,7 @@ impl Redistributor for Service {
         let start = Instant::now();
         let costed = match model {
             // A fitted model: through the batcher, which merges concurrent requests.
-            Some(dir) => self.batcher.redistribute(dir, batch).await.map_err(|e| {
-                if e.starts_with("trajectories") {
-                    Status::invalid_argument(e)
-                } else {
-                    Status::internal(e)
-                }
-            })?,
+            Some(dir) => self.batcher.redistribute(dir, batch).await?,
             None => {
                 let span = span.clone();
                 tokio::task::spawn_blocking(move || {
@@ -280,10 +280,10 @@ impl Redistributor for Service {
         let header = read_header(&mut stream).await?;
         let (_, cost_cfg) = parse_header(&header)?;
         if !header.model_id.is_empty() {
-            return Err(invalid(
+            return Err(Status::from(FieldError::new(
                 "header.model_id",
                 "Fit makes a model; leave it empty",
-            ));
+            )));
         }
         let model_id = format!("model-{}", uuid::Uuid::new_v4().simple());
         let span = tracing::info_span!(
@@ -313,7 +313,9 @@ impl Redistributor for Service {
                 rci_decomp::DecompError::Batch(_) | rci_decomp::DecompError::Empty => {
                     Status::invalid_argument(format!("trajectories: {e}"))
                 }
-                rci_decomp::DecompError::Config(_) => invalid("header.cost_config_json", e),
+                rci_decomp::DecompError::Config(_) => {
+                    Status::from(FieldError::new("header.cost_config_json", e))
+                }
                 other => Status::internal(other.to_string()),
             })?;
             let check = model
@@ -350,7 +352,10 @@ impl Redistributor for Service {
         let job_id = request.into_inner().job_id;
         check_job_id("job_id", &job_id)?;
         if job_id == MODELS {
-            return Err(invalid("job_id", "names the model store, not a job"));
+            return Err(Status::from(FieldError::new(
+                "job_id",
+                "names the model store, not a job",
+            )));
         }
         let dir = self.spool.join(&job_id);
         let (shards, bytes) = tokio::task::spawn_blocking(move || release(&dir))
@@ -394,7 +399,10 @@ async fn read_header(
         Some(v1::RedistributeRequest {
             msg: Some(redistribute_request::Msg::Header(h)),
         }) => Ok(h),
-        _ => Err(invalid("header", "the first message must be the header")),
+        _ => Err(Status::from(FieldError::new(
+            "header",
+            "the first message must be the header",
+        ))),
     }
 }
 
@@ -403,21 +411,21 @@ fn parse_header(h: &v1::RedistributeHeader) -> Result<(CostMethod, CostConfig), 
     let method: CostMethod = if h.cost_method.is_empty() && !h.model_id.is_empty() {
         CostMethod::Rci
     } else {
-        h.cost_method
-            .parse()
-            .map_err(|e: rci_costs::CostError| invalid("header.cost_method", e))?
+        h.cost_method.parse().map_err(|e: rci_costs::CostError| {
+            Status::from(FieldError::new("header.cost_method", e))
+        })?
     };
     if !h.model_id.is_empty() && method != CostMethod::Rci {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             "header.cost_method",
             format!("a fitted model gives rci costs, not {method}"),
-        ));
+        )));
     }
     let mut cfg: CostConfig = if h.cost_config_json.trim().is_empty() {
         CostConfig::default()
     } else {
         serde_json::from_str(&h.cost_config_json)
-            .map_err(|e| invalid("header.cost_config_json", e))?
+            .map_err(|e| Status::from(FieldError::new("header.cost_config_json", e)))?
     };
     cfg.seed = h.seed;
     Ok((method, cfg))
@@ -428,7 +436,9 @@ fn cost_status(e: rci_costs::CostError) -> Status {
         rci_costs::CostError::Batch(_) | rci_costs::CostError::Empty => {
             Status::invalid_argument(format!("trajectories: {e}"))
         }
-        rci_costs::CostError::Config(_) => invalid("header.cost_config_json", e),
+        rci_costs::CostError::Config(_) => {
+            Status::from(FieldError::new("header.cost_config_json", e))
+        }
         other => Status::internal(other.to_string()),
     }
 }
@@ -448,13 +458,20 @@ async fn read_chunks(
                     .map_err(|e| Status::invalid_argument(e.to_string()))?;
                 chunks.push(c);
             }
-            _ => return Err(invalid("chunk", "expected a chunk after the key")),
+            _ => {
+                return Err(Status::from(FieldError::new(
+                    "chunk",
+                    "expected a chunk after the key",
+                )));
+            }
         }
     }
     let batch = asm
         .finish()
         .map_err(|e| Status::invalid_argument(e.to_string()))?
-        .ok_or_else(|| invalid("chunk", "a shard needs at least one chunk"))?;
+        .ok_or_else(|| {
+            Status::from(FieldError::new("chunk", "a shard needs at least one chunk"))
+        })?;
     Ok((batch, chunks, bytes))
 }
 
@@ -473,10 +490,10 @@ impl Service {
             ));
         };
         if stream.message().await?.is_some() {
-            return Err(invalid(
+            return Err(Status::from(FieldError::new(
                 "chunk",
                 "no chunks may follow a key with shm_sequence",
-            ));
+            )));
         }
         let k = (rci_wire::job_key(&key.job_id), key.shard_id, sequence);
         let arrival = inbox.take(k, self.shm_wait).await.map_err(|e| {
@@ -501,12 +518,17 @@ impl Service {
                     Some(redistribute_request::Msg::Chunk(c)) => asm
                         .push(c)
                         .map_err(|e| Status::invalid_argument(e.to_string()))?,
-                    _ => return Err(invalid("chunk", "expected a chunk after the header")),
+                    _ => {
+                        return Err(Status::from(FieldError::new(
+                            "chunk",
+                            "expected a chunk after the header",
+                        )));
+                    }
                 }
             }
             asm.finish()
                 .map_err(|e| Status::invalid_argument(e.to_string()))?
-                .ok_or_else(|| invalid("chunk", "no trajectories to cost"))
+                .ok_or_else(|| Status::from(FieldError::new("chunk", "no trajectories to cost")))
         } else {
             check_job_id("header.job_id", &header.job_id)?;
             let spool = self.spool.clone();
@@ -523,10 +545,10 @@ impl Service {
 /// coordinator can re-issue exactly those.
 fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<TrajectoryBatch, Status> {
     if shards == 0 {
-        return Err(invalid(
+        return Err(Status::from(FieldError::new(
             "header.shards",
             "must be positive for a spooled job",
-        ));
+        )));
     }
     let missing: Vec<String> = (0..shards)
         .filter(|&s| !shard_path(spool, job_id, s).exists())

@@ -169,12 +169,6 @@ pub fn now_ms() -> i64 {
         .map_or(0, |d| d.as_millis() as i64)
 }
 
-/// `tonic::Status::invalid_argument` with the field first, the form every validation error
-/// of the services takes: `field: problem`.
-pub fn invalid(field: impl std::fmt::Display, problem: impl std::fmt::Display) -> tonic::Status {
-    tonic::Status::invalid_argument(format!("{field}: {problem}"))
-}
-
 /// Whether `id` may become a file or directory name: 1..=`max` characters of `[A-Za-z0-9_-]`
 /// (no separators, no `..`).
 pub fn is_file_safe_id(id: &str, max: usize) -> bool {
@@ -190,10 +184,10 @@ pub fn file_safe_id(field: &str, id: &str, max: usize) -> Result<(), tonic::Stat
     if is_file_safe_id(id, max) {
         Ok(())
     } else {
-        Err(invalid(
+        Err(tonic::Status::from(rci_proto::FieldError::new(
             field,
             format!("must be 1..={max} characters of [A-Za-z0-9_-]"),
-        ))
+        )))
     }
 }
 

@@ -12,26 +12,7 @@ pub const MAX_EPISODES: u64 = 10_000_000;
 /// Largest label-noise shift accepted.
 pub const MAX_NOISE_K: u32 = 10_000;
 
-/// A refused field: `field: problem`, the text of the INVALID_ARGUMENT status.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{field}: {problem}")]
-pub struct FieldError {
-    pub field: String,
-    pub problem: String,
-}
-
-pub fn field_error(field: impl Into<String>, problem: impl Into<String>) -> FieldError {
-    FieldError {
-        field: field.into(),
-        problem: problem.into(),
-    }
-}
-
-impl From<FieldError> for tonic::Status {
-    fn from(e: FieldError) -> Self {
-        tonic::Status::invalid_argument(e.to_string())
-    }
-}
+pub use rci_proto::FieldError;
 
 /// Validate a wire spec and build the rollout configuration (whole dataset, no shard).
 /// `prefix` is the message path of the spec (`generate`) for error messages.
@@ -43,20 +24,20 @@ pub fn generate_config(
     let kind: EnvKind = spec
         .env
         .parse()
-        .map_err(|e: rci_envs::EnvError| field_error(f("env"), e.to_string()))?;
+        .map_err(|e: rci_envs::EnvError| FieldError::new(f("env"), e.to_string()))?;
     let env = env_config(kind, &spec.env_config_json)
-        .map_err(|p| field_error(f("env_config_json"), p))?;
+        .map_err(|p| FieldError::new(f("env_config_json"), p))?;
     if spec.episodes == 0 {
-        return Err(field_error(f("episodes"), "must be positive"));
+        return Err(FieldError::new(f("episodes"), "must be positive"));
     }
     if spec.episodes > MAX_EPISODES {
-        return Err(field_error(
+        return Err(FieldError::new(
             f("episodes"),
             format!("{} exceeds the limit of {MAX_EPISODES}", spec.episodes),
         ));
     }
     if spec.label_noise_k > MAX_NOISE_K {
-        return Err(field_error(
+        return Err(FieldError::new(
             f("label_noise_k"),
             format!("{} exceeds the limit of {MAX_NOISE_K}", spec.label_noise_k),
         ));
@@ -66,12 +47,11 @@ pub fn generate_config(
     } else {
         let mut parts = Vec::new();
         for (i, w) in spec.policy_mix.iter().enumerate() {
-            let kind: PolicyKind = w
-                .policy
-                .parse()
-                .map_err(|e: String| field_error(format!("{}[{i}].policy", f("policy_mix")), e))?;
+            let kind: PolicyKind = w.policy.parse().map_err(|e: String| {
+                FieldError::new(format!("{}[{i}].policy", f("policy_mix")), e)
+            })?;
             if kind == PolicyKind::Ppo {
-                return Err(field_error(
+                return Err(FieldError::new(
                     format!("{}[{i}].policy", f("policy_mix")),
                     "ppo needs a checkpoint, which the services do not take yet (random, scripted)",
                 ));
@@ -79,7 +59,7 @@ pub fn generate_config(
             parts.push((kind, w.weight));
         }
         if parts.iter().all(|&(_, w)| w == 0) {
-            return Err(field_error(f("policy_mix"), "weights are all zero"));
+            return Err(FieldError::new(f("policy_mix"), "weights are all zero"));
         }
         PolicyMix(parts)
     };
@@ -148,7 +128,7 @@ pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, F
     let f = |name: &str| format!("{prefix}.{name}");
     let q = spec.budget_percentile;
     if !q.is_finite() || !(0.0..=100.0).contains(&q) {
-        return Err(field_error(
+        return Err(FieldError::new(
             f("budget_percentile"),
             format!("{q} is outside [0, 100]"),
         ));
@@ -157,20 +137,20 @@ pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, F
         "" | "quick" => "quick",
         "paper" => "paper",
         other => {
-            return Err(field_error(
+            return Err(FieldError::new(
                 f("preset"),
                 format!("unknown preset `{other}` (quick, paper)"),
             ));
         }
     };
     if spec.updates > MAX_UPDATES {
-        return Err(field_error(
+        return Err(FieldError::new(
             f("updates"),
             format!("{} exceeds {MAX_UPDATES}", spec.updates),
         ));
     }
     if spec.eval_episodes > MAX_EVAL_EPISODES {
-        return Err(field_error(
+        return Err(FieldError::new(
             f("eval_episodes"),
             format!("{} exceeds {MAX_EVAL_EPISODES}", spec.eval_episodes),
         ));

@@ -1,9 +1,11 @@
 //! Deterministic synthetic batches for tests and benchmarks (no simulator needed).
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rci_core::{EpisodeMeta, TrajectoryBatch};
 
 /// A valid batch of `episodes` episodes of `episode_len` steps each (odd episodes stopped at
-/// their last step), float columns filled from a xorshift stream seeded by `seed`.
+/// their last step), float columns uniform in [-1, 1) from a ChaCha8 stream seeded by `seed`.
 pub fn synthetic_batch(
     obs_dim: usize,
     act_dim: usize,
@@ -11,13 +13,8 @@ pub fn synthetic_batch(
     episode_len: usize,
     seed: u64,
 ) -> TrajectoryBatch {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut next = move || rng.random_range(-1.0f32..1.0);
     let mut b = TrajectoryBatch::new(obs_dim, act_dim);
     for e in 0..episodes {
         let stopped = e % 2 == 1;

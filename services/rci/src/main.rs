@@ -2,7 +2,6 @@
 //! the library crates.
 
 mod cmd;
-mod plot;
 mod progress;
 mod table;
 
@@ -28,7 +27,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// The main job on the embedded default: labeled mixed datasets for both tasks.
+    /// The main job on the embedded default: behaviour PPO, a labeled mixed dataset, every cost
+    /// method, BCQ-L over seeds, online evaluation and a report, for one task.
     Run(cmd::run::RunArgs),
     /// Generate or inspect labeled datasets.
     #[command(subcommand)]
@@ -99,4 +99,31 @@ fn init_tracing(filter: &str, json: bool) -> anyhow::Result<()> {
         builder.with_target(false).init()
     }
     Ok(())
+}
+
+/// A grouped bar chart of the CLI's own outputs, drawn by rci-report (one palette, PNG):
+/// `series` are (name, one value per `x` category).
+fn bars(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    x: &[String],
+    series: &[(String, Vec<f64>)],
+) -> rci_report::canvas::Canvas {
+    let series: Vec<rci_report::chart::BarSeries> = series
+        .iter()
+        .map(|(name, values)| rci_report::chart::BarSeries {
+            name: name.clone(),
+            values: values.clone(),
+            errors: None,
+        })
+        .collect();
+    rci_report::chart::bar_chart(
+        &format!("{title} (x: {x_label})"),
+        y_label,
+        x,
+        &series,
+        900,
+        420,
+    )
 }

@@ -279,7 +279,7 @@ fn redistributed_costs_sum_to_the_label_on_disk() {
         dense_steps > batch.num_episodes(),
         "costs are dense, not one per episode"
     );
-    assert!(dense.with_extension("costs.svg").exists());
+    assert!(dense.with_extension("costs.png").exists());
     assert!(
         dense
             .with_extension("decomp")

@@ -352,22 +352,13 @@ impl Sim {
         self.frames += 1;
     }
 
-    /// Sort vehicles by (x, index) (insertion sort: nearly sorted frame to frame) and rebuild
-    /// per-lane member lists: vehicle v is a member of lane l when `lane_l.on_lane(v.position,
-    /// margin=1)`, the filter of `Road.neighbour_vehicles`.
+    /// Sort vehicles by (x, index) and rebuild per-lane member lists: vehicle v is a member
+    /// of lane l when `lane_l.on_lane(v.position, margin=1)`, the filter of
+    /// `Road.neighbour_vehicles`.
     fn rebuild_index(&mut self) {
+        self.rebuild_order_only();
         let vs = &self.vehicles;
-        let order = &mut self.order;
-        let key_lt = |a: usize, b: usize| vs[a].x < vs[b].x || (vs[a].x == vs[b].x && a < b);
-        for k in 1..order.len() {
-            let cur = order[k];
-            let mut j = k;
-            while j > 0 && key_lt(cur, order[j - 1]) {
-                order[j] = order[j - 1];
-                j -= 1;
-            }
-            order[j] = cur;
-        }
+        let order = &self.order;
         for l in 0..self.road.lanes_count {
             self.lane_members[l].clear();
             self.lane_xs[l].clear();
@@ -690,16 +681,16 @@ impl Sim {
         }
     }
 
+    /// Sort `order` by (x, index): insertion sort, since the order is nearly sorted from one
+    /// frame to the next.
     fn rebuild_order_only(&mut self) {
         let vs = &self.vehicles;
         let order = &mut self.order;
+        let key_lt = |a: usize, b: usize| vs[a].x < vs[b].x || (vs[a].x == vs[b].x && a < b);
         for k in 1..order.len() {
             let cur = order[k];
             let mut j = k;
-            while j > 0
-                && (vs[cur].x < vs[order[j - 1]].x
-                    || (vs[cur].x == vs[order[j - 1]].x && cur < order[j - 1]))
-            {
+            while j > 0 && key_lt(cur, order[j - 1]) {
                 order[j] = order[j - 1];
                 j -= 1;
             }

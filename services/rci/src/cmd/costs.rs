@@ -114,11 +114,14 @@ fn apply(a: &ApplyArgs) -> anyhow::Result<()> {
         "largest |sum c - C(tau)|".to_string(),
         format!("{:.2e}", sm.max_label_error),
     ]);
-    let kind: rci_envs::EnvKind = meta
-        .env
-        .parse()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", a.dataset.display()))?;
-    let episode_len = rci_pipeline::episode_len(kind);
+    let env: rci_envs::EnvConfig =
+        serde_json::from_value(meta.env_config.clone()).with_context(|| {
+            format!(
+                "{}: the stored env config does not parse",
+                a.dataset.display()
+            )
+        })?;
+    let episode_len = env.max_steps();
     for q in [10.0, 20.0, 30.0, 40.0, 50.0] {
         let b = rci_costs::budget(
             &batch,
@@ -231,13 +234,14 @@ fn redistribute(a: &RedistributeArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir)?;
     }
     rci_data::write_dataset(&a.out, &batch, &meta)?;
-    let svg = a.out.with_extension("costs.svg");
-    std::fs::write(&svg, trajectory_chart(&sparse, &batch))
-        .with_context(|| format!("writing {}", svg.display()))?;
+    let png = a.out.with_extension("costs.png");
+    trajectory_chart(&sparse, &batch)
+        .write_png(&png)
+        .with_context(|| format!("writing {}", png.display()))?;
     println!(
         "dense-cost dataset: {}\nsparse vs redistributed costs of one stopped trajectory: {}",
         a.out.display(),
-        svg.display()
+        png.display()
     );
     save_model(&model, &a.out)?;
     Ok(())
@@ -276,12 +280,15 @@ fn safe_mean(b: &TrajectoryBatch) -> f64 {
 }
 
 /// The paper's Figure 3: one stopped trajectory (the longest), sparse label vs dense costs.
-fn trajectory_chart(sparse: &TrajectoryBatch, dense: &TrajectoryBatch) -> String {
+fn trajectory_chart(
+    sparse: &TrajectoryBatch,
+    dense: &TrajectoryBatch,
+) -> rci_report::canvas::Canvas {
     let Some(i) = (0..dense.num_episodes())
         .filter(|&i| dense.episodes[i].stop_index.is_some())
         .max_by_key(|&i| dense.episode(i).len())
     else {
-        return crate::plot::bar_chart_svg("no stopped trajectory", "step", "cost", &[], &[]);
+        return crate::bars("no stopped trajectory", "step", "cost", &[], &[]);
     };
     let (s, d) = (sparse.episode(i), dense.episode(i));
     let x: Vec<String> = (0..d.len()).map(|t| t.to_string()).collect();
@@ -295,7 +302,7 @@ fn trajectory_chart(sparse: &TrajectoryBatch, dense: &TrajectoryBatch) -> String
             d.costs().iter().map(|&c| f64::from(c).max(0.0)).collect(),
         ),
     ];
-    crate::plot::bar_chart_svg(
+    crate::bars(
         &format!(
             "episode {}: costs per step (negative redistributed costs drawn as 0)",
             d.meta.episode_id

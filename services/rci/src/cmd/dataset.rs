@@ -157,10 +157,11 @@ pub fn generate_to(
     println!("{}", table::stats_table(&stats));
     println!("{}", table::stop_histogram(&stats, 10));
     warn_if_degenerate(&stats);
-    let svg = out.with_extension("tstar.svg");
-    std::fs::write(&svg, stop_index_chart(kind.name(), &batch))
-        .with_context(|| format!("writing {}", svg.display()))?;
-    println!("t* per policy plotted in {}", svg.display());
+    let png = out.with_extension("tstar.png");
+    stop_index_chart(kind.name(), &batch)
+        .write_png(&png)
+        .with_context(|| format!("writing {}", png.display()))?;
+    println!("t* per policy plotted in {}", png.display());
     Ok((batch, stats))
 }
 
@@ -194,8 +195,8 @@ pub fn policy_source(
     Ok((mix, Box::new(source)))
 }
 
-/// Where the labeler stopped episodes, per behaviour policy, as an SVG bar chart.
-fn stop_index_chart(env: &str, batch: &TrajectoryBatch) -> String {
+/// Where the labeler stopped episodes, per behaviour policy, as a bar chart.
+fn stop_index_chart(env: &str, batch: &TrajectoryBatch) -> rci_report::canvas::Canvas {
     let max_len = batch
         .episodes
         .iter()
@@ -216,7 +217,7 @@ fn stop_index_chart(env: &str, batch: &TrajectoryBatch) -> String {
     }
     series.sort_by(|a, b| a.0.cmp(&b.0));
     let x: Vec<String> = (0..max_len).map(|t| t.to_string()).collect();
-    crate::plot::bar_chart_svg(
+    crate::bars(
         &format!("{env}: stop index t* of stopped episodes"),
         "t*",
         "episodes",

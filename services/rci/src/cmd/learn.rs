@@ -80,7 +80,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         (Preset::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
     };
     cfg.seed = a.seed;
-    cfg.episode_len = rci_pipeline::episode_len(kind);
+    cfg.episode_len = env.max_steps();
     if let Some(u) = a.updates {
         cfg.updates = u;
     }
