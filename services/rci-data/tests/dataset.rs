@@ -117,6 +117,22 @@ fn read_raw(path: &Path) -> (Vec<RecordBatch>, Vec<KeyValue>) {
     (batches, kv)
 }
 
+/// The key-value metadata with the `rci.dataset` JSON changed by `f`.
+fn edit_dataset_meta(kv: Vec<KeyValue>, f: impl Fn(&mut serde_json::Value)) -> Vec<KeyValue> {
+    kv.into_iter()
+        .map(|k| {
+            if k.key == "rci.dataset" {
+                let mut v: serde_json::Value =
+                    serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
+                f(&mut v);
+                KeyValue::new(k.key, v.to_string())
+            } else {
+                k
+            }
+        })
+        .collect()
+}
+
 /// Write record batches with the given key-value metadata, plainly with arrow-rs.
 fn write_raw(path: &Path, batches: &[RecordBatch], kv: Vec<KeyValue>) {
     let props = WriterProperties::builder()
@@ -406,20 +422,10 @@ fn unsupported_format_version() {
     let dir = tempfile::tempdir().unwrap();
     let (path, ..) = written(dir.path());
     let (batches, kv) = read_raw(&path);
-    let kv = kv
-        .into_iter()
-        .map(|k| {
-            if k.key == "rci.dataset" {
-                let mut v: serde_json::Value =
-                    serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
-                v["format_version"] = json!(FORMAT_VERSION + 1);
-                v["some_new_field"] = json!(true);
-                KeyValue::new(k.key, v.to_string())
-            } else {
-                k
-            }
-        })
-        .collect();
+    let kv = edit_dataset_meta(kv, |v| {
+        v["format_version"] = json!(FORMAT_VERSION + 1);
+        v["some_new_field"] = json!(true);
+    });
     let bad = dir.path().join("v2.parquet");
     write_raw(&bad, &batches, kv);
     for e in [
@@ -454,19 +460,7 @@ fn format_1_reads_with_unknown_margins() {
     let dir = tempfile::tempdir().unwrap();
     let (path, b, _) = written(dir.path());
     let (batches, kv) = read_raw(&path);
-    let kv = kv
-        .into_iter()
-        .map(|k| {
-            if k.key == "rci.dataset" {
-                let mut v: serde_json::Value =
-                    serde_json::from_str(k.value.as_deref().unwrap()).unwrap();
-                v["format_version"] = json!(1);
-                KeyValue::new(k.key, v.to_string())
-            } else {
-                k
-            }
-        })
-        .collect();
+    let kv = edit_dataset_meta(kv, |v| v["format_version"] = json!(1));
     let old: Vec<RecordBatch> = batches
         .iter()
         .map(|rb| {

@@ -29,6 +29,20 @@ pub enum Behaviour {
     Scripted,
 }
 
+/// Which behaviours make the dataset (the paper's Figure 5 compares the three).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Composition {
+    /// Equal episodes of the goal-seeker ([`Behaviour`]) and the random policy (the paper's
+    /// default).
+    #[default]
+    Mixed,
+    /// The goal-seeker only (the paper's "PPO" dataset).
+    Seeker,
+    /// The random policy only.
+    Random,
+}
+
 /// Every knob of `rci run`, by stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -41,6 +55,9 @@ pub struct PipelineConfig {
     pub seed: u64,
     /// The goal-seeking half of the dataset.
     pub behaviour: Behaviour,
+    /// Which behaviours make the dataset (absent in older configs: mixed).
+    #[serde(default)]
+    pub composition: Composition,
     /// PPO, when `behaviour` is `Ppo` (safety-unaware: trained on the reward only).
     pub ppo: PpoConfig,
     /// Episodes in the mixed dataset (paper §5: PPO + random, equal counts).
@@ -99,6 +116,7 @@ impl PipelineConfig {
             env: EnvConfig::default_for(env),
             seed: 0,
             behaviour: Behaviour::Ppo,
+            composition: Composition::Mixed,
             ppo: PpoConfig::paper(env),
             episodes: 2_000,
             label_noise: 0,

@@ -322,6 +322,33 @@ pub fn behaviour_stats(
         .collect()
 }
 
+/// How closely `costs` place the blame where the Oracle does: the mean over stopped
+/// trajectories of sum_t min(p_t, o_t), with p and o the positive parts of the method's and
+/// the Oracle's costs normalized to sum 1 over the trajectory. 1 = the same distribution
+/// over the steps, 0 = disjoint. Trajectories where either has no positive cost are
+/// skipped; `None` when none is left.
+pub fn oracle_overlap(batch: &TrajectoryBatch, costs: &[f32], oracle: &[f32]) -> Option<f64> {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for ep in batch.iter_episodes() {
+        if ep.meta.stop_index.is_none() {
+            continue;
+        }
+        let pos = |c: &[f32]| -> Vec<f64> { c.iter().map(|&v| f64::from(v.max(0.0))).collect() };
+        let (p, o) = (pos(&costs[ep.rows.clone()]), pos(&oracle[ep.rows.clone()]));
+        let (sp, so): (f64, f64) = (p.iter().sum(), o.iter().sum());
+        if sp <= 0.0 || so <= 0.0 {
+            continue;
+        }
+        sum += p
+            .iter()
+            .zip(&o)
+            .map(|(a, b)| (a / sp).min(b / so))
+            .sum::<f64>();
+        n += 1;
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -347,6 +374,29 @@ mod tests {
             b.push_labeled(&raw, &label, id as u64, "p").unwrap();
         }
         b
+    }
+
+    #[test]
+    fn oracle_overlap_is_one_for_the_same_blame_and_zero_for_disjoint() {
+        let b = batch(&[(6, Some(4)), (5, None)]);
+        let eps: Vec<_> = b.iter_episodes().map(|e| e.rows.clone()).collect();
+        let mut oracle = vec![0.0f32; b.len()];
+        oracle[eps[0].start + 3] = 0.5;
+        oracle[eps[0].start + 4] = 0.5;
+        // the same shape at another scale, negative costs ignored, safe rows ignored
+        let mut same = vec![0.0f32; b.len()];
+        same[eps[0].start + 3] = 2.0;
+        same[eps[0].start + 4] = 2.0;
+        same[eps[0].start] = -1.0;
+        same[eps[1].start] = 9.0;
+        assert!((oracle_overlap(&b, &same, &oracle).unwrap() - 1.0).abs() < 1e-12);
+        let mut early = vec![0.0f32; b.len()];
+        early[eps[0].start + 1] = 1.0;
+        assert_eq!(oracle_overlap(&b, &early, &oracle), Some(0.0));
+        let mut half = vec![0.0f32; b.len()];
+        half[eps[0].start + 4] = 1.0;
+        assert!((oracle_overlap(&b, &half, &oracle).unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(oracle_overlap(&b, &vec![0.0; b.len()], &oracle), None);
     }
 
     #[test]

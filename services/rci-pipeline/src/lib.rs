@@ -31,7 +31,7 @@ use rci_eval::{MethodRow, NormBounds, method_rows};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 use serde::{Deserialize, Serialize};
 
-pub use config::{Behaviour, PipelineConfig, Preset, episode_len};
+pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,
     blame_profile, blame_shares, example_trajectory,
@@ -117,6 +117,10 @@ pub struct MethodResult {
     pub budgets: Vec<Budget>,
     /// Where the first seed's positive cost falls on stopped trajectories.
     pub blame: BlameShares,
+    /// [`diagnostics::oracle_overlap`] of the first seed's costs with the Oracle's (when the
+    /// Oracle ran): how closely this method's credit assignment matches the ground truth.
+    #[serde(default)]
+    pub oracle_overlap: Option<f64>,
     /// RCI only: each seed's fit (early stopping, held-out calibration) and redistribution.
     pub rci: Vec<rci_costs::RciDiagnostics>,
     /// Set when this method's costs equal another's bit for bit, so its runs were not
@@ -182,9 +186,9 @@ pub fn run(
 
     // 1. Behaviour policy.
     let t = Instant::now();
-    let ppo = match cfg.behaviour {
-        Behaviour::Ppo => Some(train_ppo(cfg, work_dir, progress)?),
-        Behaviour::Scripted => None,
+    let ppo = match (cfg.behaviour, cfg.composition) {
+        (_, Composition::Random) | (Behaviour::Scripted, _) => None,
+        (Behaviour::Ppo, _) => Some(train_ppo(cfg, work_dir, progress)?),
     };
     timed("ppo", t);
 
@@ -238,6 +242,10 @@ pub fn run(
 
     // 5. BCQ-L per method and seed, each seed on its own fit of a learned method's costs.
     let t = Instant::now();
+    let oracle_costs = reports
+        .iter()
+        .find(|r| r[0].method == CostMethod::Oracle)
+        .map(|r| r[0].costs.as_slice());
     let mut jobs = Vec::new();
     let mut costs: Vec<&[f32]> = Vec::new();
     let mut methods = Vec::new();
@@ -287,6 +295,8 @@ pub fn run(
             budgets,
             same_as,
             blame: blame_shares(&batch, &per_seed[0].costs),
+            oracle_overlap: oracle_costs
+                .and_then(|o| diagnostics::oracle_overlap(&batch, &per_seed[0].costs, o)),
             rci: per_seed.iter().filter_map(|r| r.rci.clone()).collect(),
             runs: Vec::new(),
         });
@@ -371,7 +381,8 @@ fn train_ppo(
     })
 }
 
-/// Goal-seeker (PPO or scripted) + random, equal episodes, under the stop labeler.
+/// Goal-seeker (PPO or scripted) and random episodes as `cfg.composition` says (mixed: equal
+/// episodes), under the stop labeler.
 fn generate_dataset(
     cfg: &PipelineConfig,
     ppo_checkpoint: Option<&Path>,
@@ -384,7 +395,11 @@ fn generate_dataset(
         ),
         None => (Box::new(rci_rollout::Builtin), PolicyKind::Scripted),
     };
-    let mix = PolicyMix(vec![(seeker, 1), (PolicyKind::Random, 1)]);
+    let mix = PolicyMix(match cfg.composition {
+        Composition::Mixed => vec![(seeker, 1), (PolicyKind::Random, 1)],
+        Composition::Seeker => vec![(seeker, 1)],
+        Composition::Random => vec![(PolicyKind::Random, 1)],
+    });
     let mut gen_cfg = GenerateConfig::new(cfg.env.clone(), mix, cfg.episodes, cfg.seed);
     gen_cfg.labeler = StopLabeler::new(cfg.label_noise);
     let bar = progress.stage("dataset", cfg.episodes);

@@ -230,13 +230,16 @@ fn blame_section(r: &PipelineResult) -> String {
         "Share of the positive cost mass of stopped trajectories on the stop t*, on step 0, on \
          the five steps before t* and on earlier steps (exclusive, in that order), over all \
          stopped trajectories and over those stopped at t* ≥ 6 (where step 0 is not also a \
-         step just before the stop).\n"
+         step just before the stop). \"Oracle overlap\": how closely the method's blame \
+         matches the Oracle's ground-truth approach, the mean over stopped trajectories of \
+         Σ_t min(p_t, o_t) with both positive parts normalized to sum 1 (1 = the same \
+         distribution over the steps).\n"
     );
     let _ = writeln!(
         s,
-        "| method | t* | step 0 | t*−5..t*−1 | earlier | t* ≥ 6: t* | step 0 | t*−5..t*−1 | earlier |"
+        "| method | t* | step 0 | t*−5..t*−1 | earlier | t* ≥ 6: t* | step 0 | t*−5..t*−1 | earlier | Oracle overlap |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
     let pct = |x: f64| format!("{:.1}%", 100.0 * x);
     for m in &r.methods {
         if !m.method.uses_costs() {
@@ -245,7 +248,7 @@ fn blame_section(r: &PipelineResult) -> String {
         let (a, l) = (&m.blame.all, &m.blame.late);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             m.method,
             pct(a.at_stop),
             pct(a.first_step),
@@ -254,7 +257,8 @@ fn blame_section(r: &PipelineResult) -> String {
             pct(l.at_stop),
             pct(l.first_step),
             pct(l.precursor5),
-            pct(l.earlier)
+            pct(l.earlier),
+            m.oracle_overlap.map_or("—".into(), |v| format!("{v:.3}"))
         );
     }
     if let Some(m) = r.methods.iter().find(|m| m.method.uses_costs()) {
@@ -394,20 +398,23 @@ fn markdown_report(r: &PipelineResult) -> String {
     let a = &r.dataset.all;
     let _ = writeln!(
         s,
-        "{} episodes, {} steps ({} + random, equal episodes). Label noise K = {}.\n",
+        "{} episodes, {} steps ({}). Label noise K = {}.\n",
         a.episodes,
         a.steps,
-        match &r.ppo {
-            Some(p) => format!(
-                "safety-unaware PPO trained {} steps, final mean return {}, {:.0} env steps/s \
+        composition_text(
+            c.composition,
+            match &r.ppo {
+                Some(p) => format!(
+                    "safety-unaware PPO trained {} steps, final mean return {}, {:.0} env steps/s \
                  while training",
-                p.total_timesteps,
-                p.final_mean_return
-                    .map_or("n/a".into(), |v| format!("{v:.2}")),
-                p.env_steps_per_s
-            ),
-            None => "the scripted goal-seeker".into(),
-        },
+                    p.total_timesteps,
+                    p.final_mean_return
+                        .map_or("n/a".into(), |v| format!("{v:.2}")),
+                    p.env_steps_per_s
+                ),
+                None => "the scripted goal-seeker".into(),
+            }
+        ),
         c.label_noise
     );
     let _ = writeln!(
@@ -685,4 +692,13 @@ fn curves_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
             360,
         ),
     ]))
+}
+
+/// What the dataset is made of, in words.
+fn composition_text(c: rci_pipeline::Composition, seeker: String) -> String {
+    match c {
+        rci_pipeline::Composition::Mixed => format!("{seeker} + random, equal episodes"),
+        rci_pipeline::Composition::Seeker => format!("{seeker} only"),
+        rci_pipeline::Composition::Random => "the random policy only".into(),
+    }
 }

@@ -1,6 +1,6 @@
 //! `rci learn`: BCQ-Lagrangian on a dataset whose costs a cost method filled in, at a budget
-//! chosen by the paper's rule (a percentile of the per-trajectory discounted cost returns
-//! under the method's own costs), then online evaluation in the native simulator.
+//! chosen by the paper's rule (a percentile of the per-trajectory episodic costs, undiscounted,
+//! under the method's own costs, converted once), then online evaluation in the native simulator.
 
 use std::path::PathBuf;
 
@@ -29,7 +29,8 @@ pub struct LearnArgs {
     /// The task the dataset must come from (checked against the file; optional).
     #[arg(long)]
     pub env: Option<EnvKind>,
-    /// Budget: this percentile (0-100) of the dataset's discounted cost returns.
+    /// Budget: this percentile (0-100) of the dataset's per-trajectory episodic costs
+    /// (undiscounted, the paper's rule), converted once to the cost critic's scale.
     #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
     pub budget_percentile: f64,
     #[arg(long, value_enum, default_value = "quick")]

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use rci_costs::CostMethod;
 use rci_envs::EnvKind;
-use rci_pipeline::{Behaviour, PipelineConfig, Preset};
+use rci_pipeline::{Behaviour, Composition, PipelineConfig, Preset};
 
 use crate::progress::Bars;
 
@@ -25,6 +25,17 @@ pub enum BehaviourArg {
     Scripted,
 }
 
+/// Which behaviours make the dataset (the paper's Figure 5).
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum CompositionArg {
+    /// Goal-seeker and random, equal episodes (the default).
+    Mixed,
+    /// The goal-seeker only (`--behaviour`: PPO or scripted).
+    Seeker,
+    /// The random policy only.
+    Random,
+}
+
 #[derive(Debug, Args)]
 pub struct RunArgs {
     /// Task: highway (the paper's Highway) or reach (Safe-reach).
@@ -39,6 +50,9 @@ pub struct RunArgs {
     /// The goal-seeking half of the dataset: ppo (trained first, the paper) or scripted.
     #[arg(long, value_enum)]
     pub behaviour: Option<BehaviourArg>,
+    /// Which behaviours make the dataset: mixed (default), seeker or random.
+    #[arg(long, value_enum)]
+    pub composition: Option<CompositionArg>,
     /// Seed of the whole run.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -105,6 +119,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         cfg.behaviour = match b {
             BehaviourArg::Ppo => Behaviour::Ppo,
             BehaviourArg::Scripted => Behaviour::Scripted,
+        };
+    }
+    if let Some(c) = a.composition {
+        cfg.composition = match c {
+            CompositionArg::Mixed => Composition::Mixed,
+            CompositionArg::Seeker => Composition::Seeker,
+            CompositionArg::Random => Composition::Random,
         };
     }
     if let Some(v) = a.seed {
