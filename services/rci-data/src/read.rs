@@ -75,20 +75,8 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
     let (od, ad) = (meta.obs_dim, meta.act_dim);
     let reader = PosFile::new(file, file_len);
 
-    // contiguous runs of row groups with about equal rows, one per thread
     let workers = worker_count(0).min(group_rows.len()).max(1);
-    let mut parts: Vec<(Vec<usize>, usize, usize)> = Vec::with_capacity(workers); // groups, first row, rows
-    let (mut g, mut row) = (0, 0);
-    for k in 0..workers {
-        let target = total_rows * (k + 1) / workers;
-        let (first, mut groups) = (row, Vec::new());
-        while g < group_rows.len() && (row < target || k + 1 == workers) {
-            groups.push(g);
-            row += group_rows[g];
-            g += 1;
-        }
-        parts.push((groups, first, row - first));
-    }
+    let parts = plan_parts(&group_rows, workers);
 
     let mut observations = vec![0f32; total_rows * od];
     let mut next_observations = vec![0f32; total_rows * od];
@@ -100,14 +88,15 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
             &mut actions[..],
         );
         let mut jobs = Vec::with_capacity(parts.len());
-        for (groups, first, rows) in parts {
-            let (o, r1) = std::mem::take(&mut obs_rest).split_at_mut(rows * od);
-            let (n, r2) = std::mem::take(&mut next_rest).split_at_mut(rows * od);
-            let (a, r3) = std::mem::take(&mut act_rest).split_at_mut(rows * ad);
+        for range in parts {
+            let rows = range.rows;
+            let (obs, r1) = std::mem::take(&mut obs_rest).split_at_mut(rows * od);
+            let (next, r2) = std::mem::take(&mut next_rest).split_at_mut(rows * od);
+            let (act, r3) = std::mem::take(&mut act_rest).split_at_mut(rows * ad);
             (obs_rest, next_rest, act_rest) = (r1, r2, r3);
-            jobs.push((groups, first, rows, o, n, a));
+            jobs.push((range, Vectors { obs, next, act }));
         }
-        let run = |(groups, first, rows, o, n, a): Job<'_>| {
+        let run = |(range, out): (RowRange, Vectors<'_>)| {
             let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(
                 reader.clone(),
                 arrow_meta.clone(),
@@ -116,20 +105,9 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
                 arrow_meta.parquet_schema(),
                 layout.indices.iter().copied(),
             ))
-            .with_row_groups(groups)
+            .with_row_groups(range.groups)
             .with_batch_size(READ_BATCH_ROWS);
-            read_part(
-                path,
-                &layout,
-                builder,
-                first,
-                rows,
-                Vectors {
-                    obs: o,
-                    next: n,
-                    act: a,
-                },
-            )
+            read_part(path, &layout, builder, range.first, range.rows, out)
         };
         if jobs.len() == 1 {
             jobs.into_iter().map(run).collect()
@@ -170,14 +148,38 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
     Ok((batch, meta))
 }
 
-type Job<'a> = (
-    Vec<usize>,
-    usize,
-    usize,
-    &'a mut [f32],
-    &'a mut [f32],
-    &'a mut [f32],
-);
+/// A contiguous run of row groups and the file rows they hold: one decoder thread's share.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct RowRange {
+    groups: Vec<usize>,
+    /// File row of the first row of the first group.
+    first: usize,
+    rows: usize,
+}
+
+/// Split row groups (their row counts, in file order) into `workers` contiguous runs of about
+/// equal rows; the last run takes what is left, so every group is in exactly one run.
+fn plan_parts(group_rows: &[usize], workers: usize) -> Vec<RowRange> {
+    let total: usize = group_rows.iter().sum();
+    let workers = workers.max(1);
+    let mut parts = Vec::with_capacity(workers);
+    let (mut g, mut row) = (0, 0);
+    for k in 0..workers {
+        let target = total * (k + 1) / workers;
+        let (first, mut groups) = (row, Vec::new());
+        while g < group_rows.len() && (row < target || k + 1 == workers) {
+            groups.push(g);
+            row += group_rows[g];
+            g += 1;
+        }
+        parts.push(RowRange {
+            groups,
+            first,
+            rows: row - first,
+        });
+    }
+    parts
+}
 
 /// Open `path`, tell missing / not Parquet / truncated apart, and parse the footer.
 fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
@@ -665,4 +667,36 @@ fn assemble(
     }
     b.episode_starts.push(ids.len());
     Ok(b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plan_parts_covers_every_group_once_in_order() {
+        let groups = [64, 64, 64, 10];
+        let parts = plan_parts(&groups, 2);
+        assert_eq!(
+            parts,
+            vec![
+                RowRange {
+                    groups: vec![0, 1],
+                    first: 0,
+                    rows: 128
+                },
+                RowRange {
+                    groups: vec![2, 3],
+                    first: 128,
+                    rows: 74
+                },
+            ]
+        );
+        for w in 1..6 {
+            let p = plan_parts(&groups, w);
+            let all: Vec<usize> = p.iter().flat_map(|r| r.groups.clone()).collect();
+            assert_eq!(all, vec![0, 1, 2, 3], "{w} workers");
+            assert_eq!(p.iter().map(|r| r.rows).sum::<usize>(), 202);
+        }
+    }
 }

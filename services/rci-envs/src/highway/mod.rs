@@ -20,6 +20,7 @@
 //! measured as progress ([`HighwayConfig::reward_speed_from_progress`]). The dynamics, the
 //! observation and everything a scene replays are highway-env's.
 
+mod collision;
 mod scene;
 mod sim;
 #[cfg(test)]

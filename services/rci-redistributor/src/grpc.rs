@@ -1,0 +1,427 @@
+//! The `Redistributor` gRPC service: `PutShard` into the spool (or the shared-memory
+//! inbox), `Redistribute` over a spooled job or an inline batch, `Fit`, `Release`.
+
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use rci_core::TrajectoryBatch;
+use rci_costs::{CostConfig, CostMethod};
+use rci_proto::FieldError;
+use rci_proto::batch_to_chunks;
+use rci_proto::chunk::Assembler;
+use rci_proto::v1::redistributor_server::Redistributor;
+use rci_proto::v1::{self, put_shard_request, redistribute_request};
+use rci_service::{BulkPath, Meter};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use crate::spool::{load_job, release, shard_path, write_spool};
+use crate::{batcher, inbox};
+
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>> + Send>>;
+
+#[derive(Debug)]
+pub(crate) struct Service {
+    pub(crate) spool: PathBuf,
+    /// Present when `bulk_path = shm`.
+    pub(crate) inbox: Option<Arc<inbox::Inbox>>,
+    pub(crate) shm_wait: Duration,
+    pub(crate) batcher: batcher::Batcher,
+    pub(crate) meter: Arc<Meter>,
+}
+
+/// Job ids become directory names in the spool.
+fn check_job_id(field: &str, id: &str) -> Result<(), Status> {
+    rci_service::file_safe_id(field, id, 64)
+}
+
+#[tonic::async_trait]
+impl Redistributor for Service {
+    async fn put_shard(
+        &self,
+        request: Request<Streaming<v1::PutShardRequest>>,
+    ) -> Result<Response<v1::PutShardResponse>, Status> {
+        let mut stream = request.into_inner();
+        let key = match stream.message().await? {
+            Some(v1::PutShardRequest {
+                msg: Some(put_shard_request::Msg::Key(k)),
+            }) => k,
+            _ => {
+                return Err(Status::from(FieldError::new(
+                    "key",
+                    "the first message must be the shard key",
+                )));
+            }
+        };
+        check_job_id("key.job_id", &key.job_id)?;
+        let span = tracing::info_span!("put_shard", job_id = %key.job_id, shard_id = key.shard_id);
+        async move {
+            let start = Instant::now();
+            let (batch, chunks, path_bytes, via) = match key.shm_sequence {
+                Some(sequence) => {
+                    let batch = self.take_shm(&key, sequence, &mut stream).await?;
+                    let chunks = batch_to_chunks(&batch.0);
+                    (batch.0, chunks, batch.1 as u64, BulkPath::Shm)
+                }
+                None => {
+                    let (batch, chunks, bytes) = read_chunks(&mut stream).await?;
+                    (batch, chunks, bytes, BulkPath::Grpc)
+                }
+            };
+            let path = shard_path(&self.spool, &key.job_id, key.shard_id);
+            let written = tokio::task::spawn_blocking(move || write_spool(&path, &chunks))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+                .map_err(|e| Status::internal(format!("spooling the shard: {e}")))?;
+            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            let (grpc_bytes, shm_bytes) = match via {
+                BulkPath::Grpc => (path_bytes, 0),
+                BulkPath::Shm => (0, path_bytes),
+            };
+            let m = &self.meter;
+            Meter::add(&m.shards, 1);
+            Meter::add(&m.trajectories, batch.num_episodes() as u64);
+            Meter::add(&m.grpc_bytes, grpc_bytes);
+            Meter::add(&m.shm_bytes, shm_bytes);
+            tracing::info!(
+                bulk_path = %via,
+                episodes = batch.num_episodes(),
+                steps = batch.len(),
+                grpc_bytes,
+                shm_bytes,
+                spool_bytes = written,
+                mb_per_s = path_bytes as f64 / 1e6 / secs,
+                "shard stored"
+            );
+            Ok(Response::new(v1::PutShardResponse {
+                episodes: batch.num_episodes() as u64,
+                steps: batch.len() as u64,
+                bytes: path_bytes,
+            }))
+        }
+        .instrument(span)
+        .await
+    }
+
+    type RedistributeStream = ChunkStream;
+
+    async fn redistribute(
+        &self,
+        request: Request<Streaming<v1::RedistributeRequest>>,
+    ) -> Result<Response<Self::RedistributeStream>, Status> {
+        let mut stream = request.into_inner();
+        let header = read_header(&mut stream).await?;
+        let (method, cost_cfg) = parse_header(&header)?;
+        let span = tracing::info_span!(
+            "redistribute",
+            job_id = %header.job_id,
+            method = %method,
+            seed = header.seed,
+            model_id = %header.model_id
+        );
+        let model = if header.model_id.is_empty() {
+            None
+        } else {
+            check_job_id("header.model_id", &header.model_id)?;
+            let dir = self.spool.join(MODELS).join(&header.model_id);
+            if !dir.exists() {
+                return Err(Status::not_found(format!(
+                    "header.model_id: no model `{}`",
+                    header.model_id
+                )));
+            }
+            Some(dir)
+        };
+        let batch = self
+            .read_batch(&header, &mut stream)
+            .instrument(span.clone())
+            .await?;
+        let start = Instant::now();
+        let costed = match model {
+            // A fitted model: through the batcher, which merges concurrent requests.
+            Some(dir) => self.batcher.redistribute(dir, batch).await?,
+            None => {
+                let span = span.clone();
+                tokio::task::spawn_blocking(move || {
+                    let _g = span.enter();
+                    let mut batch = batch;
+                    batch.costs =
+                        rci_costs::dense_costs(method, &batch, &cost_cfg, &mut |stage, d, n| {
+                            tracing::debug!(stage, done = d, total = n, "cost progress")
+                        })
+                        .map_err(cost_status)?
+                        .costs;
+                    Ok::<_, Status>(batch)
+                })
+                .await
+                .map_err(|e| Status::internal(e.to_string()))??
+            }
+        };
+        let secs = start.elapsed().as_secs_f64().max(1e-9);
+        Meter::add(&self.meter.redistributed, costed.num_episodes() as u64);
+        span.in_scope(|| {
+            tracing::info!(
+                episodes = costed.num_episodes(),
+                steps = costed.len(),
+                seconds = secs,
+                trajectories_per_s = costed.num_episodes() as f64 / secs,
+                "dense costs computed"
+            )
+        });
+        let chunks = batch_to_chunks(&costed);
+        let out = tokio_stream::iter(chunks.into_iter().map(Ok));
+        Ok(Response::new(Box::pin(out) as ChunkStream))
+    }
+
+    async fn fit(
+        &self,
+        request: Request<Streaming<v1::RedistributeRequest>>,
+    ) -> Result<Response<v1::FitResponse>, Status> {
+        let mut stream = request.into_inner();
+        let header = read_header(&mut stream).await?;
+        let (_, cost_cfg) = parse_header(&header)?;
+        if !header.model_id.is_empty() {
+            return Err(Status::from(FieldError::new(
+                "header.model_id",
+                "Fit makes a model; leave it empty",
+            )));
+        }
+        let model_id = format!("model-{}", uuid::Uuid::new_v4().simple());
+        let span = tracing::info_span!(
+            "fit",
+            job_id = %header.job_id,
+            method = "rci",
+            seed = header.seed,
+            model_id = %model_id
+        );
+        let batch = self
+            .read_batch(&header, &mut stream)
+            .instrument(span.clone())
+            .await?;
+        let dir = self.spool.join(MODELS).join(&model_id);
+        let seed = header.seed;
+        let out = tokio::task::spawn_blocking(move || {
+            let _g = span.enter();
+            let start = Instant::now();
+            let dc = rci_decomp::DecompConfig {
+                seed,
+                ..cost_cfg.decomp
+            };
+            let model = rci_decomp::fit(&batch, &dc, &mut |p| {
+                tracing::debug!(epoch = p.epoch, epochs = p.epochs, "fit progress")
+            })
+            .map_err(|e| match e {
+                rci_decomp::DecompError::Batch(_) | rci_decomp::DecompError::Empty => {
+                    Status::invalid_argument(format!("trajectories: {e}"))
+                }
+                rci_decomp::DecompError::Config(_) => {
+                    Status::from(FieldError::new("header.cost_config_json", e))
+                }
+                other => Status::internal(other.to_string()),
+            })?;
+            let check = model
+                .redistribute(&batch)
+                .map_err(|e| Status::internal(e.to_string()))?;
+            model
+                .save(&dir)
+                .map_err(|e| Status::internal(format!("saving the model: {e}")))?;
+            let seconds = start.elapsed().as_secs_f64();
+            tracing::info!(
+                episodes = batch.num_episodes(),
+                steps = batch.len(),
+                seconds,
+                max_return_error = check.max_return_error,
+                "decomposition fitted"
+            );
+            Ok::<_, Status>(v1::FitResponse {
+                model_id: String::new(),
+                episodes: batch.num_episodes() as u64,
+                steps: batch.len() as u64,
+                seconds,
+                max_return_error: check.max_return_error,
+            })
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))??;
+        Ok(Response::new(v1::FitResponse { model_id, ..out }))
+    }
+
+    async fn release_job(
+        &self,
+        request: Request<v1::ReleaseJobRequest>,
+    ) -> Result<Response<v1::ReleaseJobResponse>, Status> {
+        let job_id = request.into_inner().job_id;
+        check_job_id("job_id", &job_id)?;
+        if job_id == MODELS {
+            return Err(Status::from(FieldError::new(
+                "job_id",
+                "names the model store, not a job",
+            )));
+        }
+        let dir = self.spool.join(&job_id);
+        let (shards, bytes) = tokio::task::spawn_blocking(move || release(&dir))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(|e| Status::internal(format!("removing the spool of {job_id}: {e}")))?;
+        tracing::info!(%job_id, shards, bytes, "spool released");
+        Ok(Response::new(v1::ReleaseJobResponse {
+            shards_removed: shards,
+            bytes_freed: bytes,
+        }))
+    }
+}
+
+/// Fitted models live under `<spool>/models/<model_id>/`.
+const MODELS: &str = "models";
+
+async fn read_header(
+    stream: &mut Streaming<v1::RedistributeRequest>,
+) -> Result<v1::RedistributeHeader, Status> {
+    match stream.message().await? {
+        Some(v1::RedistributeRequest {
+            msg: Some(redistribute_request::Msg::Header(h)),
+        }) => Ok(h),
+        _ => Err(Status::from(FieldError::new(
+            "header",
+            "the first message must be the header",
+        ))),
+    }
+}
+
+/// The cost method (rci when empty and a model is named) and the cost config, seeded.
+fn parse_header(h: &v1::RedistributeHeader) -> Result<(CostMethod, CostConfig), Status> {
+    let method: CostMethod = if h.cost_method.is_empty() && !h.model_id.is_empty() {
+        CostMethod::Rci
+    } else {
+        h.cost_method.parse().map_err(|e: rci_costs::CostError| {
+            Status::from(FieldError::new("header.cost_method", e))
+        })?
+    };
+    if !h.model_id.is_empty() && method != CostMethod::Rci {
+        return Err(Status::from(FieldError::new(
+            "header.cost_method",
+            format!("a fitted model gives rci costs, not {method}"),
+        )));
+    }
+    let mut cfg: CostConfig = if h.cost_config_json.trim().is_empty() {
+        CostConfig::default()
+    } else {
+        serde_json::from_str(&h.cost_config_json)
+            .map_err(|e| Status::from(FieldError::new("header.cost_config_json", e)))?
+    };
+    cfg.seed = h.seed;
+    Ok((method, cfg))
+}
+
+fn cost_status(e: rci_costs::CostError) -> Status {
+    match e {
+        rci_costs::CostError::Batch(_) | rci_costs::CostError::Empty => {
+            Status::invalid_argument(format!("trajectories: {e}"))
+        }
+        rci_costs::CostError::Config(_) => {
+            Status::from(FieldError::new("header.cost_config_json", e))
+        }
+        other => Status::internal(other.to_string()),
+    }
+}
+
+/// The chunks after a shard key, reassembled and checked; also their encoded size.
+async fn read_chunks(
+    stream: &mut Streaming<v1::PutShardRequest>,
+) -> Result<(TrajectoryBatch, Vec<v1::TrajectoryChunk>, u64), Status> {
+    let mut asm = Assembler::new();
+    let mut chunks = Vec::new();
+    let mut bytes = 0u64;
+    while let Some(m) = stream.message().await? {
+        match m.msg {
+            Some(put_shard_request::Msg::Chunk(c)) => {
+                bytes += c.encoded_len() as u64;
+                asm.push(c.clone())
+                    .map_err(|e| Status::invalid_argument(e.to_string()))?;
+                chunks.push(c);
+            }
+            _ => {
+                return Err(Status::from(FieldError::new(
+                    "chunk",
+                    "expected a chunk after the key",
+                )));
+            }
+        }
+    }
+    let batch = asm
+        .finish()
+        .map_err(|e| Status::invalid_argument(e.to_string()))?
+        .ok_or_else(|| {
+            Status::from(FieldError::new("chunk", "a shard needs at least one chunk"))
+        })?;
+    Ok((batch, chunks, bytes))
+}
+
+impl Service {
+    /// The batch a key announces as sent over shared memory (no chunks may follow).
+    async fn take_shm(
+        &self,
+        key: &v1::ShardKey,
+        sequence: u64,
+        stream: &mut Streaming<v1::PutShardRequest>,
+    ) -> Result<(TrajectoryBatch, usize), Status> {
+        let Some(inbox) = &self.inbox else {
+            return Err(Status::failed_precondition(
+                "key.shm_sequence: this redistributor has no shared-memory inbox \
+                 (bulk_path = grpc); send the shard as chunks",
+            ));
+        };
+        if stream.message().await?.is_some() {
+            return Err(Status::from(FieldError::new(
+                "chunk",
+                "no chunks may follow a key with shm_sequence",
+            )));
+        }
+        let k = (rci_wire::job_key(&key.job_id), key.shard_id, sequence);
+        let arrival = inbox.take(k, self.shm_wait).await.map_err(|e| {
+            Status::unavailable(format!(
+                "key.shm_sequence: shard {} of job {} (sequence {sequence}): {e}",
+                key.shard_id, key.job_id
+            ))
+        })?;
+        arrival.map_err(|e| Status::data_loss(format!("shared-memory batch: {e}")))
+    }
+
+    /// The batch a header names: the job's spooled shards, or the chunks that follow it.
+    async fn read_batch(
+        &self,
+        header: &v1::RedistributeHeader,
+        stream: &mut Streaming<v1::RedistributeRequest>,
+    ) -> Result<TrajectoryBatch, Status> {
+        if header.job_id.is_empty() {
+            let mut asm = Assembler::new();
+            while let Some(m) = stream.message().await? {
+                match m.msg {
+                    Some(redistribute_request::Msg::Chunk(c)) => asm
+                        .push(c)
+                        .map_err(|e| Status::invalid_argument(e.to_string()))?,
+                    _ => {
+                        return Err(Status::from(FieldError::new(
+                            "chunk",
+                            "expected a chunk after the header",
+                        )));
+                    }
+                }
+            }
+            asm.finish()
+                .map_err(|e| Status::invalid_argument(e.to_string()))?
+                .ok_or_else(|| Status::from(FieldError::new("chunk", "no trajectories to cost")))
+        } else {
+            check_job_id("header.job_id", &header.job_id)?;
+            let spool = self.spool.clone();
+            let (job, shards) = (header.job_id.clone(), header.shards);
+            tokio::task::spawn_blocking(move || load_job(&spool, &job, shards))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+        }
+    }
+}
