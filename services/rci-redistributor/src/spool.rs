@@ -8,7 +8,6 @@ use rci_core::TrajectoryBatch;
 use rci_proto::FieldError;
 use rci_proto::chunk::Assembler;
 use rci_proto::v1;
-use rci_service::MISSING_PREFIX;
 use tonic::Status;
 
 pub(crate) fn shard_path(spool: &Path, job_id: &str, shard_id: u32) -> PathBuf {
@@ -70,8 +69,8 @@ pub(crate) fn release(dir: &Path) -> std::io::Result<(u32, u64)> {
 }
 
 /// The job's spooled shards 0..shards as one batch, in shard (= episode-id) order. Missing
-/// shards fail with FAILED_PRECONDITION listing them (`missing shards: 1,4`), so the
-/// coordinator can re-issue exactly those.
+/// shards fail with [`rci_service::missing_shards_status`] (FAILED_PRECONDITION whose
+/// details list them), so the coordinator can re-issue exactly those.
 pub(crate) fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<TrajectoryBatch, Status> {
     if shards == 0 {
         return Err(Status::from(FieldError::new(
@@ -79,15 +78,11 @@ pub(crate) fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<Trajec
             "must be positive for a spooled job",
         )));
     }
-    let missing: Vec<String> = (0..shards)
+    let missing: Vec<u32> = (0..shards)
         .filter(|&s| !shard_path(spool, job_id, s).exists())
-        .map(|s| s.to_string())
         .collect();
     if !missing.is_empty() {
-        return Err(Status::failed_precondition(format!(
-            "{MISSING_PREFIX}{}",
-            missing.join(",")
-        )));
+        return Err(rci_service::missing_shards_status(&missing));
     }
     let mut asm = Assembler::new();
     for s in 0..shards {

@@ -244,15 +244,69 @@ pub async fn serve_with_grace(
     result
 }
 
-/// The message prefix of the redistributor's FAILED_PRECONDITION status for shards it does
-/// not hold (`missing shards: 1,4`), so the coordinator can re-issue exactly those.
-pub const MISSING_PREFIX: &str = "missing shards: ";
+/// The `type` of the `PreconditionFailure` violation that names a shard the redistributor
+/// does not hold; its `subject` is the shard id.
+pub const MISSING_SHARD: &str = "MISSING_SHARD";
 
-/// The shard ids of a missing-shards status; `None` for any other status.
+/// The redistributor's FAILED_PRECONDITION for shards it does not hold. The shard ids travel
+/// as google.rpc `PreconditionFailure` details (one `MISSING_SHARD` violation each), which
+/// the coordinator reads with [`missing_shards`] to re-issue exactly those; the message
+/// (`missing shards: 1,4`) is for people and logs only.
+pub fn missing_shards_status(shards: &[u32]) -> tonic::Status {
+    use tonic_types::{ErrorDetails, StatusExt};
+    let mut details = ErrorDetails::new();
+    for s in shards {
+        details.add_precondition_failure_violation(
+            MISSING_SHARD,
+            s.to_string(),
+            "not spooled: the actor must put it again",
+        );
+    }
+    let list: Vec<String> = shards.iter().map(u32::to_string).collect();
+    tonic::Status::with_error_details(
+        tonic::Code::FailedPrecondition,
+        format!("missing shards: {}", list.join(",")),
+        details,
+    )
+}
+
+/// The shard ids of a [`missing_shards_status`]; `None` for any other status.
 pub fn missing_shards(status: &tonic::Status) -> Option<Vec<u32>> {
+    use tonic_types::StatusExt;
     if status.code() != tonic::Code::FailedPrecondition {
         return None;
     }
-    let list = status.message().strip_prefix(MISSING_PREFIX)?;
-    list.split(',').map(|s| s.trim().parse().ok()).collect()
+    let failure = status.get_details_precondition_failure()?;
+    let shards: Option<Vec<u32>> = failure
+        .violations
+        .iter()
+        .filter(|v| v.r#type == MISSING_SHARD)
+        .map(|v| v.subject.parse().ok())
+        .collect();
+    shards.filter(|s| !s.is_empty())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The shard ids travel in the status details (the `grpc-status-details-bin` bytes a
+    /// client receives); the message text is never parsed.
+    #[test]
+    fn missing_shards_round_trip_through_status_details() {
+        let s = missing_shards_status(&[1, 4]);
+        assert_eq!(s.code(), tonic::Code::FailedPrecondition);
+        assert_eq!(missing_shards(&s), Some(vec![1, 4]));
+        let over_the_wire = tonic::Status::with_details(
+            s.code(),
+            s.message(),
+            bytes::Bytes::copy_from_slice(s.details()),
+        );
+        assert_eq!(missing_shards(&over_the_wire), Some(vec![1, 4]));
+        // the same words without details, or another code, are not a missing-shards status
+        let text_only = tonic::Status::failed_precondition("missing shards: 1,4");
+        assert_eq!(missing_shards(&text_only), None);
+        let other = tonic::Status::internal(s.message());
+        assert_eq!(missing_shards(&other), None);
+    }
 }
