@@ -478,7 +478,8 @@ fn markdown_report(r: &PipelineResult) -> String {
         let _ = writeln!(
             s,
             "Of the positive RCI cost on stopped trajectories, {:.1}% falls on t* itself, {:.1}% on \
-             the 5 steps before it and {:.1}% on step 0. Mean step-0 cost: {:.3} on stopped \
+             the 5 steps before it (step 0 included where it is one of them, unlike the \
+             exclusive blame table above) and {:.1}% on step 0. Mean step-0 cost: {:.3} on stopped \
              trajectories, {:.3} on safe ones; mean cost per step on safe trajectories {:.4}.\n",
             100.0 * b.mass_at_stop,
             100.0 * b.mass_precursor5,
