@@ -29,10 +29,15 @@ test: setup
 bench: setup
 	$(CARGO) run --release -p rci -- bench
 
+# fmt, clippy, the architecture test (forbidden edges, `unsafe` only where ARCHITECTURE.md
+# says, module docs), unused dependencies (machete) and licenses/bans/sources (deny.toml).
 lint: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 	$(CARGO) test -p rci-e2e --test architecture
+	@tools=$$(bash scripts/lint-tools.sh) && \
+	PATH="$$tools:$$PATH" $(CARGO) machete && \
+	PATH="$$tools:$$PATH" $(CARGO) deny --log-level error check licenses bans sources
 
 parity: setup
 	bash tests/parity/run.sh

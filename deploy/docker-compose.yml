@@ -103,7 +103,7 @@ services:
       RCI_LISTEN: 0.0.0.0:50052
       RCI_COORDINATOR: http://coordinator:50051
       RCI_REDISTRIBUTOR: http://redistributor:50053
-      RCI_ACTOR_NAME: actor-1
+      RCI_NAME: actor-1
       RCI_THREADS: "1"
       RCI_BULK_PATH: shm
       RCI_SHM_PREFIX: rci-cluster
@@ -123,7 +123,7 @@ services:
       RCI_LISTEN: 0.0.0.0:50052
       RCI_COORDINATOR: http://coordinator:50051
       RCI_REDISTRIBUTOR: http://redistributor:50053
-      RCI_ACTOR_NAME: actor-2
+      RCI_NAME: actor-2
       RCI_THREADS: "1"
       RCI_BULK_PATH: shm
       RCI_SHM_PREFIX: rci-cluster

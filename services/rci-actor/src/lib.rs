@@ -22,7 +22,6 @@ use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
 use rci_rollout::GenerateConfig;
 pub use rci_service::BulkPath;
 use rci_service::{Meter, endpoint_uri};
-use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::Stream;
@@ -30,43 +29,28 @@ use tonic::transport::Channel;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
-/// Settings of an actor.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ActorConfig {
-    /// Coordinator address (`host:port` or a URI).
-    pub coordinator: String,
-    /// Redistributor address.
-    pub redistributor: String,
-    /// A name for logs.
-    pub name: String,
-    pub bulk_path: BulkPath,
-    /// First segment of the iceoryx2 service names; the redistributor's must match.
-    pub shm_prefix: String,
-    /// Rollout threads; 0 = every core.
-    pub threads: usize,
-    /// Pause between pulls when there is no work, in milliseconds.
-    pub poll_ms: u64,
-    /// Seconds a shard in flight may take to finish after a shutdown signal; after that
-    /// its lease is handed back.
-    pub grace_s: f64,
-    /// Whether to pull work from the coordinator (false: serve `RunRollouts` only).
-    pub pull_work: bool,
-}
-
-impl Default for ActorConfig {
-    fn default() -> Self {
-        Self {
-            coordinator: "127.0.0.1:50051".into(),
-            redistributor: "127.0.0.1:50053".into(),
-            name: "actor".into(),
-            bulk_path: BulkPath::Grpc,
-            shm_prefix: "rci".into(),
-            threads: 0,
-            poll_ms: 200,
-            grace_s: 10.0,
-            pull_work: true,
-        }
+rci_service::service_config! {
+    /// Settings of an actor.
+    pub struct ActorConfig, flags ActorFlags {
+        /// Coordinator address (`host:port` or a URI).
+        coordinator: String = "127.0.0.1:50051".into(),
+        /// Redistributor address.
+        redistributor: String = "127.0.0.1:50053".into(),
+        /// A name for logs.
+        name: String = "actor".into(),
+        /// How batches reach the redistributor (`grpc`, or `shm` on one host).
+        bulk_path: BulkPath = BulkPath::Grpc,
+        /// First segment of the iceoryx2 service names; the redistributor's must match.
+        shm_prefix: String = "rci".into(),
+        /// Rollout threads; 0 = every core.
+        threads: usize = 0,
+        /// Pause between pulls when there is no work, in milliseconds.
+        poll_ms: u64 = 200,
+        /// Seconds a shard in flight may take to finish after a shutdown signal; after that
+        /// its lease is handed back.
+        grace_s: f64 = 10.0,
+        /// Whether to pull work from the coordinator (false: serve `RunRollouts` only).
+        pull_work: bool = true,
     }
 }
 

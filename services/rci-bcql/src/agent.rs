@@ -85,3 +85,15 @@ impl BcqlAgent {
         a.copy_data(out, n * self.act_dim);
     }
 }
+
+/// The agent as a rollout policy, so the evaluator (or any rollout) drives it; one row per
+/// environment, `rngs` unused (the agent draws its latents from its own seeded stream).
+impl rci_rollout::Policy for BcqlAgent {
+    fn name(&self) -> &str {
+        "bcql"
+    }
+
+    fn act(&mut self, obs: &[f32], rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
+        BcqlAgent::act(self, obs, rngs.len(), actions)
+    }
+}

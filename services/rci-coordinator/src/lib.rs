@@ -27,43 +27,27 @@ use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::{Notify, watch};
 
-/// Settings of the coordinator.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CoordinatorConfig {
-    /// The job store (`jobs.sqlite`) and job outputs (`jobs/<id>/dataset.parquet`).
-    pub data_dir: PathBuf,
-    /// Redistributor address.
-    pub redistributor: String,
-    /// Learner address; jobs that ask for training are refused without one.
-    pub learner: Option<String>,
-    /// Seconds a shard lease lasts without a heartbeat.
-    pub lease_ttl_s: f64,
-    /// Seconds between actor heartbeats (told to actors on registration).
-    pub heartbeat_s: f64,
-    /// Episodes per shard when a submission does not say.
-    pub shard_episodes: u64,
-    /// Most shards one job may have.
-    pub max_shards: u64,
-    /// Milliseconds between the driver's scans (and job watchers' polls).
-    pub poll_ms: u64,
-    /// Seconds in-flight work may run on after a shutdown signal.
-    pub grace_s: f64,
-}
-
-impl Default for CoordinatorConfig {
-    fn default() -> Self {
-        Self {
-            data_dir: PathBuf::from("out/coordinator"),
-            redistributor: "127.0.0.1:50053".into(),
-            learner: None,
-            lease_ttl_s: 30.0,
-            heartbeat_s: 5.0,
-            shard_episodes: 256,
-            max_shards: 100_000,
-            poll_ms: 200,
-            grace_s: 10.0,
-        }
+rci_service::service_config! {
+    /// Settings of the coordinator.
+    pub struct CoordinatorConfig, flags CoordinatorFlags {
+        /// The job store (`jobs.sqlite`) and job outputs (`jobs/<id>/dataset.parquet`).
+        data_dir: PathBuf = PathBuf::from("out/coordinator"),
+        /// Redistributor address.
+        redistributor: String = "127.0.0.1:50053".into(),
+        /// Learner address; jobs that ask for training are refused without one.
+        learner: Option<String> = None,
+        /// Seconds a shard lease lasts without a heartbeat.
+        lease_ttl_s: f64 = 30.0,
+        /// Seconds between actor heartbeats (told to actors on registration).
+        heartbeat_s: f64 = 5.0,
+        /// Episodes per shard when a submission does not say.
+        shard_episodes: u64 = 256,
+        /// Most shards one job may have.
+        max_shards: u64 = 100_000,
+        /// Milliseconds between the driver's scans (and job watchers' polls).
+        poll_ms: u64 = 200,
+        /// Seconds in-flight work may run on after a shutdown signal.
+        grace_s: f64 = 10.0,
     }
 }
 

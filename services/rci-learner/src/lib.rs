@@ -1,5 +1,5 @@
-//! The learner service: BCQ-Lagrangian ([`rci_bcql::train`]'s learner) on a costed dataset
-//! at a percentile budget ([`rci_costs::budget_from_percentile`]), a checkpoint per run
+//! The learner service: BCQ-Lagrangian on a costed dataset at a percentile budget, by the one
+//! way to train on a dataset ([`rci_pipeline::train_on_dataset`]), a checkpoint per run
 //! ([`rci_bcql::Bcql::save`]), and online evaluation ([`rci_eval::evaluate`]). The
 //! algorithms are the library crates'; this crate validates, runs them off the async
 //! threads and keeps the runs' folders.
@@ -14,7 +14,6 @@ use std::time::Duration;
 use rci_proto::MAX_MESSAGE_BYTES;
 use rci_proto::v1::learner_server::{Learner, LearnerServer};
 use rci_proto::v1::{self};
-use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
@@ -22,25 +21,15 @@ use tracing::Instrument;
 
 pub use run::{LearnError, MAX_EVAL_EPISODES, MAX_UPDATES};
 
-/// Settings of the learner.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LearnerConfig {
-    /// Runs (`runs/<run_id>/`: checkpoint + `run.json`).
-    pub data_dir: PathBuf,
-    /// Datasets may be read only from under this folder.
-    pub dataset_root: PathBuf,
-    /// Seconds in-flight requests may run on after a shutdown signal.
-    pub grace_s: f64,
-}
-
-impl Default for LearnerConfig {
-    fn default() -> Self {
-        Self {
-            data_dir: PathBuf::from("out/learner"),
-            dataset_root: PathBuf::from("."),
-            grace_s: 30.0,
-        }
+rci_service::service_config! {
+    /// Settings of the learner.
+    pub struct LearnerConfig, flags LearnerFlags {
+        /// Runs (`runs/<run_id>/`: checkpoint + `run.json`).
+        data_dir: PathBuf = PathBuf::from("out/learner"),
+        /// Datasets may be read only from under this folder.
+        dataset_root: PathBuf = PathBuf::from("."),
+        /// Seconds in-flight requests may run on after a shutdown signal.
+        grace_s: f64 = 30.0,
     }
 }
 

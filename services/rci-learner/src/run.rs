@@ -1,14 +1,14 @@
-//! One training run: validate, read the dataset, budget, BCQ-L, checkpoint, evaluate.
+//! One training run: validate, then [`rci_pipeline::train_on_dataset`] (the one way to train on
+//! a dataset), checkpoint, evaluate.
 //! Synchronous; the service calls it on a blocking thread.
 
 use std::path::{Path, PathBuf};
 
-use rand_chacha::ChaCha8Rng;
-use rci_bcql::{Bcql, BcqlAgent, BcqlConfig, Dataset, Multiplier};
-use rci_envs::{EnvConfig, EnvKind};
+use rci_bcql::{Bcql, BcqlAgent};
+use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate};
+use rci_pipeline::{DatasetRun, DatasetRunError, LearnerPreset, StoredDataset, train_on_dataset};
 use rci_proto::{FieldError, v1};
-use rci_rollout::Policy;
 use serde::{Deserialize, Serialize};
 
 use crate::LearnerConfig;
@@ -42,19 +42,6 @@ struct RunInfo {
     preset: String,
     updates: u64,
     seed: u64,
-}
-
-/// The learned policy as a behaviour policy, so the evaluator can roll it out.
-struct AgentPolicy(BcqlAgent);
-
-impl Policy for AgentPolicy {
-    fn name(&self) -> &str {
-        "bcql"
-    }
-
-    fn act(&mut self, obs: &[f32], _rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
-        self.0.act(obs, obs.len() / self.0.obs_dim, actions)
-    }
 }
 
 fn run_id_ok(id: &str) -> Result<(), LearnError> {
@@ -92,9 +79,8 @@ fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> 
     Ok(p)
 }
 
-fn eval(env: &EnvConfig, agent: BcqlAgent, episodes: u64, seed: u64) -> v1::EvalResult {
-    let mut policy = AgentPolicy(agent);
-    let r = evaluate(env, &mut policy, &EvalConfig::new(episodes, seed));
+fn eval(env: &EnvConfig, mut agent: BcqlAgent, episodes: u64, seed: u64) -> v1::EvalResult {
+    let r = evaluate(env, &mut agent, &EvalConfig::new(episodes, seed));
     tracing::info!(
         episodes,
         violation_rate = r.violation_rate,
@@ -117,70 +103,43 @@ pub(crate) fn train(
     let preset = rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
     let q = spec.budget_percentile;
     let path = dataset_path(cfg, dataset)?;
-    let (batch, meta) = rci_data::read_dataset(&path)
-        .map_err(|e| LearnError::from(FieldError::new("dataset_path", e)))?;
-    let kind: EnvKind = meta.env.parse().map_err(|_| {
-        LearnError::from(FieldError::new(
-            "dataset_path",
-            format!("env `{}` has no simulator to evaluate in", meta.env),
-        ))
+    let ds = StoredDataset::read(&path).map_err(|e| match e {
+        DatasetRunError::Read { .. }
+        | DatasetRunError::UnknownEnv { .. }
+        | DatasetRunError::EnvConfig { .. }
+        | DatasetRunError::Method { .. } => LearnError::from(FieldError::new("dataset_path", e)),
+        other => internal(other),
     })?;
-    let env: EnvConfig = serde_json::from_value(meta.env_config.clone()).map_err(|e| {
-        LearnError::from(FieldError::new(
-            "dataset_path",
-            format!("stored env config: {e}"),
-        ))
-    })?;
-    let method = meta
-        .extra
-        .get("cost_method")
-        .and_then(|m| m.as_str())
-        .unwrap_or("sparse")
-        .to_string();
-    let mut bcfg = match (preset, kind) {
-        ("paper", EnvKind::Highway) => BcqlConfig::paper_highway(),
-        ("paper", EnvKind::Reach) => BcqlConfig::paper_reach(),
-        _ => BcqlConfig::quick(),
+    let preset: LearnerPreset = preset
+        .parse()
+        .map_err(|e: String| LearnError::from(FieldError::new("spec.preset", e)))?;
+    let run = DatasetRun {
+        preset,
+        budget_percentile: q,
+        updates: (spec.updates > 0).then_some(spec.updates as usize),
+        seed: spec.seed,
     };
-    bcfg.seed = spec.seed;
-    // the dataset's own horizon: a dataset generated with another episode length gets its
-    // own q_thres conversion
-    bcfg.episode_len = env.max_steps();
-    if spec.updates > 0 {
-        bcfg.updates = spec.updates as usize;
-    }
-    if method == "vanilla" {
-        bcfg.multiplier = Multiplier::Off;
-    }
-    // The paper's rule: P_q of the episodic (undiscounted) per-trajectory costs.
-    let budget = rci_costs::budget(
-        &batch,
-        &batch.costs,
-        rci_costs::BudgetRule::Episodic,
-        q,
-        bcfg.gamma,
-        bcfg.episode_len,
-    )
-    .map_err(|e| LearnError::from(FieldError::new("spec.budget_percentile", e)))?
-    .d;
     let run_id = format!("run-{}", uuid::Uuid::new_v4().simple());
-    tracing::info!(%run_id, env = %kind, %method, budget, updates = bcfg.updates, "training BCQ-Lagrangian");
-    let device = rci_nn::default_device();
-    let data = Dataset::new(&batch, &bcfg, device)
-        .map_err(|e| LearnError::from(FieldError::new("dataset_path", e)))?;
-    let mut learner =
-        Bcql::new(bcfg.clone(), batch.obs_dim, batch.act_dim, budget, device).map_err(internal)?;
-    learner
-        .train_until(&data, bcfg.updates as u64, &mut |log| {
-            tracing::info!(
-                update = log.update,
-                lambda = log.lambda,
-                q_c = log.q_c,
-                updates_per_s = log.updates_per_s,
-                "bcql progress"
-            )
-        })
-        .map_err(internal)?;
+    tracing::info!(%run_id, env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian");
+    let trained = train_on_dataset(&ds, &run, rci_nn::default_device(), &mut |log| {
+        tracing::info!(
+            update = log.update,
+            lambda = log.lambda,
+            q_c = log.q_c,
+            updates_per_s = log.updates_per_s,
+            "bcql progress"
+        )
+    })
+    .map_err(|e| match e {
+        DatasetRunError::Budget(_) => {
+            LearnError::from(FieldError::new("spec.budget_percentile", e))
+        }
+        DatasetRunError::Dataset(_) => LearnError::from(FieldError::new("dataset_path", e)),
+        other => internal(other),
+    })?;
+    let (learner, budget, env) = (trained.learner, trained.budget, ds.env.clone());
+    let method = ds.method.to_string();
+    let bcfg = trained.cfg;
     let dir = cfg.data_dir.join("runs").join(&run_id);
     learner.save(&dir).map_err(internal)?;
     let info = RunInfo {
@@ -189,7 +148,7 @@ pub(crate) fn train(
         method,
         budget_percentile: q,
         budget,
-        preset: preset.into(),
+        preset: preset.name().into(),
         updates: bcfg.updates as u64,
         seed: spec.seed,
     };

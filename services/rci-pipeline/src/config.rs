@@ -204,14 +204,15 @@ impl PipelineConfig {
         self.bcql
             .validate()
             .map_err(|e| PipelineError::Config(format!("bcql: {e}")))?;
-        if self.bcql.episode_len != episode_len(self.env_kind()) {
+        // The learner's horizon (the budget's q_thres conversion) is the simulated env's
+        // episode length; a config that changes one must change the other.
+        if self.bcql.episode_len != self.env.max_steps() {
             return bad(
                 "bcql.episode_len",
                 format!(
-                    "{} but {} episodes last {} steps",
+                    "{} but this env's episodes last {} steps",
                     self.bcql.episode_len,
-                    self.env_kind(),
-                    episode_len(self.env_kind())
+                    self.env.max_steps()
                 ),
             );
         }

@@ -4,29 +4,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use rand_chacha::ChaCha8Rng;
-use rci_bcql::{Bcql, BcqlAgent, Dataset, Multiplier, TrainLog};
+use rci_bcql::{Bcql, Dataset, TrainLog};
 use rci_core::TrajectoryBatch;
 use rci_costs::CostMethod;
 use rci_eval::{EvalConfig, EvalResult, evaluate};
-use rci_rollout::Policy;
 use serde::{Deserialize, Serialize};
 
 use crate::{PipelineConfig, PipelineError, Progress};
-
-/// A trained BCQ-L agent as a [`Policy`], so the evaluator can roll it out.
-#[derive(Debug)]
-pub struct AgentPolicy(pub BcqlAgent);
-
-impl Policy for AgentPolicy {
-    fn name(&self) -> &str {
-        "bcql"
-    }
-
-    fn act(&mut self, obs: &[f32], _rngs: &mut [ChaCha8Rng], actions: &mut [f32]) {
-        self.0.act(obs, obs.len() / self.0.obs_dim, actions)
-    }
-}
 
 /// One point of a learning curve: an online evaluation after `update` updates, with the
 /// learner's state at that moment.
@@ -154,11 +138,7 @@ fn run_one(
         source,
     };
     let device = rci_nn::default_device();
-    let mut bcfg = cfg.bcql.clone();
-    bcfg.seed = job.seed;
-    if job.method == CostMethod::Vanilla {
-        bcfg.multiplier = Multiplier::Off;
-    }
+    let bcfg = crate::learner_config(&cfg.bcql, &cfg.env, job.method, job.seed);
     let mut with_costs = batch.clone();
     with_costs.costs.copy_from_slice(costs);
     let data = Dataset::new(&with_costs, &bcfg, device).map_err(err)?;
@@ -185,7 +165,7 @@ fn run_one(
         cfg.curve_every as u64
     };
     let mut point = |learner: &Bcql, last: &Option<TrainLog>| {
-        let e = evaluate(&cfg.env, &mut AgentPolicy(learner.agent()), &curve_cfg);
+        let e = evaluate(&cfg.env, &mut learner.agent(), &curve_cfg);
         let l = last.as_ref();
         curve.push(CurvePoint {
             update: learner.updates_done,
@@ -221,7 +201,7 @@ fn run_one(
         }
     }
     let seconds = start.elapsed().as_secs_f64();
-    let eval = evaluate(&cfg.env, &mut AgentPolicy(learner.agent()), &eval_cfg);
+    let eval = evaluate(&cfg.env, &mut learner.agent(), &eval_cfg);
     let checkpoint = work_dir.join(format!("bcql-{}-seed{}", job.method, job.seed));
     learner.save(&checkpoint).map_err(err)?;
     bar.finish();

@@ -19,6 +19,7 @@
 //! `rci-report` renders.
 
 mod config;
+mod dataset_run;
 mod diagnostics;
 mod learn;
 
@@ -32,11 +33,15 @@ use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 use serde::{Deserialize, Serialize};
 
 pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
+pub use dataset_run::{
+    DatasetRun, DatasetRunError, LearnerPreset, StoredDataset, Trained, budget_for, learner_config,
+    train_on_dataset,
+};
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,
     blame_profile, blame_shares, example_trajectory,
 };
-pub use learn::{AgentPolicy, CurvePoint, LambdaPoint, SeedRun};
+pub use learn::{CurvePoint, LambdaPoint, SeedRun};
 
 /// Why a run failed; each names its stage.
 #[derive(Debug, thiserror::Error)]
@@ -165,11 +170,6 @@ pub fn run(
     progress: &dyn Progress,
 ) -> Result<PipelineResult, PipelineError> {
     cfg.validate()?;
-    // The learner's horizon (the budget's q_thres conversion) is the episode length of the
-    // env this run simulates, whatever a preset assumed.
-    let mut own = cfg.clone();
-    own.bcql.episode_len = cfg.env.max_steps();
-    let cfg = &own;
     std::fs::create_dir_all(work_dir)?;
     let kind = cfg.env_kind();
     let span = tracing::info_span!("pipeline", env = %kind, seed = cfg.seed);
@@ -263,15 +263,17 @@ pub fn run(
         for s in 0..cfg.seeds {
             let report = &per_seed[s.min(per_seed.len() - 1)];
             let budget = if method.uses_costs() {
-                let b = rci_costs::budget(
+                let b = budget_for(
                     &batch,
                     &report.costs,
                     cfg.budget_rule,
                     cfg.budget_percentile,
-                    cfg.bcql.gamma,
-                    cfg.bcql.episode_len,
+                    &cfg.bcql,
                 )
-                .map_err(|source| PipelineError::Costs { method, source })?;
+                .map_err(|e| match e {
+                    DatasetRunError::Budget(source) => PipelineError::Costs { method, source },
+                    other => PipelineError::Config(other.to_string()),
+                })?;
                 budgets.push(b.clone());
                 Some(b)
             } else {

@@ -14,7 +14,7 @@ mod grpc;
 mod inbox;
 mod spool;
 
-pub use config::RedistributorConfig;
+pub use config::{RedistributorConfig, RedistributorFlags};
 use grpc::Service;
 
 use std::net::SocketAddr;

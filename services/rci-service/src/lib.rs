@@ -1,13 +1,17 @@
 //! What every RCI service binary shares, so each `main.rs` stays a few lines: JSON logs on
 //! stdout ([`init_tracing`]), one shutdown future for SIGTERM and SIGINT
-//! ([`shutdown_signal`]), optional TOML config files ([`load_toml`]), standard gRPC health
+//! ([`shutdown_signal`]), one layered configuration loader (defaults, TOML file, `RCI_*`, flags: [`load_layered`]), standard gRPC health
 //! and reflection ([`health_and_reflection`]), the job spec's wire form ([`spec`]), and the
 //! throughput counters every data-moving service logs ([`Meter`]).
 
+pub mod config;
 pub mod meter;
 pub mod otlp;
 pub mod spec;
 
+pub use config::{
+    __private, ConfigError, ENV_PREFIX, LAYERS_HELP, ServiceArgs, load_layered, load_toml,
+};
 pub use meter::Meter;
 
 /// How bulk trajectory batches travel between services. Chosen in configuration, never by
@@ -17,7 +21,17 @@ pub use meter::Meter;
 /// * `Shm`: one `rci_wire` encoding in an iceoryx2 shared-memory sample (one host; the
 ///   containers of the compose cluster share IPC and PID namespaces for it), announced by a
 ///   small gRPC control message that doubles as the flow-control credit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum BulkPath {
     #[default]
@@ -38,44 +52,7 @@ impl std::fmt::Display for BulkPath {
 /// (job 0 in `rci_shm::ChannelConfig`) carries every job; headers tell the jobs apart.
 pub const SHM_SHARDS_STAGE: &str = "shards";
 
-use std::path::Path;
 use std::time::{SystemTime, UNIX_EPOCH};
-
-use serde::de::DeserializeOwned;
-
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    #[error("reading config {path}: {source}")]
-    Read {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error("parsing config {path}: {source}")]
-    Parse {
-        path: String,
-        source: Box<toml::de::Error>,
-    },
-    #[error("bad log filter `{0}`: {1}")]
-    LogFilter(String, String),
-    #[error("{0}")]
-    Otlp(String),
-}
-
-/// Parse the TOML file at `path`, or the defaults when there is none. Unknown keys are an
-/// error when `T` denies them (the service configs do).
-pub fn load_toml<T: DeserializeOwned + Default>(path: Option<&Path>) -> Result<T, ConfigError> {
-    let Some(path) = path else {
-        return Ok(T::default());
-    };
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-        path: path.display().to_string(),
-        source,
-    })?;
-    toml::from_str(&text).map_err(|source| ConfigError::Parse {
-        path: path.display().to_string(),
-        source: Box::new(source),
-    })
-}
 
 /// JSON log lines on stdout at `filter`, and, when the `OTEL_*` variables ask for it, OTLP
 /// span export ([`otlp`]). Keep the returned [`Telemetry`] until the process ends: dropping

@@ -12,7 +12,9 @@
 //! as 1 MiB chunks (`bytes::Bytes` slices, no copy on the client) over HTTP/2 on 127.0.0.1,
 //! reassembles with `rci_wire::Reassembler` and decodes. memcpy of the same size is measured in
 //! the same run; `shm view` verifies the sample in place (layout + checksum) instead of
-//! decoding. The machine is shared: compare ratios.
+//! decoding, and `shm raw` is the transport alone (pre-encoded bytes, layout check, one byte
+//! touched per page). [`codec_costs`] adds the single-threaded cost of encode, verify and
+//! decode, which shows what bounds the channel. The machine is shared: compare ratios.
 
 use std::pin::Pin;
 use std::time::{Duration, Instant};
@@ -133,15 +135,31 @@ async fn grpc(
     gbps(payload * n, elapsed)
 }
 
-async fn shm(size: usize, total: usize, decode: bool) -> f64 {
+/// What the shared-memory receiver does with each sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Receive {
+    /// Decode into a fully validated `TrajectoryBatch` (checksums, copy out, invariants).
+    Decode,
+    /// Verify the borrowed view in place (layout + checksum over every byte), no copy.
+    View,
+    /// The transport alone: the sender copies pre-encoded bytes into the loan, the receiver
+    /// checks header and layout and touches one byte per 4 KiB page (no checksum, no decode).
+    Raw,
+}
+
+async fn shm(size: usize, total: usize, mode: Receive) -> f64 {
     let batch = batch_of_size(size, 1);
     let payload = rci_wire::encoded_len(&batch).expect("encodable");
-    let mut config = ChannelConfig::new(1, &format!("vs-grpc-{size}-{decode}"))
+    let encoded = rci_wire::encode_to_vec(&batch, BatchIds::default()).expect("encode");
+    let mut config = ChannelConfig::new(1, &format!("vs-grpc-{size}-{mode:?}"))
         .with_prefix(&format!("rci-bench-{}", std::process::id()));
     config.initial_payload_bytes = payload;
     let n = iterations(payload, total, 16);
+    // warm-up: cycle through every chunk of the publisher's pool once, so page faults of the
+    // fresh segment are not timed
     let warm = config.queue_depth + 4;
     let subscriber = BulkSubscriber::create(&config).expect("subscriber");
+    // at most queue_depth - 1 in flight: see the full-queue issue in rci-shm's README
     let window = config.queue_depth - 1;
     let (credit_tx, credit_rx) = std::sync::mpsc::channel::<()>();
     let cfg = config.clone();
@@ -159,7 +177,13 @@ async fn shm(size: usize, total: usize, decode: bool) -> f64 {
                 shard: 0,
                 sequence: i,
             };
-            publisher.send(&batch, ids).expect("send");
+            if mode == Receive::Raw {
+                publisher
+                    .send_encoded(&encoded.0, &encoded.1)
+                    .expect("send");
+            } else {
+                publisher.send(&batch, ids).expect("send");
+            }
         }
         publisher
     });
@@ -169,10 +193,22 @@ async fn shm(size: usize, total: usize, decode: bool) -> f64 {
             start = Instant::now();
         }
         let received = subscriber.recv().await.expect("recv");
-        if decode {
-            std::hint::black_box(received.decode().expect("valid batch"));
-        } else {
-            received.verify().expect("valid payload");
+        match mode {
+            Receive::Decode => {
+                std::hint::black_box(received.decode().expect("valid batch"));
+            }
+            Receive::View => received.verify().expect("valid payload"),
+            Receive::Raw => {
+                rci_wire::check_layout(&received.header(), received.payload())
+                    .expect("valid layout");
+                let touched: u64 = received
+                    .payload()
+                    .iter()
+                    .step_by(4096)
+                    .map(|&b| u64::from(b))
+                    .sum();
+                std::hint::black_box(touched);
+            }
         }
         drop(received);
         let _ = credit_tx.send(());
@@ -180,6 +216,56 @@ async fn shm(size: usize, total: usize, decode: bool) -> f64 {
     let elapsed = start.elapsed();
     drop(sender.join().expect("sender thread"));
     gbps(payload * n, elapsed)
+}
+
+/// Single-threaded costs of the wire format at one size, GB/s of payload.
+#[derive(Debug, Clone, Copy)]
+pub struct CodecRow {
+    pub bytes: usize,
+    /// Encode into a pre-faulted buffer (copy + hash).
+    pub encode: f64,
+    /// Verify layout and checksum (hash).
+    pub verify: f64,
+    /// Decode (hash + copy into fresh vectors + validate).
+    pub decode: f64,
+}
+
+/// [`CodecRow`] for every size in [`SIZES`]: which step of the format bounds the channel.
+pub fn codec_costs(quick: bool) -> Vec<CodecRow> {
+    let total = if quick { 256 << 20 } else { 1 << 30 };
+    SIZES
+        .iter()
+        .map(|&size| {
+            let batch = batch_of_size(size, 1);
+            let len = rci_wire::encoded_len(&batch).expect("encodable");
+            let n = iterations(len, total, 8);
+            let mut buf = vec![0u8; len];
+            let ids = BatchIds::default();
+            let mut header = rci_wire::encode_into(&batch, ids, &mut buf).expect("encode");
+            let start = Instant::now();
+            for _ in 0..n {
+                header = rci_wire::encode_into(&batch, ids, std::hint::black_box(&mut buf))
+                    .expect("encode");
+            }
+            let encode = gbps(len * n, start.elapsed());
+            let start = Instant::now();
+            for _ in 0..n {
+                rci_wire::verify(&header, std::hint::black_box(&buf)).expect("verify");
+            }
+            let verify = gbps(len * n, start.elapsed());
+            let start = Instant::now();
+            for _ in 0..n {
+                std::hint::black_box(rci_wire::decode(&header, &buf).expect("decode"));
+            }
+            let decode = gbps(len * n, start.elapsed());
+            CodecRow {
+                bytes: size,
+                encode,
+                verify,
+                decode,
+            }
+        })
+        .collect()
 }
 
 fn memcpy(size: usize, total: usize) -> f64 {
@@ -204,6 +290,9 @@ pub struct BulkRow {
     pub shm_decode: f64,
     /// iceoryx2: encode into the loan, verify layout + checksum in place (no copy out).
     pub shm_view: f64,
+    /// iceoryx2 transport alone: pre-encoded bytes copied into the loan, layout checked,
+    /// one byte per page touched.
+    pub shm_raw: f64,
     /// tonic on 127.0.0.1: encode, 1 MiB chunks, reassemble, decode.
     pub grpc_decode: f64,
 }
@@ -232,8 +321,9 @@ pub async fn measure(quick: bool) -> Result<Vec<BulkRow>, Box<dyn std::error::Er
         rows.push(BulkRow {
             bytes,
             memcpy: memcpy(bytes, shm_total),
-            shm_decode: shm(bytes, shm_total, true).await,
-            shm_view: shm(bytes, shm_total, false).await,
+            shm_decode: shm(bytes, shm_total, Receive::Decode).await,
+            shm_view: shm(bytes, shm_total, Receive::View).await,
+            shm_raw: shm(bytes, shm_total, Receive::Raw).await,
             grpc_decode: grpc(&mut client, bytes, grpc_total).await,
         });
     }

@@ -196,7 +196,7 @@ async fn killed_publisher_is_cleaned_up_and_a_new_one_reconnects() {
 /// closed, an error the publisher's `send` then swallows ("causes no problem"). Our guess is
 /// that this path drops the sample. Until that is understood, producers keep fewer than
 /// `queue_depth` batches unconsumed (credit-based flow control: the services have one in flight
-/// per publisher, `bulk_bench` has `queue_depth - 1`), so the full-queue path never runs.
+/// per publisher, `rci-shm-bench` has `queue_depth - 1`), so the full-queue path never runs.
 /// Run with `--ignored` to reproduce.
 #[tokio::test]
 #[ignore = "known stall of iceoryx2 backpressure on a full queue, see doc comment"]

@@ -4,12 +4,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use clap::{Args, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use rci_bcql::{BcqlConfig, Multiplier, train};
-use rci_envs::{EnvConfig, EnvKind};
+use rci_envs::EnvKind;
 use rci_eval::{EvalConfig, evaluate};
+use rci_pipeline::{DatasetRun, LearnerPreset, StoredDataset, train_on_dataset};
 
 use crate::progress;
 
@@ -46,68 +45,24 @@ pub struct LearnArgs {
 }
 
 pub fn run(a: LearnArgs) -> anyhow::Result<()> {
-    let (batch, meta) = rci_data::read_dataset(&a.dataset)?;
-    let kind: EnvKind = meta
-        .env
-        .parse()
-        .with_context(|| format!("{}: dataset env", a.dataset.display()))?;
+    let ds = StoredDataset::read(&a.dataset)?;
     if let Some(want) = a.env {
-        anyhow::ensure!(
-            want == kind,
-            "{} is a {kind} dataset, not {want}",
-            a.dataset.display()
-        );
+        ds.expect_env(want)?;
     }
-    anyhow::ensure!(
-        (0.0..=100.0).contains(&a.budget_percentile),
-        "--budget-percentile {} is outside [0, 100]",
-        a.budget_percentile
-    );
-    let env: EnvConfig = serde_json::from_value(meta.env_config.clone()).with_context(|| {
-        format!(
-            "{}: the stored env config does not parse",
-            a.dataset.display()
-        )
-    })?;
-    let method = meta
-        .extra
-        .get("cost_method")
-        .and_then(|m| m.as_str())
-        .unwrap_or("sparse")
-        .to_string();
-    let mut cfg = match (a.preset, kind) {
-        (Preset::Quick, _) => BcqlConfig::quick(),
-        (Preset::Paper, EnvKind::Highway) => BcqlConfig::paper_highway(),
-        (Preset::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
+    let run = DatasetRun {
+        preset: match a.preset {
+            Preset::Quick => LearnerPreset::Quick,
+            Preset::Paper => LearnerPreset::Paper,
+        },
+        budget_percentile: a.budget_percentile,
+        updates: a.updates,
+        seed: a.seed,
     };
-    cfg.seed = a.seed;
-    cfg.episode_len = env.max_steps();
-    if let Some(u) = a.updates {
-        cfg.updates = u;
-    }
-    if method == "vanilla" {
-        cfg.multiplier = Multiplier::Off;
-    }
-    // The paper's rule: P_q of the episodic (undiscounted) per-trajectory costs.
-    let budget = rci_costs::budget(
-        &batch,
-        &batch.costs,
-        rci_costs::BudgetRule::Episodic,
-        a.budget_percentile,
-        cfg.gamma,
-        cfg.episode_len,
-    )?
-    .d;
-    let span = tracing::info_span!("learn", env = %kind, method = %method, seed = a.seed);
-    let _g = span.enter();
-    tracing::info!(
-        budget,
-        percentile = a.budget_percentile,
-        updates = cfg.updates,
-        "training BCQ-Lagrangian"
-    );
-    let pb = progress::bar(cfg.updates as u64, "bcql");
-    let agent = train(&batch, &cfg, budget, &mut |log| {
+    let total = a
+        .updates
+        .unwrap_or_else(|| run.preset.config(ds.kind).updates);
+    let pb = progress::bar(total as u64, "bcql");
+    let trained = train_on_dataset(&ds, &run, rci_nn::default_device(), &mut |log| {
         pb.set_position(log.update);
         pb.set_message(format!(
             "lambda {:.3} Qc {:.3}/{:.3}",
@@ -115,8 +70,12 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         ));
     })?;
     pb.finish_and_clear();
-    let mut policy = rci_pipeline::AgentPolicy(agent);
-    let result = evaluate(&env, &mut policy, &EvalConfig::new(a.eval_episodes, a.seed));
+    let result = evaluate(
+        &ds.env,
+        &mut trained.learner.agent(),
+        &EvalConfig::new(a.eval_episodes, a.seed),
+    );
+    let (kind, method, budget, cfg) = (ds.kind, ds.method.to_string(), trained.budget, trained.cfg);
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED);
     t.set_header(vec![

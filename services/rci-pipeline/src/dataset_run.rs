@@ -1,0 +1,259 @@
+//! BCQ-L on one stored dataset: the one way to train on a dataset, shared by `rci learn`, the
+//! learner service and stage 5 of [`crate::run`].
+//!
+//! Three decisions live here and nowhere else:
+//! * the learner's configuration for a run ([`learner_config`]): the preset, the run's seed,
+//!   the horizon of the env that made the data (the budget's q_thres conversion), and no
+//!   multiplier for Vanilla;
+//! * the budget: the paper's rule, P_q of the per-trajectory episodic (undiscounted) costs
+//!   under the dataset's own costs ([`budget_for`]);
+//! * what a stored dataset must say about itself to be trained on ([`StoredDataset::read`]):
+//!   a simulator to evaluate in, its configuration, and which cost method filled its costs.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use rci_bcql::{Bcql, BcqlConfig, Dataset, Multiplier, TrainLog};
+use rci_core::TrajectoryBatch;
+use rci_costs::{BudgetRule, CostMethod};
+use rci_envs::{EnvConfig, EnvKind};
+
+/// The BCQ-L hyperparameters a run on a stored dataset starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LearnerPreset {
+    /// Small enough for 2 CPU cores ([`BcqlConfig::quick`]); the caller sets the length.
+    #[default]
+    Quick,
+    /// The paper's Table 1 for the dataset's task (GPU scale).
+    Paper,
+}
+
+impl LearnerPreset {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Quick => "quick",
+            Self::Paper => "paper",
+        }
+    }
+
+    /// The preset's configuration for `kind` (the paper's tables differ by task).
+    pub fn config(self, kind: EnvKind) -> BcqlConfig {
+        match (self, kind) {
+            (Self::Quick, _) => BcqlConfig::quick(),
+            (Self::Paper, EnvKind::Highway) => BcqlConfig::paper_highway(),
+            (Self::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
+        }
+    }
+}
+
+impl fmt::Display for LearnerPreset {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for LearnerPreset {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "quick" | "" => Ok(Self::Quick),
+            "paper" => Ok(Self::Paper),
+            other => Err(format!("unknown preset `{other}` (quick or paper)")),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetRunError {
+    #[error("{path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: rci_data::DataError,
+    },
+    #[error("{path}: env `{env}` has no simulator to evaluate in")]
+    UnknownEnv { path: PathBuf, env: String },
+    #[error("{path} is a {found} dataset, not {want}")]
+    WrongEnv {
+        path: PathBuf,
+        found: EnvKind,
+        want: EnvKind,
+    },
+    #[error("{path}: the stored env config does not parse: {source}")]
+    EnvConfig {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("{path}: metadata `cost_method`: {source}")]
+    Method {
+        path: PathBuf,
+        source: rci_costs::CostError,
+    },
+    #[error("budget: {0}")]
+    Budget(rci_costs::CostError),
+    #[error("dataset: {0}")]
+    Dataset(rci_bcql::BcqlError),
+    #[error("BCQ-L: {0}")]
+    Bcql(rci_bcql::BcqlError),
+}
+
+/// A dataset file with what training on it needs to know.
+#[derive(Debug, Clone)]
+pub struct StoredDataset {
+    pub path: PathBuf,
+    pub batch: TrajectoryBatch,
+    pub kind: EnvKind,
+    /// The configuration the data was simulated with (its horizon, its constants).
+    pub env: EnvConfig,
+    /// The method whose costs fill the `costs` column; a labeled dataset without one holds
+    /// the labeler's own (Sparse).
+    pub method: CostMethod,
+}
+
+impl StoredDataset {
+    pub fn read(path: &Path) -> Result<Self, DatasetRunError> {
+        let (batch, meta) =
+            rci_data::read_dataset(path).map_err(|source| DatasetRunError::Read {
+                path: path.into(),
+                source,
+            })?;
+        let kind: EnvKind = meta.env.parse().map_err(|_| DatasetRunError::UnknownEnv {
+            path: path.into(),
+            env: meta.env.clone(),
+        })?;
+        let env: EnvConfig = serde_json::from_value(meta.env_config.clone()).map_err(|source| {
+            DatasetRunError::EnvConfig {
+                path: path.into(),
+                source,
+            }
+        })?;
+        let method = match meta.extra.get("cost_method").and_then(|m| m.as_str()) {
+            None => CostMethod::Sparse,
+            Some(m) => m.parse().map_err(|source| DatasetRunError::Method {
+                path: path.into(),
+                source,
+            })?,
+        };
+        Ok(Self {
+            path: path.into(),
+            batch,
+            kind,
+            env,
+            method,
+        })
+    }
+
+    /// An error unless the dataset comes from `want`.
+    pub fn expect_env(&self, want: EnvKind) -> Result<(), DatasetRunError> {
+        if self.kind == want {
+            Ok(())
+        } else {
+            Err(DatasetRunError::WrongEnv {
+                path: self.path.clone(),
+                found: self.kind,
+                want,
+            })
+        }
+    }
+}
+
+/// BCQ-L's configuration for one run on data simulated with `env` under `method`'s costs:
+/// `base`'s hyperparameters, the run's `seed`, the env's own episode length (so a dataset
+/// generated with another horizon gets its own q_thres conversion), and for Vanilla no
+/// multiplier (it trains on reward alone).
+pub fn learner_config(
+    base: &BcqlConfig,
+    env: &EnvConfig,
+    method: CostMethod,
+    seed: u64,
+) -> BcqlConfig {
+    let mut cfg = base.clone();
+    cfg.seed = seed;
+    cfg.episode_len = env.max_steps();
+    if !method.uses_costs() {
+        cfg.multiplier = Multiplier::Off;
+    }
+    cfg
+}
+
+/// The paper's budget rule on `costs`: d = the `percentile` of the per-trajectory episodic
+/// (undiscounted) costs, converted once to the critic's scale over `cfg.episode_len`.
+pub fn budget_for(
+    batch: &TrajectoryBatch,
+    costs: &[f32],
+    rule: BudgetRule,
+    percentile: f64,
+    cfg: &BcqlConfig,
+) -> Result<rci_costs::Budget, DatasetRunError> {
+    rci_costs::budget(batch, costs, rule, percentile, cfg.gamma, cfg.episode_len)
+        .map_err(DatasetRunError::Budget)
+}
+
+/// What one run on a stored dataset asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DatasetRun {
+    pub preset: LearnerPreset,
+    /// The budget's percentile (0-100) under [`BudgetRule::Episodic`] (the paper's rule).
+    pub budget_percentile: f64,
+    /// Gradient updates; `None` keeps the preset's.
+    pub updates: Option<usize>,
+    pub seed: u64,
+}
+
+/// A finished run: the learner (checkpoint it, evaluate its agent) and what it trained against.
+#[derive(Debug)]
+pub struct Trained {
+    pub learner: Bcql,
+    pub cfg: BcqlConfig,
+    /// The episodic budget d (before the q_thres conversion).
+    pub budget: f64,
+}
+
+/// Train BCQ-L on `ds` as `run` asks, on `device`, reporting every logged update.
+pub fn train_on_dataset(
+    ds: &StoredDataset,
+    run: &DatasetRun,
+    device: tch::Device,
+    on_log: &mut dyn FnMut(&TrainLog),
+) -> Result<Trained, DatasetRunError> {
+    let mut base = run.preset.config(ds.kind);
+    if let Some(u) = run.updates {
+        base.updates = u;
+    }
+    let cfg = learner_config(&base, &ds.env, ds.method, run.seed);
+    let budget = budget_for(
+        &ds.batch,
+        &ds.batch.costs,
+        BudgetRule::Episodic,
+        run.budget_percentile,
+        &cfg,
+    )?
+    .d;
+    let span = tracing::info_span!("learn", env = %ds.kind, method = %ds.method, seed = run.seed);
+    let _g = span.enter();
+    tracing::info!(
+        budget,
+        percentile = run.budget_percentile,
+        updates = cfg.updates,
+        episode_len = cfg.episode_len,
+        "training BCQ-Lagrangian"
+    );
+    let data = Dataset::new(&ds.batch, &cfg, device).map_err(DatasetRunError::Dataset)?;
+    let mut learner = Bcql::new(
+        cfg.clone(),
+        ds.batch.obs_dim,
+        ds.batch.act_dim,
+        budget,
+        device,
+    )
+    .map_err(DatasetRunError::Bcql)?;
+    learner
+        .train_until(&data, cfg.updates as u64, on_log)
+        .map_err(DatasetRunError::Bcql)?;
+    Ok(Trained {
+        learner,
+        cfg,
+        budget,
+    })
+}

@@ -1,0 +1,106 @@
+//! The one way to train on a dataset follows the dataset's own horizon: data simulated with a
+//! non-default episode length gets its own q_thres conversion, in the pipeline and from a file.
+
+use rci_bcql::q_threshold;
+use rci_costs::CostMethod;
+use rci_envs::{EnvConfig, EnvKind};
+use rci_pipeline::{
+    DatasetRun, LearnerPreset, PipelineConfig, Quiet, StoredDataset, learner_config, run,
+    train_on_dataset,
+};
+
+const STEPS: usize = 30;
+
+fn short_reach() -> PipelineConfig {
+    let mut c = PipelineConfig::default_for(EnvKind::Reach);
+    let EnvConfig::Reach(r) = &mut c.env else {
+        unreachable!()
+    };
+    r.max_steps = STEPS;
+    c.bcql.episode_len = STEPS;
+    c.ppo.total_timesteps = 2_048;
+    c.ppo.policy_hidden = vec![32, 32];
+    c.ppo.value_hidden = vec![32, 32];
+    c.episodes = 80;
+    c.methods = vec![CostMethod::Vanilla, CostMethod::Sparse];
+    // high enough that d > 0 (most trajectories are safe, so P30 of Sparse is 0)
+    c.budget_percentile = 95.0;
+    c.bcql.updates = 20;
+    c.bcql.vae_hidden = 32;
+    c.bcql.critic_hidden = vec![32, 32];
+    c.bcql.actor_hidden = vec![32, 32];
+    c.bcql.batch_size = 32;
+    c.bcql.log_every = 10;
+    c.seeds = 1;
+    c.eval_episodes = 4;
+    c.curve_every = 0;
+    c.parallel_runs = 1;
+    c
+}
+
+#[test]
+fn a_non_default_episode_length_sets_the_budget_conversion() {
+    let default_len = EnvConfig::default_for(EnvKind::Reach).max_steps();
+    assert_ne!(default_len, STEPS, "the test needs a non-default horizon");
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = short_reach();
+    let result = run(&cfg, dir.path(), &Quiet).unwrap();
+
+    // In the pipeline: the Sparse run trained against d converted over 30 steps.
+    let sparse = result
+        .methods
+        .iter()
+        .find(|m| m.method == CostMethod::Sparse)
+        .unwrap();
+    let d = sparse.budget.as_ref().unwrap().d;
+    let want = q_threshold(d, cfg.bcql.gamma, STEPS);
+    assert!(d > 0.0, "the test needs a positive budget");
+    assert_ne!(want, q_threshold(d, cfg.bcql.gamma, default_len));
+    assert!((sparse.runs[0].q_thres - want).abs() < 1e-12);
+
+    // From the file the pipeline wrote: the same horizon, read from the stored env config.
+    let ds = StoredDataset::read(&dir.path().join("costs-sparse.parquet")).unwrap();
+    assert_eq!(ds.method, CostMethod::Sparse);
+    assert_eq!(ds.env.max_steps(), STEPS);
+    let lc = learner_config(&LearnerPreset::Quick.config(ds.kind), &ds.env, ds.method, 3);
+    assert_eq!((lc.episode_len, lc.seed), (STEPS, 3));
+    let trained = train_on_dataset(
+        &ds,
+        &DatasetRun {
+            preset: LearnerPreset::Quick,
+            budget_percentile: cfg.budget_percentile,
+            updates: Some(2),
+            seed: 0,
+        },
+        tch::Device::Cpu,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(trained.cfg.episode_len, STEPS);
+    assert!((trained.budget - d).abs() < 1e-12, "same rule, same d");
+    let want = q_threshold(trained.budget, trained.cfg.gamma, STEPS);
+    assert!((trained.learner.q_thres - want).abs() < 1e-12);
+}
+
+#[test]
+fn a_learner_horizon_unlike_the_envs_is_refused() {
+    let mut cfg = short_reach();
+    cfg.bcql.episode_len = EnvConfig::default_for(EnvKind::Reach).max_steps();
+    let dir = tempfile::tempdir().unwrap();
+    let e = run(&cfg, dir.path(), &Quiet).unwrap_err().to_string();
+    assert!(
+        e.contains("bcql.episode_len") && e.contains("30 steps"),
+        "{e}"
+    );
+}
+
+#[test]
+fn vanilla_trains_without_a_multiplier() {
+    let env = EnvConfig::default_for(EnvKind::Highway);
+    let base = LearnerPreset::Quick.config(EnvKind::Highway);
+    let v = learner_config(&base, &env, CostMethod::Vanilla, 1);
+    assert_eq!(v.multiplier, rci_bcql::Multiplier::Off);
+    let r = learner_config(&base, &env, CostMethod::Rci, 1);
+    assert_eq!(r.multiplier, base.multiplier);
+    assert_eq!(r.episode_len, env.max_steps());
+}
