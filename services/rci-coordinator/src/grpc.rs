@@ -67,10 +67,10 @@ pub(crate) fn job_to_wire(j: &JobRecord) -> v1::Job {
 /// Validate a submission into the spec the store keeps, naming the first bad field.
 pub(crate) fn validate_submission(
     r: &v1::SubmitJobRequest,
-    default_shard: u64,
-    max_shards: u64,
-    has_learner: bool,
+    cfg: &crate::CoordinatorConfig,
 ) -> Result<StoredSpec, FieldError> {
+    let (default_shard, max_shards, has_learner) =
+        (cfg.shard_episodes, cfg.max_shards, cfg.learner.is_some());
     let g = r
         .generate
         .as_ref()
@@ -96,6 +96,28 @@ pub(crate) fn validate_submission(
         return Err(FieldError::new(
             "shard_episodes",
             format!("{shard_episodes} gives {shards} shards, more than the limit of {max_shards}"),
+        ));
+    }
+    // The resource bound: a shard's worst case (every episode at full length) must fit.
+    let env = generate.env.build();
+    let per_episode =
+        generate.env.max_steps() as u64 * rci_core::row_bytes(env.obs_dim(), env.act_dim()) as u64;
+    let shard_bytes = shard_episodes.min(generate.episodes) * per_episode;
+    if shard_bytes > cfg.max_shard_bytes {
+        let field = if per_episode > cfg.max_shard_bytes {
+            "generate.env_config_json"
+        } else {
+            "shard_episodes"
+        };
+        return Err(FieldError::new(
+            field,
+            format!(
+                "a shard of {} episodes of up to {} steps takes up to {shard_bytes} bytes, more \
+                 than this coordinator's max_shard_bytes {}",
+                shard_episodes.min(generate.episodes),
+                generate.env.max_steps(),
+                cfg.max_shard_bytes
+            ),
         ));
     }
     let train = match &r.train {
@@ -145,12 +167,7 @@ impl Coordinator for Api {
     ) -> Result<Response<v1::Job>, Status> {
         let r = request.into_inner();
         let cfg = &self.state.cfg;
-        let spec = validate_submission(
-            &r,
-            cfg.shard_episodes,
-            cfg.max_shards,
-            cfg.learner.is_some(),
-        )?;
+        let spec = validate_submission(&r, cfg)?;
         let id = match r.request_id.as_str() {
             "" => format!("job-{}", uuid::Uuid::new_v4().simple()),
             key => {
@@ -416,7 +433,7 @@ impl ActorRegistry for Api {
         let released = self
             .state
             .store
-            .release_shard(&r.job_id, r.shard_id, r.attempt)
+            .release_shard(&r.job_id, r.shard_id, r.attempt, &r.error, now_ms())
             .map_err(store_status)?;
         tracing::warn!(
             job_id = %r.job_id,
@@ -424,9 +441,13 @@ impl ActorRegistry for Api {
             attempt = r.attempt,
             actor_id = %r.actor_id,
             error = %r.error,
-            released,
+            released = ?released,
             "shard failed by actor"
         );
+        if released == rci_jobs::Release::JobFailed {
+            tracing::error!(job_id = %r.job_id, shard_id = r.shard_id, "job failed: shard out of attempts");
+            self.state.wake.notify_one();
+        }
         Ok(Response::new(v1::FailShardResponse {}))
     }
 }

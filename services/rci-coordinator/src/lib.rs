@@ -44,6 +44,14 @@ rci_service::service_config! {
         shard_episodes: u64 = 256,
         /// Most shards one job may have.
         max_shards: u64 = 100_000,
+        /// Most bytes one shard may take (episodes x steps x row bytes, at the env's full
+        /// episode length), checked at submission: a shard travels as one shared-memory sample
+        /// or one spooled upload, so it must fit the deployment's `/dev/shm` (64 MiB in the
+        /// compose cluster) with room to spare.
+        max_shard_bytes: u64 = 32 << 20,
+        /// Lease attempts a shard gets (failed by its actor, or its lease expired) before its
+        /// job fails with the last error: a job that makes every actor fail ends.
+        max_attempts: u32 = rci_jobs::DEFAULT_MAX_ATTEMPTS,
         /// Milliseconds between the driver's scans (and job watchers' polls).
         poll_ms: u64 = 200,
         /// Seconds in-flight work may run on after a shutdown signal.
@@ -173,7 +181,7 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     std::fs::create_dir_all(&cfg.data_dir)
         .map_err(|e| ServeError::DataDir(cfg.data_dir.clone(), e))?;
-    let store = Store::open(&cfg.data_dir.join("jobs.sqlite"))?;
+    let store = Store::open(&cfg.data_dir.join("jobs.sqlite"))?.with_max_attempts(cfg.max_attempts);
     let resumed = store.jobs_in_state(rci_jobs::JobState::Running)?;
     for j in &resumed {
         tracing::info!(job_id = %j.job_id, shards_done = j.shards_done, shards_total = j.shards_total, "resuming job");

@@ -127,7 +127,16 @@ macro_rules! trajectory_batch {
             }
         }
 
-        impl TrajectoryBatch {
+        /// Bytes one step takes in memory and on the wire ([`STEP_COLUMNS`] at these dimensions):
+/// what bounds a shard's size before it is rolled out.
+pub fn row_bytes(obs_dim: usize, act_dim: usize) -> usize {
+    STEP_COLUMNS
+        .iter()
+        .map(|c| c.ty.size() * c.width.of(obs_dim, act_dim))
+        .sum()
+}
+
+impl TrajectoryBatch {
             /// Every per-step column, parallel to [`STEP_COLUMNS`].
             pub fn columns(&self) -> Vec<(&'static ColumnSpec, ColumnRef<'_>)> {
                 let mut i = 0;

@@ -15,7 +15,9 @@ pub mod labeler;
 pub mod seed;
 pub mod stats;
 
-pub use batch::{BatchError, Episode, EpisodeMeta, RawEpisode, STEP_COLUMNS, TrajectoryBatch};
+pub use batch::{
+    BatchError, Episode, EpisodeMeta, RawEpisode, STEP_COLUMNS, TrajectoryBatch, row_bytes,
+};
 pub use columns::{ColumnRef, ColumnSpec, ColumnType, Width};
 pub use labeler::{Label, LabelNoise, StopLabeler};
 pub use stats::DatasetStats;

@@ -7,9 +7,11 @@
 //! allocates; [`VecEnv`] steps many of them in one thread (the throughput path).
 
 pub mod highway;
+mod limits;
 pub mod reach;
 mod vec_env;
 
+pub use limits::MAX_EPISODE_STEPS;
 pub use vec_env::VecEnv;
 
 use serde::{Deserialize, Serialize};
@@ -92,6 +94,15 @@ pub enum EnvConfig {
 }
 
 impl EnvConfig {
+    /// Every value where the simulator is defined (finite, in range, episodes of at most
+    /// [`MAX_EPISODE_STEPS`]); an error names the field.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        match self {
+            EnvConfig::Highway(c) => c.validate(),
+            EnvConfig::Reach(c) => c.validate(),
+        }
+    }
+
     pub fn default_for(kind: EnvKind) -> Self {
         match kind {
             EnvKind::Highway => EnvConfig::Highway(highway::HighwayConfig::default()),
@@ -132,6 +143,8 @@ pub enum EnvError {
     InvalidScene(String),
     #[error("scene JSON: {0}")]
     SceneJson(#[from] serde_json::Error),
+    #[error("{field}: {reason}")]
+    InvalidConfig { field: String, reason: String },
 }
 
 impl Env for Box<dyn Env> {

@@ -150,6 +150,21 @@ pub enum Completion {
 #[derive(Debug)]
 pub struct Store {
     conn: Mutex<Connection>,
+    max_attempts: u32,
+}
+
+/// Lease attempts a shard gets before its job fails ([`Store::with_max_attempts`]).
+pub const DEFAULT_MAX_ATTEMPTS: u32 = 5;
+
+/// What [`Store::release_shard`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Release {
+    /// The shard is pending again and will be leased anew.
+    Retry,
+    /// The shard used its last attempt: the job is failed with the actor's error.
+    JobFailed,
+    /// Not the shard's current lease (an old attempt, or no longer leased): nothing changed.
+    Stale,
 }
 
 const JOB_COLUMNS: &str = "j.job_id, j.kind, j.spec_json, j.state, j.stage, j.env, j.method, \
@@ -211,7 +226,16 @@ impl Store {
         schema::migrate(&mut conn)?;
         Ok(Self {
             conn: Mutex::new(conn),
+            max_attempts: DEFAULT_MAX_ATTEMPTS,
         })
+    }
+
+    /// Fail a job once one of its shards has been leased `n` times without completing (each
+    /// release by a failing actor, or each lease that expired, is one attempt), so a poison
+    /// job ends instead of cycling forever.
+    pub fn with_max_attempts(mut self, n: u32) -> Self {
+        self.max_attempts = n.max(1);
+        self
     }
 
     fn conn(&self) -> MutexGuard<'_, Connection> {
@@ -365,18 +389,48 @@ impl Store {
         Ok(())
     }
 
-    /// Lease the next shard to `actor_id` until `now_ms + ttl_ms`: the lowest pending shard,
-    /// or one whose lease expired, of the oldest open job. Starts a queued job.
+    /// Lease the next shard to `actor_id` until `now_ms + ttl_ms`: among pending shards and
+    /// shards whose lease expired, the one with the fewest attempts, then of the oldest open
+    /// job, then the lowest id. Starts a queued job; fails a job whose shard's lease expired on
+    /// its last attempt.
     pub fn lease_shard(&self, actor_id: &str, now_ms: i64, ttl_ms: i64) -> Result<Option<Lease>> {
         let mut conn = self.conn();
         let tx = conn.transaction()?;
+        // A shard whose lease expired on its last attempt fails its job (the actors holding it
+        // died or hung every time).
+        let exhausted: Vec<(String, i64, i64)> = tx
+            .prepare(
+                "SELECT s.job_id, s.shard_id, s.attempt FROM shards s JOIN jobs j ON j.job_id = s.job_id \
+                 WHERE j.state IN ('queued', 'running') AND s.state = 'leased' \
+                   AND s.lease_deadline_ms <= ?1 AND s.attempt >= ?2",
+            )?
+            .query_map(params![now_ms, i64::from(self.max_attempts)], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })?
+            .collect::<std::result::Result<_, _>>()?;
+        for (job_id, shard_id, attempt) in exhausted {
+            tx.execute(
+                "UPDATE jobs SET state = 'failed', error = ?2, updated_ms = ?3 \
+                 WHERE job_id = ?1 AND state IN ('queued', 'running')",
+                params![
+                    job_id,
+                    format!(
+                        "shard {shard_id}: its lease expired on all {attempt} attempts (the \
+                         actors holding it died or stopped heartbeating)"
+                    ),
+                    now_ms
+                ],
+            )?;
+        }
+        // Fewest attempts first, then the oldest job: a shard that keeps failing goes to the
+        // back of the queue, so it cannot starve the jobs behind it.
         let found = tx
             .query_row(
                 "SELECT s.job_id, s.shard_id, s.attempt, s.episode_start, s.episode_end, j.spec_json \
                  FROM shards s JOIN jobs j ON j.job_id = s.job_id \
                  WHERE j.state IN ('queued', 'running') \
                    AND (s.state = 'pending' OR (s.state = 'leased' AND s.lease_deadline_ms <= ?1)) \
-                 ORDER BY j.created_ms, j.job_id, s.shard_id LIMIT 1",
+                 ORDER BY s.attempt, j.created_ms, j.job_id, s.shard_id LIMIT 1",
                 [now_ms],
                 |r| {
                     Ok((
@@ -391,6 +445,7 @@ impl Store {
             )
             .optional()?;
         let Some((job_id, shard_id, attempt, start, end, spec_json)) = found else {
+            tx.commit()?; // keep the failures recorded above
             return Ok(None);
         };
         let deadline = now_ms + ttl_ms;
@@ -479,15 +534,43 @@ impl Store {
         Ok(Completion::Recorded)
     }
 
-    /// Give a leased shard back at once (the actor failed it); only the current lease
-    /// attempt can. Returns whether it went back to pending.
-    pub fn release_shard(&self, job_id: &str, shard_id: u32, attempt: u32) -> Result<bool> {
-        let n = self.conn().execute(
+    /// Give a leased shard back at once (the actor failed it with `error`); only the current
+    /// lease attempt can. On the shard's last attempt the job fails with that error.
+    pub fn release_shard(
+        &self,
+        job_id: &str,
+        shard_id: u32,
+        attempt: u32,
+        error: &str,
+        now_ms: i64,
+    ) -> Result<Release> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let n = tx.execute(
             "UPDATE shards SET state = 'pending', actor_id = NULL, lease_deadline_ms = NULL \
              WHERE job_id = ?1 AND shard_id = ?2 AND attempt = ?3 AND state = 'leased'",
             params![job_id, i64::from(shard_id), i64::from(attempt)],
         )?;
-        Ok(n == 1)
+        let out = if n != 1 {
+            Release::Stale
+        } else if attempt >= self.max_attempts {
+            tx.execute(
+                "UPDATE jobs SET state = 'failed', error = ?2, updated_ms = ?3 \
+                 WHERE job_id = ?1 AND state IN ('queued', 'running')",
+                params![
+                    job_id,
+                    format!(
+                        "shard {shard_id} failed on all {attempt} attempts; last error: {error}"
+                    ),
+                    now_ms
+                ],
+            )?;
+            Release::JobFailed
+        } else {
+            Release::Retry
+        };
+        tx.commit()?;
+        Ok(out)
     }
 
     /// Put done shards back to pending (their data was lost downstream) and the job back to

@@ -86,7 +86,10 @@ fn expired_lease_is_reissued_and_late_completion_counts_once() {
     let second = s.lease_shard("b", 160, 100).unwrap().unwrap();
     assert_eq!((second.shard_id, second.attempt), (first.shard_id, 2));
     // the stale lease can no longer release the shard
-    assert!(!s.release_shard("a", 0, first.attempt).unwrap());
+    assert_eq!(
+        s.release_shard("a", 0, first.attempt, "late", 165).unwrap(),
+        Release::Stale
+    );
     assert_eq!(
         s.complete_shard("a", 0, "b", 4, 9, 170).unwrap(),
         Completion::Recorded
@@ -104,10 +107,21 @@ fn release_cancel_and_reissue() {
     let s = Store::open_in_memory().unwrap();
     s.create_job(&job("a", 4), &[0..2, 2..4], 0).unwrap();
     let l = s.lease_shard("x", 0, 1000).unwrap().unwrap();
-    assert!(s.release_shard("a", l.shard_id, l.attempt).unwrap());
+    assert_eq!(
+        s.release_shard("a", l.shard_id, l.attempt, "boom", 0)
+            .unwrap(),
+        Release::Retry
+    );
+    // a retry waits behind the shards not yet tried
+    let fresh = s.lease_shard("x", 1, 1000).unwrap().unwrap();
+    assert_eq!((fresh.shard_id, fresh.attempt), (1, 1));
     let again = s.lease_shard("x", 1, 1000).unwrap().unwrap();
     assert_eq!((again.shard_id, again.attempt), (0, 2));
     s.complete_shard("a", 0, "x", 2, 2, 2).unwrap();
+    assert_eq!(
+        s.release_shard("a", 1, 1, "boom", 2).unwrap(),
+        Release::Retry
+    );
     s.reissue_shards("a", &[0], 3).unwrap();
     assert_eq!(s.shards("a").unwrap(), vec![(0..2, false), (2..4, false)]);
     assert_eq!(s.cancel_job("a", 4).unwrap().state, JobState::Cancelled);
@@ -192,7 +206,8 @@ proptest! {
     /// every episode exactly once.
     #[test]
     fn every_episode_exactly_once(ops in proptest::collection::vec(op(), 0..60)) {
-        let s = Store::open_in_memory().unwrap();
+        // exactly-once is independent of the attempt budget (tested on its own below)
+        let s = Store::open_in_memory().unwrap().with_max_attempts(u32::MAX);
         let shards = split_episodes(23, 4);
         s.create_job(&job("a", 23), &shards, 0).unwrap();
         let mut now = 0i64;
@@ -218,7 +233,7 @@ proptest! {
                 }
                 Op::Release(a) => {
                     if let Some(l) = held[a as usize].pop() {
-                        s.release_shard("a", l.shard_id, l.attempt).unwrap();
+                        s.release_shard("a", l.shard_id, l.attempt, "op", now).unwrap();
                     }
                 }
                 Op::Tick(d) => now += i64::from(d),
@@ -235,4 +250,60 @@ proptest! {
         let j = s.get_job("a").unwrap().unwrap();
         prop_assert_eq!((j.shards_done, j.episodes_done), (shards.len() as u32, 23));
     }
+}
+
+#[test]
+fn a_poison_shard_fails_its_job_and_starves_no_other() {
+    let s = Store::open_in_memory().unwrap().with_max_attempts(3);
+    s.create_job(&job("poison", 2), &[0..2], 0).unwrap();
+    s.create_job(&job("fine", 2), &[0..2], 10).unwrap();
+    // The poison job is older, so its shard goes first; after one failure the newer job's
+    // fresh shard comes before the poison shard's retry.
+    let l = s.lease_shard("x", 20, 1000).unwrap().unwrap();
+    assert_eq!((l.job_id.as_str(), l.attempt), ("poison", 1));
+    assert_eq!(
+        s.release_shard("poison", 0, 1, "panicked", 21).unwrap(),
+        Release::Retry
+    );
+    let other = s.lease_shard("y", 22, 1000).unwrap().unwrap();
+    assert_eq!(other.job_id, "fine");
+    for attempt in 2..=3 {
+        let l = s.lease_shard("x", 30, 1000).unwrap().unwrap();
+        assert_eq!((l.job_id.as_str(), l.attempt), ("poison", attempt));
+        let r = s
+            .release_shard("poison", 0, attempt, "cannot sample empty range", 31)
+            .unwrap();
+        assert_eq!(
+            r,
+            if attempt < 3 {
+                Release::Retry
+            } else {
+                Release::JobFailed
+            }
+        );
+    }
+    let j = s.get_job("poison").unwrap().unwrap();
+    assert_eq!(j.state, JobState::Failed);
+    let e = j.error.unwrap();
+    assert!(
+        e.contains("3 attempts") && e.contains("cannot sample empty range"),
+        "{e}"
+    );
+    assert!(
+        s.lease_shard("x", 40, 1000).unwrap().is_none(),
+        "nothing left to lease"
+    );
+    assert_eq!(s.get_job("fine").unwrap().unwrap().state, JobState::Running);
+}
+
+#[test]
+fn a_lease_that_expires_on_its_last_attempt_fails_the_job() {
+    let s = Store::open_in_memory().unwrap().with_max_attempts(2);
+    s.create_job(&job("a", 2), &[0..2], 0).unwrap();
+    assert_eq!(s.lease_shard("dies", 0, 100).unwrap().unwrap().attempt, 1);
+    assert_eq!(s.lease_shard("dies", 100, 100).unwrap().unwrap().attempt, 2);
+    assert!(s.lease_shard("b", 200, 100).unwrap().is_none());
+    let j = s.get_job("a").unwrap().unwrap();
+    assert_eq!(j.state, JobState::Failed);
+    assert!(j.error.unwrap().contains("expired"));
 }

@@ -169,6 +169,9 @@ impl PipelineConfig {
     /// Reject what would fail late or mean nothing, naming the field.
     pub fn validate(&self) -> Result<(), PipelineError> {
         let bad = |field: &str, why: String| Err(PipelineError::Config(format!("{field}: {why}")));
+        if let Err(e) = self.env.validate() {
+            return bad("env", e.to_string());
+        }
         if !(0.0..=100.0).contains(&self.budget_percentile) {
             return bad(
                 "budget_percentile",

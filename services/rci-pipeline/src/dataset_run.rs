@@ -85,6 +85,11 @@ pub enum DatasetRunError {
         path: PathBuf,
         source: serde_json::Error,
     },
+    #[error("{path}: the stored env config is outside the simulator's limits: {source}")]
+    InvalidEnv {
+        path: PathBuf,
+        source: rci_envs::EnvError,
+    },
     #[error("{path}: metadata `cost_method`: {source}")]
     Method {
         path: PathBuf,
@@ -128,6 +133,11 @@ impl StoredDataset {
                 source,
             }
         })?;
+        env.validate()
+            .map_err(|source| DatasetRunError::InvalidEnv {
+                path: path.into(),
+                source,
+            })?;
         let method = match meta.extra.get("cost_method").and_then(|m| m.as_str()) {
             None => CostMethod::Sparse,
             Some(m) => m.parse().map_err(|source| DatasetRunError::Method {

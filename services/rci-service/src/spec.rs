@@ -89,7 +89,8 @@ pub fn generate_spec(cfg: &GenerateConfig) -> v1::GenerateSpec {
 }
 
 /// The default configuration of `kind` with the fields of the JSON object `patch` replaced
-/// (a full config, with its `env` tag, is a patch too).
+/// (a full config, with its `env` tag, is a patch too), checked where the simulator is
+/// defined ([`EnvConfig::validate`]).
 pub fn env_config(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
     let base = EnvConfig::default_for(kind);
     if patch.trim().is_empty() {
@@ -114,7 +115,9 @@ pub fn env_config(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
         }
         obj.insert(k, v);
     }
-    serde_json::from_value(value).map_err(|e| format!("{e}"))
+    let cfg: EnvConfig = serde_json::from_value(value).map_err(|e| format!("{e}"))?;
+    cfg.validate().map_err(|e| e.to_string())?;
+    Ok(cfg)
 }
 
 /// Most gradient updates one training request may ask for.

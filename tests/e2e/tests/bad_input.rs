@@ -63,6 +63,31 @@ async fn malformed_submissions_and_chunks_are_refused() {
             }),
             "generate.policy_mix[0].policy",
         ),
+        // poison configs that once passed and then made every actor panic or overflow
+        (
+            spec_with(|g| g.env_config_json = r#"{"target_range": 0.0}"#.into()),
+            "generate.env_config_json",
+        ),
+        (
+            spec_with(|g| g.env_config_json = r#"{"target_range": 1e39}"#.into()),
+            "generate.env_config_json",
+        ),
+        (
+            spec_with(|g| {
+                g.env_config_json = r#"{"max_steps": 500000, "hazard_radius": 0.0}"#.into();
+                g.episodes = 1;
+            }),
+            "generate.env_config_json",
+        ),
+        // within the simulator's limits, but a shard over the coordinator's max_shard_bytes
+        (
+            submission(|r| {
+                r.generate.as_mut().unwrap().env_config_json = r#"{"max_steps": 10000}"#.into();
+                r.generate.as_mut().unwrap().episodes = 1_000;
+                r.shard_episodes = 1_000;
+            }),
+            "shard_episodes",
+        ),
         (
             submission(|r| r.cost_method = "magic".into()),
             "cost_method",
