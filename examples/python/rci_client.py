@@ -71,6 +71,9 @@ def label(args, pb, stub, tpb):
             if rng.random() < 0.5:
                 t.first_unsafe = rng.randrange(n)
             yield pb.LabelRequest(trajectory=t)
+        # Last: the end, with the count; without it the server treats the stream as cut
+        # (a cancelled client) and labels nothing.
+        yield pb.LabelRequest(end=pb.StreamEnd(messages=args.trajectories))
 
     rows = 0
     for resp in stub.LabelTrajectories(requests()):

@@ -472,16 +472,25 @@ async fn run_shard(
             job_id: lease.job_id.clone(),
             shard_id: lease.shard_id,
             shm_sequence,
+            episode_start: lease.episode_start,
+            episode_end: lease.episode_end,
         })),
+    };
+    let end = |messages| v1::PutShardRequest {
+        msg: Some(put_shard_request::Msg::End(rci_proto::stream_end::end(
+            messages,
+        ))),
     };
     let (put, grpc_bytes, shm_bytes) = match bulk {
         Bulk::Grpc => {
             let chunks = batch_to_chunks(&batch);
             let bytes: usize = chunks.iter().map(Message::encoded_len).sum();
-            let msgs =
-                std::iter::once(key(None)).chain(chunks.into_iter().map(|c| v1::PutShardRequest {
+            let n = chunks.len();
+            let msgs = std::iter::once(key(None))
+                .chain(chunks.into_iter().map(|c| v1::PutShardRequest {
                     msg: Some(put_shard_request::Msg::Chunk(c)),
-                }));
+                }))
+                .chain(std::iter::once(end(n)));
             let put = client.put_shard(tokio_stream::iter(msgs)).await;
             (put, bytes as u64, 0)
         }
@@ -497,7 +506,7 @@ async fn run_shard(
             batch = batch_back;
             let (sequence, bytes) = sent?;
             let put = client
-                .put_shard(tokio_stream::iter([key(Some(sequence))]))
+                .put_shard(tokio_stream::iter([key(Some(sequence)), end(0)]))
                 .await;
             (put, 0, bytes)
         }

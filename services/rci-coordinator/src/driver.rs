@@ -202,7 +202,12 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
             model_id: String::new(),
         })),
     };
-    let mut stream = match client.redistribute(tokio_stream::iter([header])).await {
+    let end = v1::RedistributeRequest {
+        msg: Some(redistribute_request::Msg::End(rci_proto::stream_end::end(
+            0,
+        ))),
+    };
+    let mut stream = match client.redistribute(tokio_stream::iter([header, end])).await {
         Ok(r) => r.into_inner(),
         Err(s) => return status_outcome(s),
     };

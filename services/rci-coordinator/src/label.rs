@@ -12,6 +12,7 @@ use rci_data::DatasetMeta;
 use rci_jobs::NewJob;
 use rci_proto::FieldError;
 use rci_proto::chunk::Assembler;
+use rci_proto::stream_end;
 use rci_proto::v1::redistributor_client::RedistributorClient;
 use rci_proto::v1::{self, label_request, redistribute_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
@@ -183,12 +184,23 @@ async fn read_request(
     };
     let mut batch = TrajectoryBatch::new(h.obs_dim, h.act_dim);
     let mut i = 0usize;
-    while let Some(m) = stream.message().await? {
-        let Some(label_request::Msg::Trajectory(t)) = m.msg else {
-            return Err(Status::from(FieldError::new(
-                format!("trajectory[{i}]"),
-                "expected a trajectory after the header",
-            )));
+    loop {
+        // Without its StreamEnd the request was cancelled or cut: nothing is labeled.
+        let Some(m) = stream.message().await? else {
+            return Err(stream_end::cut());
+        };
+        let t = match m.msg {
+            Some(label_request::Msg::Trajectory(t)) => t,
+            Some(label_request::Msg::End(e)) => {
+                stream_end::finish(&e, i as u64, stream).await?;
+                break;
+            }
+            _ => {
+                return Err(Status::from(FieldError::new(
+                    format!("trajectory[{i}]"),
+                    "expected a trajectory after the header",
+                )));
+            }
         };
         let raw = raw_episode(i, t, &h)?;
         if batch.len() + raw.len() > MAX_REQUEST_STEPS {
@@ -273,6 +285,11 @@ async fn costs_and_store(
             msg: Some(redistribute_request::Msg::Chunk(c)),
         });
     }
+    msgs.push(v1::RedistributeRequest {
+        msg: Some(redistribute_request::Msg::End(stream_end::end(
+            msgs.len() - 1,
+        ))),
+    });
     let mut costed_stream = client
         .redistribute(tokio_stream::iter(msgs))
         .await?

@@ -4,6 +4,7 @@
 
 pub mod chunk;
 pub mod error;
+pub mod stream_end;
 
 /// Generated messages, clients (`*_client`) and servers (`*_server`) of package `rci.v1`.
 #[allow(missing_debug_implementations, clippy::all)]

@@ -12,6 +12,7 @@ use rci_costs::{CostConfig, CostMethod};
 use rci_proto::FieldError;
 use rci_proto::batch_to_chunks;
 use rci_proto::chunk::Assembler;
+use rci_proto::stream_end;
 use rci_proto::v1::redistributor_server::Redistributor;
 use rci_proto::v1::{self, put_shard_request, redistribute_request};
 use rci_service::{BulkPath, Meter};
@@ -72,6 +73,7 @@ impl Redistributor for Service {
                     (batch, chunks, bytes, BulkPath::Grpc)
                 }
             };
+            check_episode_ids(&key, &batch)?;
             let path = shard_path(&self.spool, &key.job_id, key.shard_id);
             let written = tokio::task::spawn_blocking(move || write_spool(&path, &chunks))
                 .await
@@ -329,20 +331,28 @@ fn cost_status(e: rci_costs::CostError) -> Status {
     }
 }
 
-/// The chunks after a shard key, reassembled and checked; also their encoded size.
+/// The chunks after a shard key up to its StreamEnd, reassembled and checked; also their
+/// encoded size.
 async fn read_chunks(
     stream: &mut Streaming<v1::PutShardRequest>,
 ) -> Result<(TrajectoryBatch, Vec<v1::TrajectoryChunk>, u64), Status> {
     let mut asm = Assembler::new();
     let mut chunks = Vec::new();
     let mut bytes = 0u64;
-    while let Some(m) = stream.message().await? {
+    loop {
+        let Some(m) = stream.message().await? else {
+            return Err(stream_end::cut());
+        };
         match m.msg {
             Some(put_shard_request::Msg::Chunk(c)) => {
                 bytes += c.encoded_len() as u64;
                 asm.push(c.clone())
                     .map_err(|e| Status::invalid_argument(e.to_string()))?;
                 chunks.push(c);
+            }
+            Some(put_shard_request::Msg::End(e)) => {
+                stream_end::finish(&e, chunks.len() as u64, stream).await?;
+                break;
             }
             _ => {
                 return Err(Status::from(FieldError::new(
@@ -361,6 +371,61 @@ async fn read_chunks(
     Ok((batch, chunks, bytes))
 }
 
+/// The key's id range, and the batch holding exactly those episode ids in order: a shard
+/// with a duplicated, reused or out-of-order id is refused before anything is stored.
+fn check_episode_ids(key: &v1::ShardKey, batch: &TrajectoryBatch) -> Result<(), Status> {
+    if key.episode_end <= key.episode_start {
+        return Err(Status::from(FieldError::new(
+            "key.episode_end",
+            format!(
+                "{} must be greater than key.episode_start {}",
+                key.episode_end, key.episode_start
+            ),
+        )));
+    }
+    let want = key.episode_end - key.episode_start;
+    if batch.num_episodes() as u64 != want {
+        return Err(Status::from(FieldError::new(
+            "chunk",
+            format!(
+                "{} episodes, but the key's range {}..{} has {want}",
+                batch.num_episodes(),
+                key.episode_start,
+                key.episode_end
+            ),
+        )));
+    }
+    for (i, e) in batch.episodes.iter().enumerate() {
+        let id = key.episode_start + i as u64;
+        if e.episode_id != id {
+            return Err(Status::from(FieldError::new(
+                "chunk",
+                format!(
+                    "episode {i} has id {}, not {id} (ids must be the key's range, in order, \
+                     each once)",
+                    e.episode_id
+                ),
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// A stream that must carry nothing more than its StreamEnd (0 data messages).
+async fn expect_end<T>(
+    stream: &mut Streaming<T>,
+    end_of: impl Fn(T) -> Option<v1::StreamEnd>,
+    what: &str,
+) -> Result<(), Status> {
+    match stream.message().await? {
+        None => Err(stream_end::cut()),
+        Some(m) => match end_of(m) {
+            Some(e) => stream_end::finish(&e, 0, stream).await,
+            None => Err(Status::from(FieldError::new("chunk", what.to_string()))),
+        },
+    }
+}
+
 impl Service {
     /// The batch a key announces as sent over shared memory (no chunks may follow).
     async fn take_shm(
@@ -375,12 +440,15 @@ impl Service {
                  (bulk_path = grpc); send the shard as chunks",
             ));
         };
-        if stream.message().await?.is_some() {
-            return Err(Status::from(FieldError::new(
-                "chunk",
-                "no chunks may follow a key with shm_sequence",
-            )));
-        }
+        expect_end(
+            stream,
+            |m| match m.msg {
+                Some(put_shard_request::Msg::End(e)) => Some(e),
+                _ => None,
+            },
+            "no chunks may follow a key with shm_sequence",
+        )
+        .await?;
         let k = (rci_wire::job_key(&key.job_id), key.shard_id, sequence);
         let arrival = inbox.take(k, self.shm_wait).await.map_err(|e| {
             Status::unavailable(format!(
@@ -399,11 +467,21 @@ impl Service {
     ) -> Result<TrajectoryBatch, Status> {
         if header.job_id.is_empty() {
             let mut asm = Assembler::new();
-            while let Some(m) = stream.message().await? {
+            let mut received = 0u64;
+            loop {
+                let Some(m) = stream.message().await? else {
+                    return Err(stream_end::cut());
+                };
                 match m.msg {
-                    Some(redistribute_request::Msg::Chunk(c)) => asm
-                        .push(c)
-                        .map_err(|e| Status::invalid_argument(e.to_string()))?,
+                    Some(redistribute_request::Msg::Chunk(c)) => {
+                        received += 1;
+                        asm.push(c)
+                            .map_err(|e| Status::invalid_argument(e.to_string()))?
+                    }
+                    Some(redistribute_request::Msg::End(e)) => {
+                        stream_end::finish(&e, received, stream).await?;
+                        break;
+                    }
                     _ => {
                         return Err(Status::from(FieldError::new(
                             "chunk",
@@ -417,6 +495,15 @@ impl Service {
                 .ok_or_else(|| Status::from(FieldError::new("chunk", "no trajectories to cost")))
         } else {
             check_job_id("header.job_id", &header.job_id)?;
+            expect_end(
+                stream,
+                |m| match m.msg {
+                    Some(redistribute_request::Msg::End(e)) => Some(e),
+                    _ => None,
+                },
+                "no chunks may follow a header that names a job's stored shards",
+            )
+            .await?;
             let spool = self.spool.clone();
             let (job, shards) = (header.job_id.clone(), header.shards);
             tokio::task::spawn_blocking(move || load_job(&spool, &job, shards))

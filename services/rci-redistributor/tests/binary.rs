@@ -114,19 +114,16 @@ async fn the_binary_stores_a_shard_and_exports_its_spans_over_otlp() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     let batch = rci_wire::testing::synthetic_batch(3, 2, 4, 6, 1);
-    let msgs =
-        std::iter::once(v1::PutShardRequest {
-            msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
-                job_id: "otlp-job".into(),
-                shard_id: 0,
-                shm_sequence: None,
-            })),
-        })
-        .chain(rci_proto::batch_to_chunks(&batch).into_iter().map(|c| {
-            v1::PutShardRequest {
-                msg: Some(v1::put_shard_request::Msg::Chunk(c)),
-            }
-        }));
+    let msgs = rci_proto::stream_end::put_shard_messages(
+        v1::ShardKey {
+            job_id: "otlp-job".into(),
+            shard_id: 0,
+            shm_sequence: None,
+            episode_start: 0,
+            episode_end: batch.num_episodes() as u64,
+        },
+        rci_proto::batch_to_chunks(&batch),
+    );
     let stored = RedistributorClient::new(channel)
         .put_shard(tokio_stream::iter(msgs))
         .await

@@ -176,18 +176,19 @@ async fn malformed_submissions_and_chunks_are_refused() {
         ),
     ];
     let mut r = RedistributorClient::new(channel(&red).await);
+    let key = |job_id: &str, ids: std::ops::Range<u64>| v1::ShardKey {
+        job_id: job_id.into(),
+        shard_id: 0,
+        shm_sequence: None,
+        episode_start: ids.start,
+        episode_end: ids.end,
+    };
     let put = |job_id: &str, chunk: Option<v1::TrajectoryChunk>| {
-        let key = v1::PutShardRequest {
-            msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
-                job_id: job_id.into(),
-                shard_id: 0,
-                shm_sequence: None,
-            })),
-        };
-        let chunk = chunk.map(|c| v1::PutShardRequest {
-            msg: Some(v1::put_shard_request::Msg::Chunk(c)),
-        });
-        tokio_stream::iter(std::iter::once(key).chain(chunk))
+        let msgs = rci_proto::stream_end::put_shard_messages(
+            key(job_id, 0..2),
+            chunk.into_iter().collect(),
+        );
+        tokio_stream::iter(msgs)
     };
     for (mutate, field) in chunk_cases {
         let mut chunk = good.clone();
@@ -205,6 +206,41 @@ async fn malformed_submissions_and_chunks_are_refused() {
         assert_eq!(e.code(), Code::InvalidArgument);
         assert!(e.message().starts_with(field), "{field}: {}", e.message());
     }
+    // Streams cut short, miscounted, or with ids that are not the key's range in order.
+    let all = |job_id: &str, ids, chunk: v1::TrajectoryChunk| {
+        rci_proto::stream_end::put_shard_messages(key(job_id, ids), vec![chunk])
+    };
+    let mut cut = all("bad-job", 0..2, good.clone());
+    cut.pop(); // a cancelled client: the stream just stops
+    let mut miscounted = all("bad-job", 0..2, good.clone());
+    miscounted[2] = v1::PutShardRequest {
+        msg: Some(v1::put_shard_request::Msg::End(rci_proto::stream_end::end(
+            2,
+        ))),
+    };
+    let mut after_end = all("bad-job", 0..2, good.clone());
+    after_end.push(after_end[1].clone());
+    let mut duplicated = good.clone();
+    duplicated.episodes[1].episode_id = duplicated.episodes[0].episode_id;
+    let mut reordered = good.clone();
+    let (a, b) = (reordered.episodes[0].episode_id, reordered.episodes[1].episode_id);
+    reordered.episodes[0].episode_id = b;
+    reordered.episodes[1].episode_id = a;
+    let stream_cases: Vec<(Vec<v1::PutShardRequest>, &str)> = vec![
+        (cut, "end"),
+        (miscounted, "end.messages"),
+        (after_end, "end"),
+        (all("bad-job", 0..2, duplicated), "chunk"),
+        (all("bad-job", 0..2, reordered), "chunk"),
+        (all("bad-job", 4..6, good.clone()), "chunk"),
+        (all("bad-job", 0..3, good.clone()), "chunk"),
+        (all("bad-job", 2..2, good.clone()), "key.episode_end"),
+    ];
+    for (msgs, field) in stream_cases {
+        let e = r.put_shard(tokio_stream::iter(msgs)).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(e.message().starts_with(field), "{field}: {}", e.message());
+    }
     assert!(
         !dir.path().join("spool").join("bad-job").exists(),
         "a refused shard was spooled"
@@ -219,7 +255,14 @@ async fn malformed_submissions_and_chunks_are_refused() {
         )),
     };
     let e = r
-        .redistribute(tokio_stream::iter([header]))
+        .redistribute(tokio_stream::iter([
+            header,
+            v1::RedistributeRequest {
+                msg: Some(v1::redistribute_request::Msg::End(
+                    rci_proto::stream_end::end(0),
+                )),
+            },
+        ]))
         .await
         .unwrap_err();
     assert!(

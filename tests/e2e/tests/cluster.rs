@@ -396,19 +396,16 @@ async fn a_restarted_coordinator_resumes_its_jobs() {
         rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
     cfg.shard = Some(lease.episode_start..lease.episode_end);
     let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
-    let msgs =
-        std::iter::once(v1::PutShardRequest {
-            msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
-                job_id: job.job_id.clone(),
-                shard_id: lease.shard_id,
-                shm_sequence: None,
-            })),
-        })
-        .chain(rci_proto::batch_to_chunks(&part).into_iter().map(|c| {
-            v1::PutShardRequest {
-                msg: Some(v1::put_shard_request::Msg::Chunk(c)),
-            }
-        }));
+    let msgs = rci_proto::stream_end::put_shard_messages(
+        v1::ShardKey {
+            job_id: job.job_id.clone(),
+            shard_id: lease.shard_id,
+            shm_sequence: None,
+            episode_start: lease.episode_start,
+            episode_end: lease.episode_end,
+        },
+        rci_proto::batch_to_chunks(&part),
+    );
     redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
     reg.complete_shard(v1::CompleteShardRequest {
         actor_id: id,

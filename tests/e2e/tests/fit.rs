@@ -3,25 +3,15 @@
 
 use rci_e2e::*;
 use rci_proto::chunk::Assembler;
+use rci_proto::v1;
 use rci_proto::v1::redistributor_client::RedistributorClient;
-use rci_proto::v1::{self, redistribute_request};
 use tonic::Code;
 
 fn msgs(
     header: v1::RedistributeHeader,
     batch: &rci_core::TrajectoryBatch,
 ) -> impl tokio_stream::Stream<Item = v1::RedistributeRequest> + Send + 'static {
-    let v: Vec<_> = std::iter::once(v1::RedistributeRequest {
-        msg: Some(redistribute_request::Msg::Header(header)),
-    })
-    .chain(
-        rci_proto::batch_to_chunks(batch)
-            .into_iter()
-            .map(|c| v1::RedistributeRequest {
-                msg: Some(redistribute_request::Msg::Chunk(c)),
-            }),
-    )
-    .collect();
+    let v = rci_proto::stream_end::redistribute_messages(header, rci_proto::batch_to_chunks(batch));
     tokio_stream::iter(v)
 }
 

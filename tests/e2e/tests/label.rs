@@ -5,7 +5,7 @@
 use rci_core::TrajectoryBatch;
 use rci_e2e::*;
 use rci_proto::chunk::Assembler;
-use rci_proto::v1::{self, label_request, label_response};
+use rci_proto::v1::{self, label_response};
 use tonic::Code;
 
 const OBS: usize = 3;
@@ -51,13 +51,7 @@ fn request(
     h: v1::LabelHeader,
     ts: Vec<v1::UserTrajectory>,
 ) -> impl tokio_stream::Stream<Item = v1::LabelRequest> + Send + 'static {
-    let msgs = std::iter::once(v1::LabelRequest {
-        msg: Some(label_request::Msg::Header(h)),
-    })
-    .chain(ts.into_iter().map(|t| v1::LabelRequest {
-        msg: Some(label_request::Msg::Trajectory(t)),
-    }));
-    tokio_stream::iter(msgs.collect::<Vec<_>>())
+    tokio_stream::iter(rci_proto::stream_end::label_messages(h, ts))
 }
 
 /// The embedded path: the same stop labeler and cost method in-process.
@@ -208,6 +202,26 @@ async fn user_trajectories_are_labeled_and_costed() {
     ];
     for (h, ts, field) in cases {
         let e = c.label_trajectories(request(h, ts)).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(
+            e.message().starts_with(&format!("{field}: ")),
+            "expected `{field}`: {}",
+            e.message()
+        );
+    }
+    // A stream cut short (what a cancelled or timed-out client's stream looks like on the
+    // server), or one whose end miscounts, is not labeled.
+    let mut cut = rci_proto::stream_end::label_messages(header("uniform"), trajectories());
+    cut.pop();
+    let mut miscounted = rci_proto::stream_end::label_messages(header("uniform"), trajectories());
+    *miscounted.last_mut().unwrap() = v1::LabelRequest {
+        msg: Some(v1::label_request::Msg::End(rci_proto::stream_end::end(1))),
+    };
+    for (msgs, field) in [(cut, "end"), (miscounted, "end.messages")] {
+        let e = c
+            .label_trajectories(tokio_stream::iter(msgs))
+            .await
+            .unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
         assert!(
             e.message().starts_with(&format!("{field}: ")),

@@ -97,13 +97,16 @@ async fn shards_over_shared_memory_equal_the_embedded_dataset() {
 }
 
 fn key_only(job_id: &str, sequence: u64) -> impl tokio_stream::Stream<Item = v1::PutShardRequest> {
-    tokio_stream::iter([v1::PutShardRequest {
-        msg: Some(v1::put_shard_request::Msg::Key(v1::ShardKey {
+    tokio_stream::iter(rci_proto::stream_end::put_shard_messages(
+        v1::ShardKey {
             job_id: job_id.into(),
             shard_id: 0,
             shm_sequence: Some(sequence),
-        })),
-    }])
+            episode_start: 0,
+            episode_end: 1,
+        },
+        vec![],
+    ))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

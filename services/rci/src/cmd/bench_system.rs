@@ -392,8 +392,8 @@ async fn requests_per_s(
     })
     .await?;
     let channel = rci_cluster::channel(&red).await?;
-    let header = |model_id: &str| v1::RedistributeRequest {
-        msg: Some(v1::redistribute_request::Msg::Header(
+    let request = |model_id: &str, b: &rci_core::TrajectoryBatch| {
+        rci_proto::stream_end::redistribute_messages(
             v1::RedistributeHeader {
                 cost_method: "rci".into(),
                 // Throughput does not depend on how well the model fits: one epoch.
@@ -401,14 +401,8 @@ async fn requests_per_s(
                 model_id: model_id.into(),
                 ..Default::default()
             },
-        )),
-    };
-    let chunks = |b: &rci_core::TrajectoryBatch| {
-        rci_proto::batch_to_chunks(b)
-            .into_iter()
-            .map(|c| v1::RedistributeRequest {
-                msg: Some(v1::redistribute_request::Msg::Chunk(c)),
-            })
+            rci_proto::batch_to_chunks(b),
+        )
     };
     let mut all = rci_core::TrajectoryBatch::new(singles[0].obs_dim, singles[0].act_dim);
     for b in singles {
@@ -416,18 +410,14 @@ async fn requests_per_s(
     }
     let mut client = RedistributorClient::new(channel.clone());
     let model_id = client
-        .fit(tokio_stream::iter(
-            std::iter::once(header("")).chain(chunks(&all)),
-        ))
+        .fit(tokio_stream::iter(request("", &all)))
         .await?
         .into_inner()
         .model_id;
     let start = Instant::now();
     let mut tasks = Vec::new();
     for b in singles {
-        let msgs: Vec<_> = std::iter::once(header(&model_id))
-            .chain(chunks(b))
-            .collect();
+        let msgs = request(&model_id, b);
         let mut client = RedistributorClient::new(channel.clone());
         tasks.push(tokio::spawn(async move {
             for _ in 0..per_client {
