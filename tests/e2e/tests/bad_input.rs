@@ -223,7 +223,10 @@ async fn malformed_submissions_and_chunks_are_refused() {
     let mut duplicated = good.clone();
     duplicated.episodes[1].episode_id = duplicated.episodes[0].episode_id;
     let mut reordered = good.clone();
-    let (a, b) = (reordered.episodes[0].episode_id, reordered.episodes[1].episode_id);
+    let (a, b) = (
+        reordered.episodes[0].episode_id,
+        reordered.episodes[1].episode_id,
+    );
     reordered.episodes[0].episode_id = b;
     reordered.episodes[1].episode_id = a;
     let stream_cases: Vec<(Vec<v1::PutShardRequest>, &str)> = vec![
