@@ -143,7 +143,7 @@ async fn finalize(state: &State, job: JobRecord) {
 /// Ask the redistributor to drop the job's spooled shards. Only after the job's outcome is
 /// recorded: until then a re-run of the assembly needs them. Best effort: a failure is logged
 /// and the files stay.
-async fn release_spool(state: &State, id: &str) {
+pub(crate) async fn release_spool(state: &State, id: &str) {
     let released = async {
         let channel =
             tonic::transport::Channel::from_shared(endpoint_uri(&state.cfg.redistributor))
@@ -332,11 +332,34 @@ async fn train_on_learner(
         .await;
     let r = match r {
         Ok(r) => r.into_inner(),
-        Err(s) if s.code() == tonic::Code::Unavailable => {
-            return Some(Outcome::Retry(format!("learner: {}", s.message())));
+        Err(s) if learner_went_away(&s) => {
+            // The learner crashed or restarted under the request: the dataset is complete,
+            // so train again, a bounded number of times.
+            let attempts = {
+                let mut m = state
+                    .train_attempts
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner());
+                let n = m.entry(id.to_string()).or_insert(0);
+                *n += 1;
+                *n
+            };
+            let why = format!("learner: {} ({:?})", s.message(), s.code());
+            if attempts >= state.cfg.max_attempts {
+                return Some(Outcome::Fail(format!(
+                    "{why}; training failed on all {attempts} attempts"
+                )));
+            }
+            tracing::warn!(attempt = attempts, reason = %why, "training interrupted; will retry");
+            return Some(Outcome::Retry(why));
         }
         Err(s) => return Some(Outcome::Fail(format!("learner: {}", s.message()))),
     };
+    state
+        .train_attempts
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .remove(id);
     tracing::info!(
         run_id = %r.run_id,
         budget = r.budget,
@@ -351,6 +374,29 @@ async fn train_on_learner(
     None
 }
 
+/// Whether a failed Train call says the learner went away (unreachable, or the connection
+/// dropped mid-request: tonic reports a reset stream as Unknown "transport error"), not that
+/// the request was wrong.
+fn learner_went_away(s: &tonic::Status) -> bool {
+    use tonic::Code;
+    match s.code() {
+        Code::Unavailable | Code::Cancelled | Code::Aborted => true,
+        Code::Unknown | Code::Internal => {
+            let m = s.message().to_ascii_lowercase();
+            [
+                "transport error",
+                "connection",
+                "h2 protocol error",
+                "broken pipe",
+                "reset",
+            ]
+            .iter()
+            .any(|w| m.contains(w))
+        }
+        _ => false,
+    }
+}
+
 fn status_outcome(s: tonic::Status) -> Outcome {
     if let Some(shards) = rci_service::missing_shards(&s) {
         return Outcome::Reissue(shards);
@@ -360,5 +406,30 @@ fn status_outcome(s: tonic::Status) -> Outcome {
             Outcome::Retry(s.to_string())
         }
         _ => Outcome::Fail(format!("redistributor: {}", s.message())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::learner_went_away;
+    use tonic::{Code, Status};
+
+    #[test]
+    fn a_dropped_learner_is_retried_a_bad_request_is_not() {
+        for s in [
+            Status::unavailable("connection refused"),
+            Status::unknown("transport error"),
+            Status::internal("h2 protocol error: error reading a body from connection"),
+            Status::cancelled("request cancelled"),
+        ] {
+            assert!(learner_went_away(&s), "{s:?}");
+        }
+        for s in [
+            Status::invalid_argument("spec.updates: too many"),
+            Status::internal("BCQ-L: non-finite loss"),
+            Status::new(Code::NotFound, "dataset"),
+        ] {
+            assert!(!learner_went_away(&s), "{s:?}");
+        }
     }
 }

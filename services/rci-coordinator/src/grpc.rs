@@ -291,6 +291,11 @@ impl Coordinator for Api {
             .cancel_job(&id, now_ms())
             .map_err(store_status)?;
         tracing::info!(job_id = %id, state = %job.state, "cancel requested");
+        if job.state == rci_jobs::JobState::Cancelled {
+            // Like a finished job's, a cancelled job's spooled shards are no longer needed.
+            let state = self.state.clone();
+            tokio::spawn(async move { crate::driver::release_spool(&state, &id).await });
+        }
         Ok(Response::new(job_to_wire(&job)))
     }
 

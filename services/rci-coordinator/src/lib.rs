@@ -155,6 +155,10 @@ pub(crate) struct State {
     pub cfg: CoordinatorConfig,
     /// Poked when a shard completes, so the driver need not wait for its next scan.
     pub wake: Notify,
+    /// Train-stage attempts per job that ended in a transport failure (the learner crashed or
+    /// restarted mid-request); bounded by `max_attempts`. In memory: a coordinator restart
+    /// gives every job a fresh budget.
+    pub train_attempts: std::sync::Mutex<std::collections::HashMap<String, u32>>,
 }
 
 impl State {
@@ -191,6 +195,7 @@ pub async fn serve(
         store,
         cfg,
         wake: Notify::new(),
+        train_attempts: Default::default(),
     });
     let (stop_tx, stop_rx) = watch::channel(false);
     let driver = tokio::spawn(driver::run(state.clone(), stop_rx));

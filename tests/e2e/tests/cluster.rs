@@ -436,3 +436,67 @@ async fn a_restarted_coordinator_resumes_its_jobs() {
         s.stop().await;
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cancelled_job_releases_its_spooled_shards() {
+    let dir = tempfile::tempdir().unwrap();
+    let spool = dir.path().join("spool");
+    let red = redistributor(spool.clone()).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let job = submit(&mut c, reach_spec(16, 8, 2), "sparse").await;
+    // One shard uploaded and completed by hand; the other never comes.
+    let mut reg = ActorRegistryClient::new(channel(&coord).await);
+    let mut redc = RedistributorClient::new(channel(&red).await);
+    let id = reg
+        .register(v1::RegisterRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .actor_id;
+    let lease = reg
+        .pull_work(v1::PullWorkRequest {
+            actor_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    let mut cfg =
+        rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
+    cfg.shard = Some(lease.episode_start..lease.episode_end);
+    let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let msgs = rci_proto::stream_end::put_shard_messages(
+        v1::ShardKey {
+            job_id: job.job_id.clone(),
+            shard_id: lease.shard_id,
+            shm_sequence: None,
+            episode_start: lease.episode_start,
+            episode_end: lease.episode_end,
+        },
+        rci_proto::batch_to_chunks(&part),
+    );
+    redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
+    let job_spool = spool.join(&job.job_id);
+    assert!(job_spool.exists(), "the shard is spooled");
+    let cancelled = c
+        .cancel_job(v1::GetJobRequest {
+            job_id: job.job_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(cancelled.state(), JobState::Cancelled);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while job_spool.exists() && std::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        !job_spool.exists(),
+        "the cancelled job's spool was not released"
+    );
+    for s in [coord, red] {
+        s.stop().await;
+    }
+}

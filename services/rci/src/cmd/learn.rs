@@ -45,6 +45,11 @@ pub struct LearnArgs {
 }
 
 pub fn run(a: LearnArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        (0.0..=100.0).contains(&a.budget_percentile),
+        "--budget-percentile {} is outside [0, 100]",
+        a.budget_percentile
+    );
     let ds = StoredDataset::read(&a.dataset)?;
     if let Some(want) = a.env {
         ds.expect_env(want)?;
