@@ -22,6 +22,7 @@ mod config;
 mod dataset_run;
 mod diagnostics;
 mod learn;
+mod sweep;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -42,6 +43,10 @@ pub use diagnostics::{
     blame_profile, blame_shares, example_trajectory,
 };
 pub use learn::{CurvePoint, LambdaPoint, SeedRun};
+pub use sweep::{
+    EvalSummary, FRESH_SEED_OFFSET, Selection, SweepConfig, SweepPoint, SweepResult, SweepRun,
+    sweep,
+};
 
 /// Why a run failed; each names its stage.
 #[derive(Debug, thiserror::Error)]

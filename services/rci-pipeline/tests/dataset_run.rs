@@ -104,3 +104,69 @@ fn vanilla_trains_without_a_multiplier() {
     assert_eq!(r.multiplier, base.multiplier);
     assert_eq!(r.episode_len, env.max_steps());
 }
+
+#[test]
+fn a_sweep_selects_by_its_rule_and_resumes_from_its_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = short_reach();
+    run(&cfg, dir.path(), &Quiet).unwrap();
+    let datasets: Vec<StoredDataset> = cfg
+        .methods
+        .iter()
+        .map(|m| StoredDataset::read(&dir.path().join(format!("costs-{m}.parquet"))).unwrap())
+        .collect();
+    let sc = rci_pipeline::SweepConfig {
+        percentiles: vec![50.0, 95.0],
+        seeds: 2,
+        seed: 0,
+        bcql: cfg.bcql.clone(),
+        env: cfg.env.clone(),
+        eval_episodes: 4,
+        fresh_eval_episodes: 3,
+        delta: 0.1,
+        parallel_runs: 2,
+    };
+    let cache = dir.path().join("sweep");
+    let a = rci_pipeline::sweep(&sc, &datasets, &cache, &Quiet).unwrap();
+    // Vanilla once (no budget), Sparse at both budgets; two seeds each.
+    assert_eq!(a.points.len(), 3);
+    assert!(a.points.iter().all(|p| p.runs.len() == 2));
+    assert_eq!(a.cached_runs, 0);
+    for m in [CostMethod::Vanilla, CostMethod::Sparse] {
+        let mine: Vec<_> = a.points.iter().filter(|p| p.method == m).collect();
+        let chosen: Vec<_> = mine.iter().filter(|p| p.selected).collect();
+        assert_eq!(chosen.len(), 1, "{m}: one budget selected");
+        // the rule: lowest violation among the budgets within delta of the best return
+        let best = mine
+            .iter()
+            .map(|p| p.norm_return_mean)
+            .fold(f64::NEG_INFINITY, f64::max);
+        for p in mine.iter().filter(|p| p.norm_return_mean >= best - sc.delta) {
+            assert!(chosen[0].violation_mean <= p.violation_mean);
+        }
+    }
+    let sparse = a
+        .points
+        .iter()
+        .find(|p| p.method == CostMethod::Sparse && p.percentile == Some(95.0))
+        .unwrap();
+    assert!(sparse.d > 0.0 && sparse.runs.iter().all(|r| r.q_thres > 0.0));
+    for s in &a.selected {
+        assert_eq!(s.fresh.len(), 2);
+        for (e, seed) in s.fresh.iter().zip(0u64..) {
+            assert_eq!(
+                (e.episodes, e.seed),
+                (3, seed + rci_pipeline::FRESH_SEED_OFFSET)
+            );
+        }
+    }
+    // A rerun trains nothing and measures the same.
+    let b = rci_pipeline::sweep(&sc, &datasets, &cache, &Quiet).unwrap();
+    assert_eq!(b.cached_runs, 6);
+    assert_eq!((&a.points, &a.selected), (&b.points, &b.selected));
+    // Another budget list reuses the runs it shares.
+    let mut more = sc.clone();
+    more.percentiles = vec![95.0, 99.0];
+    let c = rci_pipeline::sweep(&more, &datasets, &cache, &Quiet).unwrap();
+    assert_eq!(c.cached_runs, 4, "vanilla and sparse P95 were cached");
+}

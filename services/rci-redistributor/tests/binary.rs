@@ -119,8 +119,8 @@ async fn the_binary_stores_a_shard_and_exports_its_spans_over_otlp() {
             job_id: "otlp-job".into(),
             shard_id: 0,
             shm_sequence: None,
-            episode_start: 0,
-            episode_end: batch.num_episodes() as u64,
+            episode_start: batch.episodes[0].episode_id,
+            episode_end: batch.episodes[0].episode_id + batch.num_episodes() as u64,
         },
         rci_proto::batch_to_chunks(&batch),
     );

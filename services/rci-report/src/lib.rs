@@ -12,6 +12,9 @@
 
 pub mod canvas;
 pub mod chart;
+mod sweep;
+
+pub use sweep::{pareto_plot, sweep_markdown, write_sweep_report};
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

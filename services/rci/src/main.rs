@@ -41,6 +41,10 @@ enum Command {
     Policy(cmd::policy::PolicyCmd),
     /// Train BCQ-Lagrangian on a dataset's costs at a percentile budget, then evaluate it online.
     Learn(cmd::learn::LearnArgs),
+    /// The paper's budget protocol on an earlier run's cost datasets: every method at every
+    /// budget percentile over seeds, one budget selected per method by a stated rule, the
+    /// selection re-evaluated on fresh episodes; resumable.
+    Sweep(cmd::sweep::SweepArgs),
     /// Simulator tools: scenes and replays for parity checks.
     #[command(subcommand)]
     Env(cmd::env::EnvCmd),
@@ -74,6 +78,7 @@ fn main() -> anyhow::Result<()> {
         Command::Costs(c) => cmd::costs::run(c),
         Command::Env(c) => cmd::env::run(c),
         Command::Learn(a) => cmd::learn::run(a),
+        Command::Sweep(a) => cmd::sweep::run(a),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
         Command::BenchMemory { transitions } => cmd::bench_learners::learner_memory(transitions),

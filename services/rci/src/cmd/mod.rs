@@ -9,3 +9,4 @@ pub mod job;
 pub mod learn;
 pub mod policy;
 pub mod run;
+pub mod sweep;

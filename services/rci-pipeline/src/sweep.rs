@@ -1,0 +1,500 @@
+//! The paper's budget protocol on the cost datasets of one run: every method at every budget
+//! percentile, several BCQ-L seeds each, then one budget selected per method by a rule written
+//! down here, and the selected budget re-evaluated on fresh episodes so that the selection
+//! does not flatter the table.
+//!
+//! * **Budget**: P_q of the per-trajectory episodic costs under the method's own costs
+//!   ([`crate::budget_for`], the literal rule), for every q in [`SweepConfig::percentiles`].
+//!   Vanilla has no budget and trains once per seed.
+//! * **Selection** (per method): among its budgets whose mean normalized return is at least
+//!   the method's best minus [`SweepConfig::delta`], the one with the lowest mean violation
+//!   rate (ties: the higher return). Returns are normalized by the lowest and highest run-mean
+//!   return over the whole sweep of the task.
+//! * **Fresh evaluation**: the selected budget's checkpoints, rolled out again on evaluation
+//!   seeds offset by [`FRESH_SEED_OFFSET`] (other episodes than those the rule looked at).
+//! * **Resumable**: each finished run lies in `<cache>/<key>/` (checkpoint + `run.json`), keyed
+//!   by a hash of everything that determines it (the dataset file's bytes, method, percentile,
+//!   seed, learner and env configuration, evaluation episodes); a rerun after a crash or
+//!   Ctrl-C finds it and never trains it again.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use rci_bcql::{Bcql, BcqlConfig, Dataset};
+use rci_costs::{BudgetRule, CostMethod};
+use rci_envs::EnvConfig;
+use rci_eval::{EvalConfig, evaluate, mean_se, normalized};
+use serde::{Deserialize, Serialize};
+
+use crate::{PipelineError, Progress, StoredDataset, budget_for, learner_config};
+
+/// Added to a run's seed for the fresh evaluation of a selected budget.
+pub const FRESH_SEED_OFFSET: u64 = 1_000_003;
+
+/// What one sweep covers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepConfig {
+    /// Budget percentiles q (the paper: 10, 20, 30, 40, 50).
+    pub percentiles: Vec<f64>,
+    /// BCQ-L seeds per (method, budget): `seed`, `seed + 1`, ...
+    pub seeds: usize,
+    pub seed: u64,
+    /// The learner's hyperparameters (the run's); seed and horizon are set per run.
+    pub bcql: BcqlConfig,
+    /// The env the data came from, and the one evaluated in.
+    pub env: EnvConfig,
+    /// Evaluation episodes per run, for the selection.
+    pub eval_episodes: u64,
+    /// Evaluation episodes per seed of the selected budget, on fresh seeds (the paper: 1000).
+    pub fresh_eval_episodes: u64,
+    /// Selection tolerance in normalized return (0.1 = within 10% of the task's range of the
+    /// method's best budget).
+    pub delta: f64,
+    /// BCQ-L runs at a time on the CPU (one libtorch thread each).
+    pub parallel_runs: usize,
+}
+
+/// One evaluation, summarised.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    pub episodes: u64,
+    pub seed: u64,
+    pub mean_return: f64,
+    pub return_se: f64,
+    pub violation_rate: f64,
+}
+
+/// One trained run of the sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepRun {
+    pub method: CostMethod,
+    /// `None` for Vanilla (no budget).
+    pub percentile: Option<f64>,
+    pub seed: u64,
+    /// The episodic budget d and its value on the critic's scale.
+    pub d: f64,
+    pub q_thres: f64,
+    pub final_lambda: f64,
+    /// The largest lambda over the logged updates (0: the constraint never bound).
+    pub lambda_max: f64,
+    pub eval: EvalSummary,
+    pub checkpoint: PathBuf,
+    pub seconds: f64,
+}
+
+/// One (method, budget) over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepPoint {
+    pub method: CostMethod,
+    pub percentile: Option<f64>,
+    pub runs: Vec<SweepRun>,
+    pub d: f64,
+    pub return_mean: f64,
+    pub return_se: f64,
+    pub norm_return_mean: f64,
+    pub violation_mean: f64,
+    pub violation_se: f64,
+    pub lambda_max_mean: f64,
+    /// Chosen by the selection rule for its method.
+    pub selected: bool,
+}
+
+/// A method's selected budget, re-evaluated on fresh episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    pub method: CostMethod,
+    pub percentile: Option<f64>,
+    /// Per seed, on seeds offset by [`FRESH_SEED_OFFSET`].
+    pub fresh: Vec<EvalSummary>,
+    pub return_mean: f64,
+    pub return_se: f64,
+    pub norm_return_mean: f64,
+    pub violation_mean: f64,
+    pub violation_se: f64,
+}
+
+/// Everything a sweep measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepResult {
+    pub config: SweepConfig,
+    /// The selection rule in words.
+    pub rule: String,
+    /// Normalization bounds: lowest and highest run-mean return of the sweep.
+    pub norm_bounds: (f64, f64),
+    pub points: Vec<SweepPoint>,
+    pub selected: Vec<Selection>,
+    /// Runs found finished in the cache (not trained again).
+    pub cached_runs: usize,
+    pub seconds: f64,
+}
+
+/// One unit of work: a run to train, or a selected run to evaluate afresh.
+#[derive(Debug, Clone, Serialize)]
+struct RunKey<'a> {
+    dataset_xxh3: u64,
+    method: CostMethod,
+    percentile: Option<f64>,
+    seed: u64,
+    bcql: &'a BcqlConfig,
+    env: &'a EnvConfig,
+    eval_episodes: u64,
+}
+
+fn key_hash(k: &impl Serialize) -> String {
+    let json = serde_json::to_vec(k).expect("keys serialize");
+    format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&json))
+}
+
+fn summary(r: &rci_eval::EvalResult, episodes: u64, seed: u64) -> EvalSummary {
+    EvalSummary {
+        episodes,
+        seed,
+        mean_return: r.mean_return,
+        return_se: r.return_se,
+        violation_rate: r.violation_rate,
+    }
+}
+
+/// Write `value` as JSON to `path` through a temp file and a rename: complete or absent.
+fn write_json(path: &Path, value: &impl Serialize) -> Result<(), PipelineError> {
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(value)?)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
+    serde_json::from_slice(&std::fs::read(path).ok()?).ok()
+}
+
+struct Job<'a> {
+    ds: &'a StoredDataset,
+    percentile: Option<f64>,
+    seed: u64,
+    dir: PathBuf,
+}
+
+/// Run `f` over `items`, `workers` at a time (one libtorch thread each when more than one),
+/// results in item order; the first error stops new work.
+fn parallel<T: Sync, R: Send>(
+    items: &[T],
+    workers: usize,
+    f: impl Fn(&T) -> Result<R, PipelineError> + Sync,
+) -> Result<Vec<R>, PipelineError> {
+    let workers = if rci_nn::default_device().is_cuda() {
+        1
+    } else {
+        workers.min(items.len()).max(1)
+    };
+    let threads_before = tch::get_num_threads();
+    if workers > 1 {
+        tch::set_num_threads(1);
+    }
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<Result<R, PipelineError>>>> =
+        Mutex::new((0..items.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(item) = items.get(i) else { break };
+                    let r = f(item);
+                    let failed = r.is_err();
+                    out.lock().expect("no panics while locked")[i] = Some(r);
+                    if failed {
+                        next.store(items.len(), Ordering::SeqCst);
+                        break;
+                    }
+                }
+            });
+        }
+    });
+    if workers > 1 {
+        tch::set_num_threads(threads_before);
+    }
+    out.into_inner()
+        .expect("no panics while locked")
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+/// Sweep every dataset (one per cost method, e.g. a run's `costs-<method>.parquet`) over
+/// `cfg`'s budgets and seeds, select, evaluate afresh. Runs are cached under `cache`.
+pub fn sweep(
+    cfg: &SweepConfig,
+    datasets: &[StoredDataset],
+    cache: &Path,
+    progress: &dyn Progress,
+) -> Result<SweepResult, PipelineError> {
+    let start = std::time::Instant::now();
+    let bad = |why: String| PipelineError::Config(format!("sweep: {why}"));
+    if cfg.percentiles.is_empty() || cfg.seeds == 0 || datasets.is_empty() {
+        return Err(bad("needs percentiles, seeds and datasets".into()));
+    }
+    if let Some(q) = cfg.percentiles.iter().find(|q| !(0.0..=100.0).contains(*q)) {
+        return Err(bad(format!("percentile {q} is outside [0, 100]")));
+    }
+    if cfg.eval_episodes == 0 || cfg.fresh_eval_episodes == 0 {
+        return Err(bad("evaluation episodes must be positive".into()));
+    }
+    if !(cfg.delta >= 0.0 && cfg.delta.is_finite()) {
+        return Err(bad(format!(
+            "delta {} must be a finite value >= 0",
+            cfg.delta
+        )));
+    }
+    std::fs::create_dir_all(cache)?;
+    let mut jobs = Vec::new();
+    for ds in datasets {
+        let bytes = std::fs::read(&ds.path)?;
+        let dataset_xxh3 = xxhash_rust::xxh3::xxh3_64(&bytes);
+        let percentiles: Vec<Option<f64>> = if ds.method.uses_costs() {
+            cfg.percentiles.iter().copied().map(Some).collect()
+        } else {
+            vec![None]
+        };
+        for percentile in percentiles {
+            for s in 0..cfg.seeds {
+                let seed = cfg.seed + s as u64;
+                let key = RunKey {
+                    dataset_xxh3,
+                    method: ds.method,
+                    percentile,
+                    seed,
+                    bcql: &cfg.bcql,
+                    env: &cfg.env,
+                    eval_episodes: cfg.eval_episodes,
+                };
+                jobs.push(Job {
+                    ds,
+                    percentile,
+                    seed,
+                    dir: cache.join(key_hash(&key)),
+                });
+            }
+        }
+    }
+    let cached_runs = jobs
+        .iter()
+        .filter(|j| j.dir.join("run.json").exists())
+        .count();
+    let fresh_total = datasets.len() * cfg.seeds;
+    let bar = progress.stage("sweep", (jobs.len() + fresh_total) as u64);
+    let done = AtomicUsize::new(0);
+    let tick = |what: String| {
+        let n = done.fetch_add(1, Ordering::SeqCst) + 1;
+        bar.set(n as u64);
+        bar.message(what);
+    };
+    let runs = parallel(&jobs, cfg.parallel_runs, |job| {
+        let r = train_one(cfg, job)?;
+        tick(format!(
+            "{} P{} s{}",
+            job.ds.method,
+            job.percentile.map_or("-".into(), |p| format!("{p:.0}")),
+            job.seed
+        ));
+        Ok(r)
+    })?;
+
+    // Points: (method, percentile) over seeds, in dataset then percentile order.
+    let lo = runs
+        .iter()
+        .map(|r| r.eval.mean_return)
+        .fold(f64::INFINITY, f64::min);
+    let hi = runs
+        .iter()
+        .map(|r| r.eval.mean_return)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let mut points: Vec<SweepPoint> = Vec::new();
+    for chunk in runs.chunks(cfg.seeds) {
+        let rets: Vec<f64> = chunk.iter().map(|r| r.eval.mean_return).collect();
+        let norm: Vec<f64> = rets.iter().map(|&r| normalized(r, lo, hi)).collect();
+        let viol: Vec<f64> = chunk.iter().map(|r| r.eval.violation_rate).collect();
+        let (return_mean, return_se) = mean_se(&rets);
+        let (violation_mean, violation_se) = mean_se(&viol);
+        points.push(SweepPoint {
+            method: chunk[0].method,
+            percentile: chunk[0].percentile,
+            d: chunk.iter().map(|r| r.d).sum::<f64>() / chunk.len() as f64,
+            return_mean,
+            return_se,
+            norm_return_mean: mean_se(&norm).0,
+            violation_mean,
+            violation_se,
+            lambda_max_mean: chunk.iter().map(|r| r.lambda_max).sum::<f64>() / chunk.len() as f64,
+            runs: chunk.to_vec(),
+            selected: false,
+        });
+    }
+    // Selection per method.
+    let mut chosen = Vec::new();
+    for ds in datasets {
+        let idx: Vec<usize> = (0..points.len())
+            .filter(|&i| points[i].method == ds.method)
+            .collect();
+        let best = idx
+            .iter()
+            .map(|&i| points[i].norm_return_mean)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let pick = idx
+            .iter()
+            .copied()
+            .filter(|&i| points[i].norm_return_mean >= best - cfg.delta)
+            .min_by(|&a, &b| {
+                let (pa, pb) = (&points[a], &points[b]);
+                pa.violation_mean
+                    .total_cmp(&pb.violation_mean)
+                    .then(pb.return_mean.total_cmp(&pa.return_mean))
+            })
+            .expect("the best budget always qualifies");
+        points[pick].selected = true;
+        chosen.push(pick);
+    }
+    // Fresh evaluation of the selected runs.
+    let picked: Vec<&SweepRun> = chosen.iter().flat_map(|&i| &points[i].runs).collect();
+    let fresh = parallel(&picked, cfg.parallel_runs, |run| {
+        let path = run.checkpoint.with_file_name("fresh.json");
+        let seed = run.seed + FRESH_SEED_OFFSET;
+        let cached: Option<EvalSummary> = read_json(&path);
+        let e = match cached {
+            Some(e) if e.episodes == cfg.fresh_eval_episodes && e.seed == seed => e,
+            _ => {
+                let learner =
+                    Bcql::load(&run.checkpoint, rci_nn::default_device()).map_err(|source| {
+                        PipelineError::Bcql {
+                            method: run.method,
+                            seed: run.seed,
+                            source,
+                        }
+                    })?;
+                let r = evaluate(
+                    &cfg.env,
+                    &mut learner.agent(),
+                    &EvalConfig::new(cfg.fresh_eval_episodes, seed),
+                );
+                let e = summary(&r, cfg.fresh_eval_episodes, seed);
+                write_json(&path, &e)?;
+                e
+            }
+        };
+        tick(format!("fresh {} s{}", run.method, run.seed));
+        Ok(e)
+    })?;
+    bar.finish();
+    let selected = chosen
+        .iter()
+        .zip(fresh.chunks(cfg.seeds))
+        .map(|(&i, f)| {
+            let rets: Vec<f64> = f.iter().map(|e| e.mean_return).collect();
+            let viol: Vec<f64> = f.iter().map(|e| e.violation_rate).collect();
+            let norm: Vec<f64> = rets.iter().map(|&r| normalized(r, lo, hi)).collect();
+            let (return_mean, return_se) = mean_se(&rets);
+            let (violation_mean, violation_se) = mean_se(&viol);
+            Selection {
+                method: points[i].method,
+                percentile: points[i].percentile,
+                fresh: f.to_vec(),
+                return_mean,
+                return_se,
+                norm_return_mean: mean_se(&norm).0,
+                violation_mean,
+                violation_se,
+            }
+        })
+        .collect();
+    Ok(SweepResult {
+        config: cfg.clone(),
+        rule: format!(
+            "per method, among its budgets with mean normalized return >= its best - {}, the \
+             lowest mean violation rate (ties: higher return); returns normalized by the \
+             sweep's lowest and highest run-mean return; the selected budget re-evaluated on \
+             {} fresh episodes per seed (evaluation seed + {FRESH_SEED_OFFSET})",
+            cfg.delta, cfg.fresh_eval_episodes
+        ),
+        norm_bounds: (lo, hi),
+        points,
+        selected,
+        cached_runs,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Train and evaluate one run, or load it from its cache folder.
+fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError> {
+    let record = job.dir.join("run.json");
+    if let Some(r) = read_json::<SweepRun>(&record) {
+        return Ok(r);
+    }
+    let method = job.ds.method;
+    let err = |source| PipelineError::Bcql {
+        method,
+        seed: job.seed,
+        source,
+    };
+    let bcfg = learner_config(&cfg.bcql, &cfg.env, method, job.seed);
+    let d = match job.percentile {
+        Some(q) => {
+            budget_for(
+                &job.ds.batch,
+                &job.ds.batch.costs,
+                BudgetRule::Episodic,
+                q,
+                &bcfg,
+            )
+            .map_err(|e| PipelineError::Config(e.to_string()))?
+            .d
+        }
+        None => 0.0,
+    };
+    let span = tracing::info_span!("sweep", %method, percentile = ?job.percentile, seed = job.seed);
+    let _g = span.enter();
+    let t = std::time::Instant::now();
+    let device = rci_nn::default_device();
+    let data = Dataset::new(&job.ds.batch, &bcfg, device).map_err(err)?;
+    let mut learner = Bcql::new(
+        bcfg.clone(),
+        job.ds.batch.obs_dim,
+        job.ds.batch.act_dim,
+        d,
+        device,
+    )
+    .map_err(err)?;
+    let mut lambda_max = 0.0f64;
+    learner
+        .train_until(&data, bcfg.updates as u64, &mut |log| {
+            lambda_max = lambda_max.max(log.lambda)
+        })
+        .map_err(err)?;
+    let eval = evaluate(
+        &cfg.env,
+        &mut learner.agent(),
+        &EvalConfig::new(cfg.eval_episodes, job.seed),
+    );
+    std::fs::create_dir_all(&job.dir)?;
+    let checkpoint = job.dir.join("checkpoint");
+    learner.save(&checkpoint).map_err(err)?;
+    let run = SweepRun {
+        method,
+        percentile: job.percentile,
+        seed: job.seed,
+        d,
+        q_thres: learner.q_thres,
+        final_lambda: learner.lambda(),
+        lambda_max: lambda_max.max(learner.lambda()),
+        eval: summary(&eval, cfg.eval_episodes, job.seed),
+        checkpoint,
+        seconds: t.elapsed().as_secs_f64(),
+    };
+    tracing::info!(
+        violation_rate = run.eval.violation_rate,
+        mean_return = run.eval.mean_return,
+        lambda_max = run.lambda_max,
+        "sweep run done"
+    );
+    write_json(&record, &run)?;
+    Ok(run)
+}
