@@ -141,7 +141,10 @@ fn a_sweep_selects_by_its_rule_and_resumes_from_its_cache() {
             .iter()
             .map(|p| p.norm_return_mean)
             .fold(f64::NEG_INFINITY, f64::max);
-        for p in mine.iter().filter(|p| p.norm_return_mean >= best - sc.delta) {
+        for p in mine
+            .iter()
+            .filter(|p| p.norm_return_mean >= best - sc.delta)
+        {
             assert!(chosen[0].violation_mean <= p.violation_mean);
         }
     }
