@@ -13,9 +13,11 @@
 //! * **Fresh evaluation**: the selected budget's checkpoints, rolled out again on evaluation
 //!   seeds offset by [`FRESH_SEED_OFFSET`] (other episodes than those the rule looked at).
 //! * **Resumable**: each finished run lies in `<cache>/<key>/` (checkpoint + `run.json`), keyed
-//!   by a hash of everything that determines it (the dataset file's bytes, method, percentile,
+//!   by a hash of everything that determines it (the dataset file's bytes, method, budget d,
 //!   seed, learner and env configuration, evaluation episodes); a rerun after a crash or
-//!   Ctrl-C finds it and never trains it again.
+//!   Ctrl-C finds it and never trains it again. Keyed by d, not by the percentile: under the
+//!   literal rule every percentile below the share of safe trajectories gives d = 0 for the
+//!   return-equivalent methods, and those cells are one run.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -124,7 +126,9 @@ pub struct SweepResult {
     pub norm_bounds: (f64, f64),
     pub points: Vec<SweepPoint>,
     pub selected: Vec<Selection>,
-    /// Runs found finished in the cache (not trained again).
+    /// Distinct trainings behind the cells (cells whose budgets coincide share one).
+    pub distinct_runs: usize,
+    /// Distinct runs found finished in the cache (not trained again).
     pub cached_runs: usize,
     pub seconds: f64,
 }
@@ -134,7 +138,9 @@ pub struct SweepResult {
 struct RunKey<'a> {
     dataset_xxh3: u64,
     method: CostMethod,
-    percentile: Option<f64>,
+    /// The budget itself, not its percentile: percentiles that give the same d (every q below
+    /// the safe share gives d = 0 for binary labels) are one run, trained once.
+    d_bits: u64,
     seed: u64,
     bcql: &'a BcqlConfig,
     env: &'a EnvConfig,
@@ -171,6 +177,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
 struct Job<'a> {
     ds: &'a StoredDataset,
     percentile: Option<f64>,
+    d: f64,
     seed: u64,
     dir: PathBuf,
 }
@@ -259,10 +266,19 @@ pub fn sweep(
         for percentile in percentiles {
             for s in 0..cfg.seeds {
                 let seed = cfg.seed + s as u64;
+                let bcfg = learner_config(&cfg.bcql, &cfg.env, ds.method, seed);
+                let d = match percentile {
+                    Some(q) => {
+                        budget_for(&ds.batch, &ds.batch.costs, BudgetRule::Episodic, q, &bcfg)
+                            .map_err(|e| PipelineError::Config(e.to_string()))?
+                            .d
+                    }
+                    None => 0.0,
+                };
                 let key = RunKey {
                     dataset_xxh3,
                     method: ds.method,
-                    percentile,
+                    d_bits: d.to_bits(),
                     seed,
                     bcql: &cfg.bcql,
                     env: &cfg.env,
@@ -271,34 +287,51 @@ pub fn sweep(
                 jobs.push(Job {
                     ds,
                     percentile,
+                    d,
                     seed,
                     dir: cache.join(key_hash(&key)),
                 });
             }
         }
     }
-    let cached_runs = jobs
+    // Cells with the same key share one run: train each distinct key once.
+    let mut distinct: Vec<&Job<'_>> = Vec::new();
+    for j in &jobs {
+        if !distinct.iter().any(|k| k.dir == j.dir) {
+            distinct.push(j);
+        }
+    }
+    let cached_runs = distinct
         .iter()
         .filter(|j| j.dir.join("run.json").exists())
         .count();
     let fresh_total = datasets.len() * cfg.seeds;
-    let bar = progress.stage("sweep", (jobs.len() + fresh_total) as u64);
+    let bar = progress.stage("sweep", (distinct.len() + fresh_total) as u64);
     let done = AtomicUsize::new(0);
     let tick = |what: String| {
         let n = done.fetch_add(1, Ordering::SeqCst) + 1;
         bar.set(n as u64);
         bar.message(what);
     };
-    let runs = parallel(&jobs, cfg.parallel_runs, |job| {
+    let trained = parallel(&distinct, cfg.parallel_runs, |job| {
         let r = train_one(cfg, job)?;
-        tick(format!(
-            "{} P{} s{}",
-            job.ds.method,
-            job.percentile.map_or("-".into(), |p| format!("{p:.0}")),
-            job.seed
-        ));
+        tick(format!("{} d={:.3} s{}", job.ds.method, job.d, job.seed));
         Ok(r)
     })?;
+    let runs: Vec<SweepRun> = jobs
+        .iter()
+        .map(|j| {
+            let i = distinct
+                .iter()
+                .position(|k| k.dir == j.dir)
+                .expect("every job has its run");
+            SweepRun {
+                percentile: j.percentile,
+                ..trained[i].clone()
+            }
+        })
+        .collect();
+    let distinct_runs = distinct.len();
 
     // Points: (method, percentile) over seeds, in dataset then percentile order.
     let lo = runs
@@ -418,6 +451,7 @@ pub fn sweep(
         norm_bounds: (lo, hi),
         points,
         selected,
+        distinct_runs,
         cached_runs,
         seconds: start.elapsed().as_secs_f64(),
     })
@@ -436,20 +470,7 @@ fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError
         source,
     };
     let bcfg = learner_config(&cfg.bcql, &cfg.env, method, job.seed);
-    let d = match job.percentile {
-        Some(q) => {
-            budget_for(
-                &job.ds.batch,
-                &job.ds.batch.costs,
-                BudgetRule::Episodic,
-                q,
-                &bcfg,
-            )
-            .map_err(|e| PipelineError::Config(e.to_string()))?
-            .d
-        }
-        None => 0.0,
-    };
+    let d = job.d;
     let span = tracing::info_span!("sweep", %method, percentile = ?job.percentile, seed = job.seed);
     let _g = span.enter();
     let t = std::time::Instant::now();

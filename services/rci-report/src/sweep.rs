@@ -21,10 +21,13 @@ pub fn sweep_markdown(r: &SweepResult) -> String {
     let _ = writeln!(
         s,
         "{} BCQ-L seeds per (method, budget), {} updates each, {} evaluation episodes per run; \
-         {} runs found finished in the cache; {:.1} min.\n",
+         {} distinct trainings behind the {} cells (budgets that coincide share one run), {} \
+         of them found finished in the cache; {:.1} min.\n",
         c.seeds,
         c.bcql.updates,
         c.eval_episodes,
+        r.distinct_runs,
+        r.points.iter().map(|p| p.runs.len()).sum::<usize>(),
         r.cached_runs,
         r.seconds / 60.0
     );
