@@ -375,38 +375,7 @@ async fn a_restarted_coordinator_resumes_its_jobs() {
     let spec = reach_spec(40, 9, 0);
     let job = submit(&mut c, spec.clone(), "uniform").await;
     // Half the work happens before the restart: lease and finish shard 0 by hand.
-    let mut reg = ActorRegistryClient::new(channel(&coord).await);
-    let mut redc = RedistributorClient::new(channel(&red).await);
-    let id = reg
-        .register(v1::RegisterRequest::default())
-        .await
-        .unwrap()
-        .into_inner()
-        .actor_id;
-    let lease = reg
-        .pull_work(v1::PullWorkRequest {
-            actor_id: id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .lease
-        .unwrap();
-    let mut cfg =
-        rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
-    cfg.shard = Some(lease.episode_start..lease.episode_end);
-    let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
-    let msgs = rci_proto::stream_end::put_shard_messages(
-        v1::ShardKey {
-            job_id: job.job_id.clone(),
-            shard_id: lease.shard_id,
-            shm_sequence: None,
-            episode_start: lease.episode_start,
-            episode_end: lease.episode_end,
-        },
-        rci_proto::batch_to_chunks(&part),
-    );
-    redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
+    let (mut reg, id, lease, part) = upload_one_shard_by_hand(&coord, &red, &job.job_id).await;
     reg.complete_shard(v1::CompleteShardRequest {
         actor_id: id,
         job_id: job.job_id.clone(),
@@ -445,39 +414,8 @@ async fn a_cancelled_job_releases_its_spooled_shards() {
     let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
     let mut c = coordinator_client(&coord).await;
     let job = submit(&mut c, reach_spec(16, 8, 2), "sparse").await;
-    // One shard uploaded and completed by hand; the other never comes.
-    let mut reg = ActorRegistryClient::new(channel(&coord).await);
-    let mut redc = RedistributorClient::new(channel(&red).await);
-    let id = reg
-        .register(v1::RegisterRequest::default())
-        .await
-        .unwrap()
-        .into_inner()
-        .actor_id;
-    let lease = reg
-        .pull_work(v1::PullWorkRequest {
-            actor_id: id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .lease
-        .unwrap();
-    let mut cfg =
-        rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
-    cfg.shard = Some(lease.episode_start..lease.episode_end);
-    let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
-    let msgs = rci_proto::stream_end::put_shard_messages(
-        v1::ShardKey {
-            job_id: job.job_id.clone(),
-            shard_id: lease.shard_id,
-            shm_sequence: None,
-            episode_start: lease.episode_start,
-            episode_end: lease.episode_end,
-        },
-        rci_proto::batch_to_chunks(&part),
-    );
-    redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
+    // One shard uploaded by hand; the other never comes.
+    upload_one_shard_by_hand(&coord, &red, &job.job_id).await;
     let job_spool = spool.join(&job.job_id);
     assert!(job_spool.exists(), "the shard is spooled");
     let cancelled = c
@@ -499,4 +437,51 @@ async fn a_cancelled_job_releases_its_spooled_shards() {
     for s in [coord, red] {
         s.stop().await;
     }
+}
+
+/// Act as an actor by hand: register, lease the next shard, roll it out and upload it
+/// (not completed). Returns the registry client, the actor id, the lease and the batch.
+async fn upload_one_shard_by_hand(
+    coord: &Server,
+    red: &Server,
+    job_id: &str,
+) -> (
+    ActorRegistryClient<tonic::transport::Channel>,
+    String,
+    v1::ShardLease,
+    TrajectoryBatch,
+) {
+    let mut reg = ActorRegistryClient::new(channel(coord).await);
+    let mut redc = RedistributorClient::new(channel(red).await);
+    let id = reg
+        .register(v1::RegisterRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .actor_id;
+    let lease = reg
+        .pull_work(v1::PullWorkRequest {
+            actor_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    let mut cfg =
+        rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
+    cfg.shard = Some(lease.episode_start..lease.episode_end);
+    let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let msgs = rci_proto::stream_end::put_shard_messages(
+        v1::ShardKey {
+            job_id: job_id.to_string(),
+            shard_id: lease.shard_id,
+            shm_sequence: None,
+            episode_start: lease.episode_start,
+            episode_end: lease.episode_end,
+        },
+        rci_proto::batch_to_chunks(&part),
+    );
+    redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
+    (reg, id, lease, part)
 }
