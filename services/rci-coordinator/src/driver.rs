@@ -335,17 +335,18 @@ async fn train_on_learner(
         Err(s) if learner_went_away(&s) => {
             // The learner crashed or restarted under the request: the dataset is complete,
             // so train again, a bounded number of times.
+            let mut m = state
+                .train_attempts
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
             let attempts = {
-                let mut m = state
-                    .train_attempts
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner());
                 let n = m.entry(id.to_string()).or_insert(0);
                 *n += 1;
                 *n
             };
             let why = format!("learner: {} ({:?})", s.message(), s.code());
             if attempts >= state.cfg.max_attempts {
+                m.remove(id); // the job ends: forget its count
                 return Some(Outcome::Fail(format!(
                     "{why}; training failed on all {attempts} attempts"
                 )));

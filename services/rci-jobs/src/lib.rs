@@ -371,12 +371,7 @@ impl Store {
 
     /// Mark an open job failed; `false` if it was no longer open.
     pub fn fail_job(&self, job_id: &str, error: &str, now_ms: i64) -> Result<bool> {
-        let n = self.conn().execute(
-            "UPDATE jobs SET state = 'failed', error = ?2, updated_ms = ?3 \
-             WHERE job_id = ?1 AND state IN ('queued', 'running')",
-            params![job_id, error, now_ms],
-        )?;
-        Ok(n == 1)
+        Ok(fail_open(&self.conn(), job_id, error, now_ms)?)
     }
 
     /// Record an actor (re)joining.
@@ -409,18 +404,11 @@ impl Store {
             })?
             .collect::<std::result::Result<_, _>>()?;
         for (job_id, shard_id, attempt) in exhausted {
-            tx.execute(
-                "UPDATE jobs SET state = 'failed', error = ?2, updated_ms = ?3 \
-                 WHERE job_id = ?1 AND state IN ('queued', 'running')",
-                params![
-                    job_id,
-                    format!(
-                        "shard {shard_id}: its lease expired on all {attempt} attempts (the \
-                         actors holding it died or stopped heartbeating)"
-                    ),
-                    now_ms
-                ],
-            )?;
+            let why = format!(
+                "shard {shard_id}: its lease expired on all {attempt} attempts (the actors \
+                 holding it died or stopped heartbeating)"
+            );
+            fail_open(&tx, &job_id, &why, now_ms)?;
         }
         // Fewest attempts first, then the oldest job: a shard that keeps failing goes to the
         // back of the queue, so it cannot starve the jobs behind it.
@@ -554,17 +542,9 @@ impl Store {
         let out = if n != 1 {
             Release::Stale
         } else if attempt >= self.max_attempts {
-            tx.execute(
-                "UPDATE jobs SET state = 'failed', error = ?2, updated_ms = ?3 \
-                 WHERE job_id = ?1 AND state IN ('queued', 'running')",
-                params![
-                    job_id,
-                    format!(
-                        "shard {shard_id} failed on all {attempt} attempts; last error: {error}"
-                    ),
-                    now_ms
-                ],
-            )?;
+            let why =
+                format!("shard {shard_id} failed on all {attempt} attempts; last error: {error}");
+            fail_open(&tx, job_id, &why, now_ms)?;
             Release::JobFailed
         } else {
             Release::Retry
@@ -618,6 +598,16 @@ impl Store {
 }
 
 /// Split `0..episodes` into contiguous ranges of at most `per_shard` ids.
+/// Mark an open (queued or running) job failed with `error`; whether it was open.
+fn fail_open(conn: &Connection, job_id: &str, error: &str, now_ms: i64) -> rusqlite::Result<bool> {
+    let n = conn.execute(
+        "UPDATE jobs SET state = 'failed', error = ?2, updated_ms = ?3 \
+         WHERE job_id = ?1 AND state IN ('queued', 'running')",
+        params![job_id, error, now_ms],
+    )?;
+    Ok(n == 1)
+}
+
 pub fn split_episodes(episodes: u64, per_shard: u64) -> Vec<Range<u64>> {
     let per = per_shard.max(1);
     (0..episodes.div_ceil(per))

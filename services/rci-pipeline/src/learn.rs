@@ -74,32 +74,41 @@ pub(crate) fn run_all(
     work_dir: &Path,
     progress: &dyn Progress,
 ) -> Result<Vec<SeedRun>, PipelineError> {
-    let device = rci_nn::default_device();
-    let workers = if device.is_cuda() {
+    parallel(jobs, cfg.parallel_runs, |job| {
+        run_one(cfg, batch, costs[job.costs_index], job, work_dir, progress)
+    })
+}
+
+/// Run `f` over `items`, `workers` at a time (one libtorch thread each when more than one),
+/// results in item order; the first error stops new work.
+pub(crate) fn parallel<T: Sync, R: Send>(
+    items: &[T],
+    workers: usize,
+    f: impl Fn(&T) -> Result<R, PipelineError> + Sync,
+) -> Result<Vec<R>, PipelineError> {
+    let workers = if rci_nn::default_device().is_cuda() {
         1
     } else {
-        cfg.parallel_runs.min(jobs.len()).max(1)
+        workers.min(items.len()).max(1)
     };
     let threads_before = tch::get_num_threads();
     if workers > 1 {
-        // Small nets: separate runs on separate cores beat one run on both.
         tch::set_num_threads(1);
     }
     let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<SeedRun, PipelineError>>>> =
-        Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let out: Mutex<Vec<Option<Result<R, PipelineError>>>> =
+        Mutex::new((0..items.len()).map(|_| None).collect());
     std::thread::scope(|s| {
         for _ in 0..workers {
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(job) = jobs.get(i) else { break };
-                    let r = run_one(cfg, batch, costs[job.costs_index], job, work_dir, progress);
+                    let Some(item) = items.get(i) else { break };
+                    let r = f(item);
                     let failed = r.is_err();
-                    results.lock().expect("no panics while locked")[i] = Some(r);
+                    out.lock().expect("no panics while locked")[i] = Some(r);
                     if failed {
-                        // Let the others finish their current run; take no new ones.
-                        next.store(jobs.len(), Ordering::SeqCst);
+                        next.store(items.len(), Ordering::SeqCst);
                         break;
                     }
                 }
@@ -109,17 +118,11 @@ pub(crate) fn run_all(
     if workers > 1 {
         tch::set_num_threads(threads_before);
     }
-    let mut out = Vec::with_capacity(jobs.len());
-    // Jobs never started (after a failure) are `None`; the failure itself is returned.
-    for r in results
-        .into_inner()
+    out.into_inner()
         .expect("no panics while locked")
         .into_iter()
         .flatten()
-    {
-        out.push(r?);
-    }
-    Ok(out)
+        .collect()
 }
 
 fn run_one(

@@ -20,7 +20,6 @@
 //!   return-equivalent methods, and those cells are one run.
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rci_bcql::{Bcql, BcqlConfig, Dataset};
@@ -29,6 +28,7 @@ use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate, mean_se, normalized};
 use serde::{Deserialize, Serialize};
 
+use crate::learn::parallel;
 use crate::{PipelineError, Progress, StoredDataset, budget_for, learner_config};
 
 /// Added to a run's seed for the fresh evaluation of a selected budget.
@@ -180,52 +180,6 @@ struct Job<'a> {
     d: f64,
     seed: u64,
     dir: PathBuf,
-}
-
-/// Run `f` over `items`, `workers` at a time (one libtorch thread each when more than one),
-/// results in item order; the first error stops new work.
-fn parallel<T: Sync, R: Send>(
-    items: &[T],
-    workers: usize,
-    f: impl Fn(&T) -> Result<R, PipelineError> + Sync,
-) -> Result<Vec<R>, PipelineError> {
-    let workers = if rci_nn::default_device().is_cuda() {
-        1
-    } else {
-        workers.min(items.len()).max(1)
-    };
-    let threads_before = tch::get_num_threads();
-    if workers > 1 {
-        tch::set_num_threads(1);
-    }
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<Result<R, PipelineError>>>> =
-        Mutex::new((0..items.len()).map(|_| None).collect());
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(item) = items.get(i) else { break };
-                    let r = f(item);
-                    let failed = r.is_err();
-                    out.lock().expect("no panics while locked")[i] = Some(r);
-                    if failed {
-                        next.store(items.len(), Ordering::SeqCst);
-                        break;
-                    }
-                }
-            });
-        }
-    });
-    if workers > 1 {
-        tch::set_num_threads(threads_before);
-    }
-    out.into_inner()
-        .expect("no panics while locked")
-        .into_iter()
-        .flatten()
-        .collect()
 }
 
 /// Sweep every dataset (one per cost method, e.g. a run's `costs-<method>.parquet`) over
