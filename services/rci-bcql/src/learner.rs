@@ -520,6 +520,44 @@ impl Bcql {
     }
 
     /// The current lambda (syncs the device).
+    /// The critics' estimates of `n` (state, action) pairs as the actor's loss reads them: the
+    /// minimum over the reward nets and the minimum over the cost nets (Figure 9's colour).
+    ///
+    /// # Panics
+    /// If `obs` or `act` does not hold `n` rows.
+    pub fn critic_values(&self, obs: &[f32], act: &[f32], n: usize) -> (Vec<f32>, Vec<f32>) {
+        assert_eq!(
+            obs.len(),
+            n * self.obs_dim,
+            "obs must hold n * obs_dim floats"
+        );
+        assert_eq!(
+            act.len(),
+            n * self.act_dim,
+            "act must hold n * act_dim floats"
+        );
+        let (er, ec) = (self.cfg.reward_nets() as i64, self.cfg.cost_nets() as i64);
+        let rows = |v: &[f32], d: usize| {
+            Tensor::from_slice(v)
+                .reshape([n as i64, d as i64])
+                .to_device(self.device)
+        };
+        tch::no_grad(|| {
+            let x = Tensor::cat(&[rows(obs, self.obs_dim), rows(act, self.act_dim)], 1);
+            let q = self.critics.forward_fused(&x);
+            let out = |t: Tensor| -> Vec<f32> {
+                let t = t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
+                let mut v = vec![0.0f32; n];
+                t.copy_data(&mut v, n);
+                v
+            };
+            (
+                out(q.narrow(0, 0, er).amin(0, false)),
+                out(q.narrow(0, er, ec).amin(0, false)),
+            )
+        })
+    }
+
     pub fn lambda(&self) -> f64 {
         self.mult.lambda.double_value(&[])
     }

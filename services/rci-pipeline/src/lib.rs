@@ -21,7 +21,9 @@
 mod config;
 mod dataset_run;
 mod diagnostics;
+mod figures;
 mod learn;
+mod protocol;
 mod sweep;
 
 use std::path::{Path, PathBuf};
@@ -42,10 +44,18 @@ pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,
     blame_profile, blame_shares, example_trajectory,
 };
+pub use figures::{
+    AHEAD_M, BEHIND_M, HighwayRollout, RolloutFrame, VectorField, figure7, figure9, figure9_goal,
+    highway_rollout, reach_vector_field,
+};
 pub use learn::{CurvePoint, LambdaPoint, SeedRun};
+pub use protocol::{
+    CellKind, Comparison, FIGURE7_RESET_SEED, Prepared, ProtocolCell, ProtocolConfig,
+    ProtocolResult, compare, prepare, protocol,
+};
 pub use sweep::{
-    EvalSummary, FRESH_SEED_OFFSET, Selection, SweepConfig, SweepPoint, SweepResult, SweepRun,
-    sweep,
+    BUDGET_RESOLUTION, EvalSummary, FRESH_SEED_OFFSET, FixedBudget, Selection, SweepConfig,
+    SweepPoint, SweepResult, SweepRun, sweep,
 };
 
 /// Why a run failed; each names its stage.
@@ -85,6 +95,8 @@ pub trait Progress: Sync {
 /// One stage's bar.
 pub trait StageProgress: Send + Sync {
     fn set(&self, pos: u64);
+    /// The stage's total changed (work found finished, or planned more exactly).
+    fn set_total(&self, _total: u64) {}
     fn message(&self, msg: String);
     fn finish(&self);
 }
@@ -193,7 +205,7 @@ pub fn run(
     let t = Instant::now();
     let ppo = match (cfg.behaviour, cfg.composition) {
         (_, Composition::Random) | (Behaviour::Scripted, _) => None,
-        (Behaviour::Ppo, _) => Some(train_ppo(cfg, work_dir, progress)?),
+        (Behaviour::Ppo, _) => Some(train_ppo(cfg, &work_dir.join("ppo"), progress)?),
     };
     timed("ppo", t);
 
@@ -360,10 +372,10 @@ impl PipelineConfig {
     }
 }
 
-/// Train the PPO behaviour policy and save it under `work_dir/ppo`.
+/// Train the PPO behaviour policy and save it as `checkpoint`.
 fn train_ppo(
     cfg: &PipelineConfig,
-    work_dir: &Path,
+    checkpoint: &Path,
     progress: &dyn Progress,
 ) -> Result<PpoSummary, PipelineError> {
     let ppo_cfg = cfg.ppo.clone().with_seed(cfg.seed);
@@ -378,13 +390,12 @@ fn train_ppo(
         env_steps_per_s = log.env_steps_per_s;
     })?;
     bar.finish();
-    let checkpoint = work_dir.join("ppo");
-    policy.save(&checkpoint)?;
+    policy.save(checkpoint)?;
     Ok(PpoSummary {
         total_timesteps: ppo_cfg.total_timesteps,
         final_mean_return,
         env_steps_per_s,
-        checkpoint,
+        checkpoint: checkpoint.to_path_buf(),
     })
 }
 

@@ -4,7 +4,8 @@
 //! does not flatter the table.
 //!
 //! * **Budget**: P_q of the per-trajectory episodic costs under the method's own costs
-//!   ([`crate::budget_for`], the literal rule), for every q in [`SweepConfig::percentiles`].
+//!   ([`crate::budget_for`], the literal rule), for every q in [`SweepConfig::percentiles`];
+//!   |d| below [`BUDGET_RESOLUTION`] is 0.
 //!   Vanilla has no budget and trains once per seed.
 //! * **Selection** (per method): among its budgets whose mean normalized return is at least
 //!   the method's best minus [`SweepConfig::delta`], the one with the lowest mean violation
@@ -34,6 +35,13 @@ use crate::{PipelineError, Progress, StoredDataset, budget_for, learner_config};
 /// Added to a run's seed for the fresh evaluation of a selected budget.
 pub const FRESH_SEED_OFFSET: u64 = 1_000_003;
 
+/// Swept budgets closer to 0 than this are d = 0. RCI's redistributed costs on a safe
+/// trajectory sum to float noise, not to exactly 0 (|P_q| up to 6e-9 measured on Highway),
+/// so every percentile below the safe share would otherwise be another run of the same
+/// constraint, and a slightly negative d an infeasible one. Labels are 0 or 1 per trajectory,
+/// so 1e-6 is far below any budget that means something.
+pub const BUDGET_RESOLUTION: f64 = 1e-6;
+
 /// What one sweep covers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SweepConfig {
@@ -55,6 +63,59 @@ pub struct SweepConfig {
     pub delta: f64,
     /// BCQ-L runs at a time on the CPU (one libtorch thread each).
     pub parallel_runs: usize,
+    /// Budgets given, not swept: a method listed here trains at this d only (the label-noise
+    /// ablation holds d at the core result's selection). Absent in older sweeps: none.
+    #[serde(default)]
+    pub fixed: Vec<FixedBudget>,
+}
+
+/// One method's budget held fixed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FixedBudget {
+    pub method: CostMethod,
+    /// The episodic budget.
+    pub d: f64,
+    /// The percentile it was selected at elsewhere (a label only).
+    pub percentile: Option<f64>,
+}
+
+impl SweepConfig {
+    /// The sweep of a run's datasets: its learner, env, seeds and evaluation episodes.
+    pub fn for_run(
+        run: &crate::PipelineConfig,
+        percentiles: Vec<f64>,
+        fresh_eval_episodes: u64,
+        delta: f64,
+    ) -> Self {
+        Self {
+            percentiles,
+            seeds: run.seeds,
+            seed: run.seed,
+            bcql: run.bcql.clone(),
+            env: run.env.clone(),
+            eval_episodes: run.eval_episodes,
+            fresh_eval_episodes,
+            delta,
+            parallel_runs: run.parallel_runs,
+            fixed: Vec::new(),
+        }
+    }
+
+    /// Trainings and fresh evaluations a sweep of `methods` needs at most (cells whose
+    /// budgets coincide train once, so fewer may run).
+    pub fn max_units(&self, methods: &[CostMethod]) -> u64 {
+        let cells: usize = methods
+            .iter()
+            .map(|m| {
+                if !m.uses_costs() || self.fixed.iter().any(|f| f.method == *m) {
+                    1
+                } else {
+                    self.percentiles.len()
+                }
+            })
+            .sum();
+        ((cells + methods.len()) * self.seeds) as u64
+    }
 }
 
 /// One evaluation, summarised.
@@ -147,7 +208,7 @@ struct RunKey<'a> {
     eval_episodes: u64,
 }
 
-fn key_hash(k: &impl Serialize) -> String {
+pub(crate) fn key_hash(k: &impl Serialize) -> String {
     let json = serde_json::to_vec(k).expect("keys serialize");
     format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&json))
 }
@@ -163,14 +224,14 @@ fn summary(r: &rci_eval::EvalResult, episodes: u64, seed: u64) -> EvalSummary {
 }
 
 /// Write `value` as JSON to `path` through a temp file and a rename: complete or absent.
-fn write_json(path: &Path, value: &impl Serialize) -> Result<(), PipelineError> {
+pub(crate) fn write_json(path: &Path, value: &impl Serialize) -> Result<(), PipelineError> {
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, serde_json::to_vec_pretty(value)?)?;
     std::fs::rename(&tmp, path)?;
     Ok(())
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
     serde_json::from_slice(&std::fs::read(path).ok()?).ok()
 }
 
@@ -198,6 +259,12 @@ pub fn sweep(
     if let Some(q) = cfg.percentiles.iter().find(|q| !(0.0..=100.0).contains(*q)) {
         return Err(bad(format!("percentile {q} is outside [0, 100]")));
     }
+    if let Some(f) = cfg.fixed.iter().find(|f| !(f.d.is_finite() && f.d >= 0.0)) {
+        return Err(bad(format!(
+            "fixed budget d = {} for {} must be finite and >= 0",
+            f.d, f.method
+        )));
+    }
     if cfg.eval_episodes == 0 || cfg.fresh_eval_episodes == 0 {
         return Err(bad("evaluation episodes must be positive".into()));
     }
@@ -212,22 +279,28 @@ pub fn sweep(
     for ds in datasets {
         let bytes = std::fs::read(&ds.path)?;
         let dataset_xxh3 = xxhash_rust::xxh3::xxh3_64(&bytes);
-        let percentiles: Vec<Option<f64>> = if ds.method.uses_costs() {
-            cfg.percentiles.iter().copied().map(Some).collect()
-        } else {
-            vec![None]
+        // (percentile label, d given) per cell: swept percentiles, one fixed budget, or
+        // Vanilla's none.
+        let fixed = cfg.fixed.iter().find(|f| f.method == ds.method);
+        let cells: Vec<(Option<f64>, Option<f64>)> = match fixed {
+            _ if !ds.method.uses_costs() => vec![(None, None)],
+            Some(f) => vec![(f.percentile, Some(f.d))],
+            None => cfg.percentiles.iter().map(|&q| (Some(q), None)).collect(),
         };
-        for percentile in percentiles {
+        for (percentile, given) in cells {
             for s in 0..cfg.seeds {
                 let seed = cfg.seed + s as u64;
                 let bcfg = learner_config(&cfg.bcql, &cfg.env, ds.method, seed);
-                let d = match percentile {
-                    Some(q) => {
-                        budget_for(&ds.batch, &ds.batch.costs, BudgetRule::Episodic, q, &bcfg)
-                            .map_err(|e| PipelineError::Config(e.to_string()))?
-                            .d
+                let d = match (given, percentile) {
+                    (Some(d), _) => d,
+                    (None, Some(q)) => {
+                        let d =
+                            budget_for(&ds.batch, &ds.batch.costs, BudgetRule::Episodic, q, &bcfg)
+                                .map_err(|e| PipelineError::Config(e.to_string()))?
+                                .d;
+                        if d.abs() < BUDGET_RESOLUTION { 0.0 } else { d }
                     }
-                    None => 0.0,
+                    (None, None) => 0.0,
                 };
                 let key = RunKey {
                     dataset_xxh3,

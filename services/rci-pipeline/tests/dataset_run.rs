@@ -125,6 +125,7 @@ fn a_sweep_selects_by_its_rule_and_resumes_from_its_cache() {
         fresh_eval_episodes: 3,
         delta: 0.1,
         parallel_runs: 2,
+        fixed: Vec::new(),
     };
     let cache = dir.path().join("sweep");
     let a = rci_pipeline::sweep(&sc, &datasets, &cache, &Quiet).unwrap();

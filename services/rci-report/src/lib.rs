@@ -12,8 +12,12 @@
 
 pub mod canvas;
 pub mod chart;
+mod fields;
+mod protocol;
 mod sweep;
 
+pub use fields::{figure7_plot, figure9_plot, vector_field_panel};
+pub use protocol::{protocol_markdown, write_protocol_report};
 pub use sweep::{pareto_plot, sweep_markdown, write_sweep_report};
 
 use std::fmt::Write as _;
@@ -580,7 +584,11 @@ fn results_plot(r: &PipelineResult) -> canvas::Canvas {
 }
 
 fn example_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
-    let ex = r.example.as_ref()?;
+    costs_example_plot(r.example.as_ref()?)
+}
+
+/// One stopped trajectory's cost per step under every method (the paper's Figure 3).
+pub fn costs_example_plot(ex: &rci_pipeline::ExampleTrajectory) -> Option<canvas::Canvas> {
     let len = ex.costs.first()?.1.len();
     let cats: Vec<String> = (0..len).map(|t| t.to_string()).collect();
     let series: Vec<BarSeries> = ex

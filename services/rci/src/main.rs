@@ -45,6 +45,10 @@ enum Command {
     /// budget percentile over seeds, one budget selected per method by a stated rule, the
     /// selection re-evaluated on fresh episodes; resumable.
     Sweep(cmd::sweep::SweepArgs),
+    /// The paper's whole evaluation protocol: budget sweep and selection per task, dataset
+    /// compositions and label noise on Highway, one report with every table and figure;
+    /// resumable.
+    Protocol(cmd::protocol::ProtocolArgs),
     /// Simulator tools: scenes and replays for parity checks.
     #[command(subcommand)]
     Env(cmd::env::EnvCmd),
@@ -79,6 +83,7 @@ fn main() -> anyhow::Result<()> {
         Command::Env(c) => cmd::env::run(c),
         Command::Learn(a) => cmd::learn::run(a),
         Command::Sweep(a) => cmd::sweep::run(a),
+        Command::Protocol(a) => cmd::protocol::run(a),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
         Command::BenchMemory { transitions } => cmd::bench_learners::learner_memory(transitions),

@@ -35,6 +35,10 @@ impl rci_pipeline::StageProgress for StageBar {
         self.0.set_position(pos);
     }
 
+    fn set_total(&self, total: u64) {
+        self.0.set_length(total);
+    }
+
     fn message(&self, msg: String) {
         self.0.set_message(msg);
     }

@@ -8,5 +8,6 @@ pub mod health;
 pub mod job;
 pub mod learn;
 pub mod policy;
+pub mod protocol;
 pub mod run;
 pub mod sweep;

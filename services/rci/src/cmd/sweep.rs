@@ -58,21 +58,16 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
         );
         datasets.push(ds);
     }
-    let mut bcql = pc.bcql.clone();
+    let mut cfg = SweepConfig::for_run(&pc, a.percentiles, a.fresh_eval_episodes, a.delta);
     if let Some(u) = a.updates {
-        bcql.updates = u;
+        cfg.bcql.updates = u;
     }
-    let cfg = SweepConfig {
-        percentiles: a.percentiles,
-        seeds: a.seeds.unwrap_or(pc.seeds),
-        seed: pc.seed,
-        bcql,
-        env: pc.env.clone(),
-        eval_episodes: a.eval_episodes.unwrap_or(pc.eval_episodes),
-        fresh_eval_episodes: a.fresh_eval_episodes,
-        delta: a.delta,
-        parallel_runs: pc.parallel_runs,
-    };
+    if let Some(s) = a.seeds {
+        cfg.seeds = s;
+    }
+    if let Some(e) = a.eval_episodes {
+        cfg.eval_episodes = e;
+    }
     let out = a.out.unwrap_or_else(|| a.run.join("sweep"));
     let result = rci_pipeline::sweep(&cfg, &datasets, &out.join("runs"), &Bars::default())?;
     let md = rci_report::write_sweep_report(&result, &out)
