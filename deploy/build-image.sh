@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-read -r -a BINS <<< "${RCI_IMAGE_BINS:-rci rci-coordinator rci-actor rci-redistributor rci-learner}"
+read -r -a BINS <<< "${RCI_IMAGE_BINS:-rci rci-coordinator rci-actor rci-redistributor rci-learner rci-probe}"
 TAG=${RCI_IMAGE:-rci:local}
 # release (default) or dev: `make test` uses the dev binaries it builds anyway.
 PROFILE=${RCI_IMAGE_PROFILE:-release}

@@ -43,7 +43,7 @@ services:
     ports:
       - "127.0.0.1:${RCI_PORT:-50051}:50051"
     healthcheck:
-      test: ["CMD", "/usr/local/bin/rci", "health", "--addr", "http://127.0.0.1:50051"]
+      test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50051"]
       interval: 5s
       timeout: 3s
       retries: 20
@@ -65,7 +65,7 @@ services:
     depends_on:
       - coordinator
     healthcheck:
-      test: ["CMD", "/usr/local/bin/rci", "health", "--addr", "http://127.0.0.1:50053"]
+      test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50053"]
       interval: 5s
       timeout: 3s
       retries: 20
@@ -88,7 +88,7 @@ services:
     depends_on:
       - coordinator
     healthcheck:
-      test: ["CMD", "/usr/local/bin/rci", "health", "--addr", "http://127.0.0.1:50054"]
+      test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50054"]
       interval: 5s
       timeout: 3s
       retries: 20
@@ -111,7 +111,7 @@ services:
       - coordinator
       - redistributor
     healthcheck:
-      test: ["CMD", "/usr/local/bin/rci", "health", "--addr", "http://127.0.0.1:50052"]
+      test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50052"]
       interval: 5s
       timeout: 3s
       retries: 20
