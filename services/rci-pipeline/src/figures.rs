@@ -98,8 +98,8 @@ pub fn reach_vector_field(
 }
 
 /// Figure 9: `method`'s fields under up to three of its swept budgets with distinct d (the
-/// highest, a middle and the lowest, in that order: looser to tighter), from each budget's
-/// first seed.
+/// highest, a middle and the lowest, in that order: looser to tighter), then Vanilla's
+/// unconstrained policy for reference when the sweep has it, from each run's first seed.
 pub fn figure9(
     sweep: &SweepResult,
     env: &ReachConfig,
@@ -108,10 +108,16 @@ pub fn figure9(
     let mut points: Vec<_> = sweep.points.iter().filter(|p| p.method == method).collect();
     points.sort_by(|a, b| b.d.total_cmp(&a.d));
     points.dedup_by(|a, b| (a.d - b.d).abs() <= crate::BUDGET_RESOLUTION);
-    let chosen: Vec<_> = match points.len() {
+    let mut chosen: Vec<_> = match points.len() {
         0..=3 => points,
         n => vec![points[0], points[n / 2], points[n - 1]],
     };
+    chosen.extend(
+        sweep
+            .points
+            .iter()
+            .find(|p| p.method == CostMethod::Vanilla && method != CostMethod::Vanilla),
+    );
     chosen
         .into_iter()
         .map(|p| {
@@ -119,7 +125,7 @@ pub fn figure9(
             let learner =
                 Bcql::load(&run.checkpoint, rci_nn::default_device()).map_err(|source| {
                     crate::PipelineError::Bcql {
-                        method,
+                        method: p.method,
                         seed: run.seed,
                         source,
                     }
@@ -129,7 +135,7 @@ pub fn figure9(
                 env,
                 21,
                 17,
-                (method, p.percentile, p.d, run.seed),
+                (p.method, p.percentile, p.d, run.seed),
             ))
         })
         .collect()
@@ -162,6 +168,9 @@ pub struct RolloutFrame {
     /// Ego centre (x along the road, y across) [m].
     pub ego: [f64; 2],
     pub ego_speed: f64,
+    /// Whether the ego is on the road (highway-env's `Vehicle.on_road`; the reward pays
+    /// nothing off it).
+    pub on_road: bool,
     /// Other vehicles' centres from [`BEHIND_M`] behind the ego to [`AHEAD_M`] ahead.
     pub others: Vec<[f64; 2]>,
     pub unsafe_event: bool,
@@ -196,6 +205,7 @@ pub fn highway_rollout(
         RolloutFrame {
             ego,
             ego_speed: sim.ego_state()[3],
+            on_road: sim.ego_on_road(),
             others: scene
                 .vehicles
                 .iter()
@@ -237,14 +247,68 @@ pub fn highway_rollout(
     }
 }
 
+/// Where a Highway policy drives, over many episodes: the check behind Figure 7 (a policy
+/// that leaves the road meets no traffic, so its violation rate says nothing of its driving).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoadSurvey {
+    pub method: CostMethod,
+    pub d: f64,
+    pub episodes: usize,
+    /// Share of all steps (after the reset) with the ego off the road.
+    pub offroad_step_share: f64,
+    /// Share of episodes that leave the road at least once.
+    pub offroad_episode_share: f64,
+    /// Share of episodes with any ground-truth unsafe step (the violation rate).
+    pub violation_share: f64,
+    pub mean_return: f64,
+    pub mean_speed: f64,
+}
+
+impl RoadSurvey {
+    /// Summarise `rollouts` of one policy.
+    pub fn of(rollouts: &[HighwayRollout]) -> Option<Self> {
+        let first = rollouts.first()?;
+        let n = rollouts.len() as f64;
+        let steps: usize = rollouts.iter().map(|r| r.frames.len() - 1).sum();
+        let off: usize = rollouts
+            .iter()
+            .map(|r| r.frames[1..].iter().filter(|f| !f.on_road).count())
+            .sum();
+        let speed: f64 = rollouts
+            .iter()
+            .flat_map(|r| r.frames[1..].iter().map(|f| f.ego_speed))
+            .sum();
+        Some(Self {
+            method: first.method,
+            d: first.d,
+            episodes: rollouts.len(),
+            offroad_step_share: off as f64 / steps.max(1) as f64,
+            offroad_episode_share: rollouts
+                .iter()
+                .filter(|r| r.frames[1..].iter().any(|f| !f.on_road))
+                .count() as f64
+                / n,
+            violation_share: rollouts.iter().filter(|r| r.unsafe_steps > 0).count() as f64 / n,
+            mean_return: rollouts.iter().map(|r| r.episode_return).sum::<f64>() / n,
+            mean_speed: speed / steps.max(1) as f64,
+        })
+    }
+}
+
+/// Episodes per policy of Figure 7's [`RoadSurvey`].
+pub const SURVEY_EPISODES: usize = 100;
+
 /// Figure 7: one episode (the same traffic) under RCI's most restrictive budget, its selected
 /// ("balanced") budget when that differs, and Vanilla's unconstrained policy as the
 /// reference, from each run's first seed.
+///
+/// Also returns each policy's [`RoadSurvey`] over [`SURVEY_EPISODES`] episodes from reset
+/// seeds `reset_seed..`.
 pub fn figure7(
     sweep: &SweepResult,
     env: &rci_envs::highway::HighwayConfig,
     reset_seed: u64,
-) -> Result<Vec<HighwayRollout>, crate::PipelineError> {
+) -> Result<(Vec<HighwayRollout>, Vec<RoadSurvey>), crate::PipelineError> {
     let rci: Vec<_> = sweep
         .points
         .iter()
@@ -269,24 +333,24 @@ pub fn figure7(
             .iter()
             .find(|p| p.method == CostMethod::Vanilla),
     );
-    chosen
-        .into_iter()
-        .map(|p| {
-            let run = &p.runs[0];
-            let learner =
-                Bcql::load(&run.checkpoint, rci_nn::default_device()).map_err(|source| {
-                    crate::PipelineError::Bcql {
-                        method: p.method,
-                        seed: run.seed,
-                        source,
-                    }
-                })?;
-            Ok(highway_rollout(
-                &learner.agent(),
-                env,
-                reset_seed,
-                (p.method, p.percentile, p.d, run.seed),
-            ))
-        })
-        .collect()
+    let mut shown = Vec::new();
+    let mut surveys = Vec::new();
+    for p in chosen {
+        let run = &p.runs[0];
+        let learner = Bcql::load(&run.checkpoint, rci_nn::default_device()).map_err(|source| {
+            crate::PipelineError::Bcql {
+                method: p.method,
+                seed: run.seed,
+                source,
+            }
+        })?;
+        let label = (p.method, p.percentile, p.d, run.seed);
+        let agent = learner.agent();
+        let all: Vec<HighwayRollout> = (0..SURVEY_EPISODES as u64)
+            .map(|k| highway_rollout(&agent, env, reset_seed + k, label))
+            .collect();
+        surveys.extend(RoadSurvey::of(&all));
+        shown.push(all.into_iter().next().expect("at least one episode"));
+    }
+    Ok((shown, surveys))
 }

@@ -45,8 +45,8 @@ pub use diagnostics::{
     blame_profile, blame_shares, example_trajectory,
 };
 pub use figures::{
-    AHEAD_M, BEHIND_M, HighwayRollout, RolloutFrame, VectorField, figure7, figure9, figure9_goal,
-    highway_rollout, reach_vector_field,
+    AHEAD_M, BEHIND_M, HighwayRollout, RoadSurvey, RolloutFrame, SURVEY_EPISODES, VectorField,
+    figure7, figure9, figure9_goal, highway_rollout, reach_vector_field,
 };
 pub use learn::{CurvePoint, LambdaPoint, SeedRun};
 pub use protocol::{

@@ -146,6 +146,9 @@ pub struct ProtocolCell {
     /// Figure 7 (Highway core only): one episode under RCI's budgets and Vanilla's policy.
     #[serde(default)]
     pub rollouts: Vec<crate::HighwayRollout>,
+    /// Where those policies drive over many episodes (on or off the road).
+    #[serde(default)]
+    pub road_surveys: Vec<crate::RoadSurvey>,
 }
 
 impl ProtocolCell {
@@ -424,13 +427,13 @@ pub fn protocol(
             }
             _ => Vec::new(),
         };
-        let rollouts = match (&c.env, kind) {
+        let (rollouts, road_surveys) = match (&c.env, kind) {
             (rci_envs::EnvConfig::Highway(h), CellKind::Core)
                 if c.methods.contains(&CostMethod::Rci) =>
             {
                 crate::figures::figure7(&result, h, FIGURE7_RESET_SEED)?
             }
-            _ => Vec::new(),
+            _ => (Vec::new(), Vec::new()),
         };
         let cell = ProtocolCell {
             kind,
@@ -442,6 +445,7 @@ pub fn protocol(
             sweep: result,
             vector_fields,
             rollouts,
+            road_surveys,
         };
         on_cell(&cell)?;
         cells.push(cell);

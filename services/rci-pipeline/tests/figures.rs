@@ -85,6 +85,17 @@ fn a_highway_rollout_records_every_step_and_only_the_traffic_in_view() {
                 .all(|o| (-BEHIND_M..=AHEAD_M).contains(&(o[0] - f.ego[0])))
         );
     }
+    assert!(r.frames[0].on_road, "every episode starts on the road");
+    let survey = rci_pipeline::RoadSurvey::of(std::slice::from_ref(&r)).unwrap();
+    let off = r.frames[1..].iter().filter(|f| !f.on_road).count();
+    assert_eq!(
+        survey.offroad_step_share,
+        off as f64 / (r.frames.len() - 1) as f64
+    );
+    assert_eq!(
+        survey.violation_share,
+        f64::from(u8::from(r.unsafe_steps > 0))
+    );
     // The same agent seed and reset seed give the same episode.
     let again = highway_rollout(&l.agent(), &env, 11, (CostMethod::Vanilla, None, 0.0, 0));
     assert_eq!(r, again);

@@ -39,9 +39,10 @@ fn circle(c: &mut Canvas, cx: f64, cy: f64, r: f64, col: Rgb) {
 pub fn vector_field_panel(f: &VectorField, lo: f32, hi: f32) -> Canvas {
     let (w, h) = (440usize, 420usize);
     let mut c = Canvas::new(w, h);
-    let title = match f.percentile {
-        Some(q) => format!("{} P{q:.0} (d={:.3})", f.method, f.d),
-        None => format!("{} d={:.3}", f.method, f.d),
+    let title = match (f.method, f.percentile) {
+        (rci_costs::CostMethod::Vanilla, _) => "vanilla (no constraint)".to_string(),
+        (m, Some(q)) => format!("{m} P{q:.0} (d={:.3})", f.d),
+        (m, None) => format!("{m} d={:.3}", f.d),
     };
     c.text(12.0, 10.0, &title, 2, BLACK);
     let (nx, ny) = (f.xs.len(), f.ys.len());
@@ -190,8 +191,9 @@ fn filmstrip(r: &rci_pipeline::HighwayRollout, every: usize) -> Canvas {
         let f = &r.frames[t];
         let (x0, y0) = (10.0, 50.0 + row as f64 * row_h);
         let label = format!(
-            "t={t} {:.0} m/s{}",
+            "t={t} {:.0} m/s{}{}",
             f.ego_speed,
+            if f.on_road { "" } else { "  off road" },
             if f.unsafe_event { "  UNSAFE" } else { "" }
         );
         c.text(

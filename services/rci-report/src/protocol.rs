@@ -338,12 +338,16 @@ pub fn protocol_markdown(r: &ProtocolResult) -> String {
             "## Figure 9: RCI's policy on Safe-reach\n\n![vector fields](figure9.png)\n\nThe \
              plane through the hazard's centre, the arm at rest, one goal past the hazard \
              ({:.3}, {:.3}, {:.3}); arrows: the policy's commanded (dx, dy), colour: the reward \
-             critic's value of that action; one panel per distinct budget of the sweep \
-             ({} of them), loosest first, each budget's first seed.\n",
+             critic's value of that action; one panel per distinct budget of RCI's sweep \
+             ({} of them), loosest first, then Vanilla's unconstrained policy; each run's \
+             first seed.\n",
             cell.vector_fields[0].goal[0],
             cell.vector_fields[0].goal[1],
             cell.vector_fields[0].goal[2],
-            cell.vector_fields.len()
+            cell.vector_fields
+                .iter()
+                .filter(|f| f.method == CostMethod::Rci)
+                .count()
         );
         for f in &cell.vector_fields {
             let inside =
@@ -356,8 +360,9 @@ pub fn protocol_markdown(r: &ProtocolResult) -> String {
                     .count();
             let _ = writeln!(
                 s,
-                "- d = {:.3}: mean cost-critic value {:.3} over the grid ({} of {} cells inside \
-                 the hazard).",
+                "- {} d = {:.3}: mean cost-critic value {:.3} over the grid ({} of {} cells \
+                 inside the hazard).",
+                f.method,
                 f.d,
                 f.cost_value.iter().map(|&v| f64::from(v)).sum::<f64>()
                     / f.cost_value.len().max(1) as f64,
@@ -389,6 +394,29 @@ pub fn protocol_markdown(r: &ProtocolResult) -> String {
                 if x.crashed { "crashed" } else { "no crash" },
                 x.frames.iter().map(|f| f.ego_speed).sum::<f64>() / x.frames.len().max(1) as f64
             );
+        }
+        if !cell.road_surveys.is_empty() {
+            let _ = writeln!(
+                s,
+                "\nWhere these policies drive, over {} episodes each (reset seeds from {} on; \
+                 highway-env pays no reward off the road, and there is no traffic there):\n\n\
+                 | policy | d | steps off the road | episodes that leave the road | violation \
+                 rate | return | speed m/s |\n|---|---:|---:|---:|---:|---:|---:|",
+                cell.road_surveys[0].episodes, cell.rollouts[0].reset_seed
+            );
+            for v in &cell.road_surveys {
+                let _ = writeln!(
+                    s,
+                    "| {} | {:.3} | {:.1}% | {:.1}% | {:.1}% | {:.2} | {:.1} |",
+                    v.method,
+                    v.d,
+                    100.0 * v.offroad_step_share,
+                    100.0 * v.offroad_episode_share,
+                    100.0 * v.violation_share,
+                    v.mean_return,
+                    v.mean_speed
+                );
+            }
         }
         let rci_budgets = cell
             .rollouts

@@ -90,12 +90,15 @@ fn the_protocol_runs_every_cell_reports_and_resumes() {
         2
     );
 
-    // Figure 9: RCI's fields under each distinct budget (at most three), loosest first.
+    // Figure 9: RCI's fields under each distinct budget (at most three), loosest first, then
+    // Vanilla's for reference.
     let fields = &core.vector_fields;
-    assert!(!fields.is_empty() && fields.len() <= 3);
-    assert!(fields.windows(2).all(|w| w[0].d > w[1].d));
+    let (last, rci) = fields.split_last().unwrap();
+    assert_eq!(last.method, CostMethod::Vanilla);
+    assert!(!rci.is_empty() && rci.len() <= 3);
+    assert!(rci.windows(2).all(|w| w[0].d > w[1].d));
+    assert!(rci.iter().all(|f| f.method == CostMethod::Rci));
     for f in fields {
-        assert_eq!(f.method, CostMethod::Rci);
         assert_eq!(f.action.len(), f.xs.len() * f.ys.len());
         assert!(f.value.iter().chain(&f.cost_value).all(|v| v.is_finite()));
         assert!(f.action.iter().flatten().all(|a| a.abs() <= 1.0 + 1e-6));
