@@ -208,7 +208,7 @@ pub async fn serve(
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let router = tonic::transport::Server::builder()
+    let router = rci_service::server()
         .add_service(health)
         .add_service(reflection)
         .add_service(svc);

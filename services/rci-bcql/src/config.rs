@@ -86,6 +86,20 @@ pub enum EvalLatent {
     Sampled,
     /// z = 0 (the prior's mode): fully deterministic per state. An extension.
     Zero,
+    /// Fujimoto et al.'s BCQ selection: `candidates` latents drawn as in `Sampled` per state,
+    /// each decoded and perturbed, and the candidate with the highest `Q_r - lambda * Q_c`
+    /// (the actor's own objective, each critic the min over its ensemble, lambda the final
+    /// multiplier) is taken. On a mixed dataset the VAE holds both behaviours: one sampled
+    /// latent drives the random behaviour's action in some states, and on Highway that took
+    /// Vanilla off the road in 90% of episodes; the critics choose the seeker's instead.
+    Best { candidates: u32 },
+}
+
+impl EvalLatent {
+    /// The pipeline's choice: [`EvalLatent::Best`] over 10 candidates (Fujimoto's BCQ
+    /// samples 10 in training, 100 in its original evaluation; 10 is what the actor's
+    /// training targets use here).
+    pub const BEST_OF_10: Self = Self::Best { candidates: 10 };
 }
 
 /// Every knob of BCQ-Lagrangian.
@@ -257,6 +271,9 @@ impl BcqlConfig {
         }
         if !(0.0..1.0).contains(&self.gamma) {
             return Err("gamma must be in [0, 1)".into());
+        }
+        if self.eval_latent == (EvalLatent::Best { candidates: 0 }) {
+            return Err("eval_latent best needs at least 1 candidate".into());
         }
         if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.lmbda) {
             return Err("tau and lmbda must be in [0, 1]".into());

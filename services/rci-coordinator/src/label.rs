@@ -290,12 +290,18 @@ async fn costs_and_store(
             msgs.len() - 1,
         ))),
     });
+    // this client's own codec limits say OUT_OF_RANGE too; the caller sees the convention
     let mut costed_stream = client
         .redistribute(tokio_stream::iter(msgs))
-        .await?
+        .await
+        .map_err(rci_service::oversize_is_resource_exhausted)?
         .into_inner();
     let mut asm = Assembler::new();
-    while let Some(c) = costed_stream.message().await? {
+    while let Some(c) = costed_stream
+        .message()
+        .await
+        .map_err(rci_service::oversize_is_resource_exhausted)?
+    {
         bytes += c.encoded_len();
         asm.push(c)
             .map_err(|e| Status::internal(format!("redistributor sent a bad chunk: {e}")))?;

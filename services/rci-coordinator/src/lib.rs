@@ -208,7 +208,7 @@ pub async fn serve(
     let api = grpc::Api {
         state: state.clone(),
     };
-    let router = tonic::transport::Server::builder()
+    let router = rci_service::server()
         .add_service(health)
         .add_service(reflection)
         .add_service(

@@ -44,6 +44,12 @@
 //! schema's metadata (inside arrow-rs's `ARROW:schema`), so pyarrow's
 //! `pq.read_table(p).schema.metadata` shows them and a pyarrow rewrite keeps them.
 //!
+//! Corruption is an error, never silent data. The footer key `rci.checksums` holds the
+//! XXH3-64 of each row group's bytes ([`Checksums`]; arrow-rs cannot write Parquet's own
+//! page CRCs) and [`read_dataset`] checks them before decoding; page CRCs that another
+//! writer set (pyarrow's `page_checksum_enabled`) are checked too. A file without the key
+//! (from before checksums) or rewritten by another tool reads unchecked, as before.
+//!
 //! # API
 //!
 //! * [`write_dataset`]: validate, write atomically (temp file, fsync, rename, fsync dir);
@@ -54,6 +60,7 @@
 //! SCHEMA.md beside Cargo.toml documents the same schema for people outside Rust.
 
 mod bench;
+mod checksum;
 mod error;
 mod meta;
 mod posfile;
@@ -64,6 +71,7 @@ mod write;
 pub use bench::{
     BenchReport, bench_roundtrip, in_memory_bytes, synthetic_batch, try_bench_roundtrip,
 };
+pub use checksum::{ByteRange, CHECKSUMS_KEY, Checksums};
 pub use error::DataError;
 pub use meta::{
     DatasetMeta, FORMAT_VERSION, META_KEY, PolicyWeight, STATS_KEY, created_by, versions,

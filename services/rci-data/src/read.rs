@@ -18,6 +18,7 @@ use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
 use rci_core::columns::ColumnMut;
 use rci_core::{DatasetStats, EpisodeMeta, TrajectoryBatch, Width};
 
+use crate::checksum::{self, CHECKSUMS_KEY};
 use crate::error::DataError;
 use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, OLDEST_READABLE_VERSION, STATS_KEY};
 use crate::posfile::PosFile;
@@ -53,6 +54,16 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
     let (file, pq_meta) = open(path)?;
     let meta = dataset_meta(path, &pq_meta)?;
     let file_len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
+    // checksums bind to the bytes rci-data wrote; a rewrite by another tool (pyarrow keeps
+    // the key-value metadata) has its own `created_by` and is read unchecked
+    let ours = pq_meta
+        .file_metadata()
+        .created_by()
+        .is_some_and(|c| c.starts_with(checksum::WRITER));
+    // (files from before checksums have none, and read as they always did)
+    if let Some(json) = kv(&pq_meta, CHECKSUMS_KEY).filter(|_| ours) {
+        checksum::verify(path, &file, json, row_groups_end(&pq_meta))?;
+    }
     let group_rows: Vec<usize> = pq_meta
         .row_groups()
         .iter()
@@ -226,6 +237,21 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
             reason: e.to_string(),
         })?;
     Ok((file, pq_meta))
+}
+
+/// Where the last row group's bytes end (the leading magic's end when there are none): the
+/// page indexes and the footer follow.
+fn row_groups_end(pq_meta: &ParquetMetaData) -> u64 {
+    pq_meta
+        .row_groups()
+        .iter()
+        .flat_map(|g| g.columns())
+        .map(|c| {
+            let (start, len) = c.byte_range();
+            start + len
+        })
+        .max()
+        .unwrap_or(MAGIC.len() as u64)
 }
 
 fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {

@@ -21,6 +21,7 @@ use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 use rci_core::{ColumnRef, ColumnSpec, DatasetStats, TrajectoryBatch};
 
+use crate::checksum::{ALGORITHM, CHECKSUMS_KEY, Checksums, Hashing};
 use crate::error::DataError;
 use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, STATS_KEY};
 use crate::schema::{self, arrow_schema};
@@ -153,7 +154,7 @@ pub fn write_dataset_with(
     // ArrowWriter embeds the Arrow schema in the footer; its lower-level halves let the
     // columns of a row group be encoded and compressed on several threads.
     let writer = ArrowWriter::try_new(
-        BufWriter::with_capacity(1 << 20, file),
+        Hashing::new(BufWriter::with_capacity(1 << 20, file)),
         schema.clone(),
         Some(props),
     )
@@ -165,6 +166,7 @@ pub fn write_dataset_with(
     let workers = worker_count(options.threads);
     let mut start = 0;
     let mut row_groups = 0u64;
+    let mut ranges = Vec::new();
     while start < rows {
         let end = (start + step).min(rows);
         let columns = columns(batch, &policies, start, end);
@@ -177,10 +179,32 @@ pub fn write_dataset_with(
             chunk.append_to_row_group(&mut rg).map_err(pq)?;
         }
         rg.close().map_err(pq)?;
+        // every byte of the row group down to the hashing writer, so the range ends with it
+        file_writer.flush().map_err(|e| DataError::io(&tmp, e))?;
+        ranges.push(file_writer.inner_mut().cut());
         row_groups += 1;
         start = end;
     }
-    let buf = file_writer.into_inner().map_err(pq)?;
+    file_writer.flush().map_err(|e| DataError::io(&tmp, e))?;
+    if ranges.is_empty() {
+        // no row groups: the range holds the leading magic alone
+        ranges.push(file_writer.inner_mut().cut());
+    }
+    debug_assert_eq!(
+        file_writer.inner().position(),
+        file_writer.bytes_written() as u64
+    );
+    let sums = Checksums {
+        algorithm: ALGORITHM.to_string(),
+        ranges,
+    };
+    let sums_json = serde_json::to_string(&sums).map_err(|e| DataError::BadMetadata {
+        path: path.to_path_buf(),
+        key: CHECKSUMS_KEY,
+        reason: e.to_string(),
+    })?;
+    file_writer.append_key_value_metadata(KeyValue::new(CHECKSUMS_KEY.to_string(), sums_json));
+    let buf = file_writer.into_inner().map_err(pq)?.into_inner();
     let file = buf
         .into_inner()
         .map_err(|e| DataError::io(&tmp, e.into_error()))?;

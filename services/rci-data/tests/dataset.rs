@@ -12,8 +12,8 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use rci_core::{DatasetStats, RawEpisode, StopLabeler, TrajectoryBatch};
 use rci_data::{
-    DataError, DatasetMeta, FORMAT_VERSION, PolicyWeight, WriteOptions, read_dataset, read_meta,
-    synthetic_batch, write_dataset, write_dataset_with,
+    CHECKSUMS_KEY, Checksums, Compression, DataError, DatasetMeta, FORMAT_VERSION, PolicyWeight,
+    WriteOptions, read_dataset, read_meta, synthetic_batch, write_dataset, write_dataset_with,
 };
 use serde_json::json;
 
@@ -696,4 +696,95 @@ fn error_messages_have_no_trailing_period() {
         assert!(!s.ends_with('.'), "{s}");
         assert!(s.contains(&p.display().to_string()), "{s}");
     }
+}
+
+/// The footer's checksums of a file rci-data wrote.
+fn checksums_of(path: &Path) -> Checksums {
+    let (_, kv) = read_raw(path);
+    let json = kv
+        .iter()
+        .find(|k| k.key == CHECKSUMS_KEY)
+        .and_then(|k| k.value.clone())
+        .expect("rci-data writes checksums");
+    serde_json::from_str(&json).unwrap()
+}
+
+#[test]
+fn a_flipped_bit_anywhere_in_the_data_is_an_error_naming_its_row_group() {
+    let dir = tempfile::tempdir().unwrap();
+    let b = synthetic_batch(2_000, 35, 2, 40, 3);
+    let m = meta_for(&b);
+    let path = dir.path().join("ds.parquet");
+    // uncompressed: a flipped bit in a PLAIN float page would otherwise decode as a wrong
+    // number, silently
+    let opts = WriteOptions {
+        compression: Compression::UNCOMPRESSED,
+        row_group_rows: 500,
+        ..WriteOptions::default()
+    };
+    write_dataset_with(&path, &b, &m, &opts).unwrap();
+    let clean = fs::read(&path).unwrap();
+    let sums = checksums_of(&path);
+    assert_eq!(sums.algorithm, "xxh3-64");
+    assert_eq!(sums.ranges.len(), 4, "one range per row group");
+    assert_eq!(sums.ranges[0].start, 0);
+    for w in sums.ranges.windows(2) {
+        assert_eq!(w[0].start + w[0].len, w[1].start, "contiguous");
+    }
+    for (i, r) in sums.ranges.iter().enumerate() {
+        for at in [r.start + r.len / 3, r.start + r.len - 1] {
+            let mut bytes = clean.clone();
+            bytes[at as usize] ^= 0x04;
+            fs::write(&path, &bytes).unwrap();
+            let e = read_dataset(&path).unwrap_err();
+            assert!(matches!(e, DataError::Corrupt { .. }), "byte {at}: {e}");
+            let msg = e.to_string();
+            assert!(
+                msg.contains(&format!("row group {i}")) && msg.contains("checksum"),
+                "byte {at}: {msg}"
+            );
+        }
+    }
+    fs::write(&path, &clean).unwrap();
+    assert_eq!(read_dataset(&path).unwrap().0, b);
+}
+
+#[test]
+fn a_rewrite_by_another_writer_is_read_without_the_stale_checksums() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, b, m) = written(dir.path());
+    // arrow-rs's own writer (as pyarrow would) carries the key-value metadata over,
+    // `rci.checksums` included, but not the bytes
+    let (batches, kv) = read_raw(&path);
+    assert!(kv.iter().any(|k| k.key == CHECKSUMS_KEY));
+    let copy = dir.path().join("copy.parquet");
+    write_raw(&copy, &batches, kv);
+    let (b2, m2) = read_dataset(&copy).unwrap();
+    assert_eq!((b2, m2), (b, m));
+}
+
+#[test]
+fn a_file_from_before_checksums_still_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, b, m) = written(dir.path());
+    // what rci-data wrote before checksums: its own created_by, no `rci.checksums`
+    let (batches, kv) = read_raw(&path);
+    let kv = kv.into_iter().filter(|k| k.key != CHECKSUMS_KEY).collect();
+    let props = WriterProperties::builder()
+        .set_key_value_metadata(Some(kv))
+        .set_created_by(format!("rci-data {}", env!("CARGO_PKG_VERSION")))
+        .build();
+    let older = dir.path().join("older.parquet");
+    let mut w = ArrowWriter::try_new(
+        fs::File::create(&older).unwrap(),
+        batches[0].schema(),
+        Some(props),
+    )
+    .unwrap();
+    for b in &batches {
+        w.write(b).unwrap();
+    }
+    w.close().unwrap();
+    let (b2, m2) = read_dataset(&older).unwrap();
+    assert_eq!((b2, m2), (b, m));
 }

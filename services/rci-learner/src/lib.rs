@@ -9,6 +9,7 @@ mod run;
 use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use rci_proto::MAX_MESSAGE_BYTES;
@@ -30,6 +31,9 @@ rci_service::service_config! {
         dataset_root: PathBuf = PathBuf::from("."),
         /// Seconds in-flight requests may run on after a shutdown signal.
         grace_s: f64 = 30.0,
+        /// Save a running training's checkpoint every this many updates: a crash loses at
+        /// most these, and a shutdown signal is acted on within them.
+        checkpoint_every: u64 = 250,
     }
 }
 
@@ -44,6 +48,8 @@ pub enum ServeError {
 #[derive(Debug)]
 struct Service {
     cfg: Arc<LearnerConfig>,
+    /// Set by the shutdown signal: running trainings checkpoint and answer UNAVAILABLE.
+    stopping: Arc<AtomicBool>,
 }
 
 impl From<LearnError> for Status {
@@ -52,6 +58,8 @@ impl From<LearnError> for Status {
             LearnError::Invalid(_) => Status::invalid_argument(e.to_string()),
             LearnError::NotFound(_) => Status::not_found(e.to_string()),
             LearnError::Internal(_) => Status::internal(e.to_string()),
+            LearnError::Stopped(_) => Status::unavailable(e.to_string()),
+            LearnError::Busy(_) => Status::aborted(e.to_string()),
         }
     }
 }
@@ -84,8 +92,9 @@ impl Learner for Service {
             seed = spec.seed,
             budget_percentile = spec.budget_percentile
         );
-        let cfg = self.cfg.clone();
-        let out = blocking(move || run::train(&cfg, &r.dataset_path, &spec))
+        let (cfg, stopping) = (self.cfg.clone(), self.stopping.clone());
+        let stop = move || stopping.load(Ordering::SeqCst);
+        let out = blocking(move || run::train(&cfg, &r.dataset_path, &spec, &stop))
             .instrument(span)
             .await?;
         Ok(Response::new(out))
@@ -119,7 +128,9 @@ impl Learner for Service {
     }
 }
 
-/// Serve on `listener` until `shutdown`; in-flight training gets `grace_s` to finish.
+/// Serve on `listener` until `shutdown`. A training in flight then checkpoints within
+/// `checkpoint_every` updates and answers UNAVAILABLE (the same request resumes it); other
+/// requests get `grace_s` to finish.
 pub async fn serve(
     listener: TcpListener,
     cfg: LearnerConfig,
@@ -136,10 +147,20 @@ pub async fn serve(
         device = ?rci_nn::default_device(),
         "learner serving"
     );
-    let svc = LearnerServer::new(Service { cfg: Arc::new(cfg) })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let router = tonic::transport::Server::builder()
+    let stopping = Arc::new(AtomicBool::new(false));
+    let flag = stopping.clone();
+    let shutdown = async move {
+        shutdown.await;
+        tracing::info!("shutdown signal: running trainings checkpoint and stop");
+        flag.store(true, Ordering::SeqCst);
+    };
+    let svc = LearnerServer::new(Service {
+        cfg: Arc::new(cfg),
+        stopping,
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let router = rci_service::server()
         .add_service(health)
         .add_service(reflection)
         .add_service(svc);

@@ -1,13 +1,21 @@
-//! One training run: validate, then [`rci_pipeline::train_on_dataset`] (the one way to train on
-//! a dataset), checkpoint, evaluate.
+//! One training run: validate, then [`rci_pipeline::train_checkpointed`] (the one way to train
+//! on a dataset, with mid-run checkpoints), checkpoint, evaluate.
 //! Synchronous; the service calls it on a blocking thread.
+//!
+//! A run is named by what determines it (the dataset's bytes and the spec), so the same Train
+//! request always means the same run: after a crash or a SIGTERM it resumes from the run's
+//! last checkpoint (`runs/<run_id>/partial/`, at most `checkpoint_every` updates old), and
+//! once finished it is answered from `run.json` without training again.
 
 use std::path::{Path, PathBuf};
 
 use rci_bcql::{Bcql, BcqlAgent};
 use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate};
-use rci_pipeline::{DatasetRun, DatasetRunError, LearnerPreset, StoredDataset, train_on_dataset};
+use rci_pipeline::{
+    Checkpoints, DatasetRun, DatasetRunError, LearnerPreset, Outcome, StoredDataset,
+    train_checkpointed,
+};
 use rci_proto::{FieldError, v1};
 use serde::{Deserialize, Serialize};
 
@@ -25,6 +33,12 @@ pub enum LearnError {
     NotFound(String),
     #[error("{0}")]
     Internal(String),
+    /// The service is shutting down; the run is checkpointed and the same request resumes it.
+    #[error("{0}")]
+    Stopped(String),
+    /// The same run is already training here.
+    #[error("{0}")]
+    Busy(String),
 }
 
 fn internal(e: impl std::fmt::Display) -> LearnError {
@@ -42,6 +56,36 @@ struct RunInfo {
     preset: String,
     updates: u64,
     seed: u64,
+    /// The finished run's answer (absent in folders from before runs were resumable).
+    #[serde(default)]
+    lambda: Option<f64>,
+    #[serde(default)]
+    eval: Option<EvalRecord>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct EvalRecord {
+    episodes: u64,
+    violation_rate: f64,
+    mean_return: f64,
+    return_se: f64,
+}
+
+/// The run a Train request means: the XXH3 of the dataset's bytes and every spec field.
+fn run_id_for(dataset: &Path, spec: &v1::TrainSpec) -> Result<String, LearnError> {
+    let bytes = std::fs::read(dataset).map_err(internal)?;
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    h.update(&xxhash_rust::xxh3::xxh3_64(&bytes).to_le_bytes());
+    h.update(spec.preset.as_bytes());
+    for v in [
+        spec.budget_percentile.to_bits(),
+        spec.updates,
+        spec.eval_episodes,
+        spec.seed,
+    ] {
+        h.update(&v.to_le_bytes());
+    }
+    Ok(format!("run-{:016x}", h.digest()))
 }
 
 fn run_id_ok(id: &str) -> Result<(), LearnError> {
@@ -99,6 +143,7 @@ pub(crate) fn train(
     cfg: &LearnerConfig,
     dataset: &str,
     spec: &v1::TrainSpec,
+    stop: &dyn Fn() -> bool,
 ) -> Result<v1::TrainResponse, LearnError> {
     let preset = rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
     let q = spec.budget_percentile;
@@ -119,17 +164,36 @@ pub(crate) fn train(
         updates: (spec.updates > 0).then_some(spec.updates as usize),
         seed: spec.seed,
     };
-    let run_id = format!("run-{}", uuid::Uuid::new_v4().simple());
+    let run_id = run_id_for(&path, spec)?;
+    let dir = cfg.data_dir.join("runs").join(&run_id);
+    if let Some(done) = finished(&dir, &run_id)? {
+        tracing::info!(%run_id, "already trained; answering from run.json");
+        return Ok(done);
+    }
+    let _claim = Claim::take(&run_id)?;
     tracing::info!(%run_id, env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian");
-    let trained = train_on_dataset(&ds, &run, rci_nn::default_device(), &mut |log| {
-        tracing::info!(
-            update = log.update,
-            lambda = log.lambda,
-            q_c = log.q_c,
-            updates_per_s = log.updates_per_s,
-            "bcql progress"
-        )
-    })
+    let partial = dir.join(PARTIAL_DIR);
+    std::fs::create_dir_all(&dir).map_err(internal)?;
+    let ckpt = Checkpoints {
+        dir: &partial,
+        every: cfg.checkpoint_every.max(1),
+        stop,
+    };
+    let outcome = train_checkpointed(
+        &ds,
+        &run,
+        rci_nn::default_device(),
+        Some(&ckpt),
+        &mut |log| {
+            tracing::info!(
+                update = log.update,
+                lambda = log.lambda,
+                q_c = log.q_c,
+                updates_per_s = log.updates_per_s,
+                "bcql progress"
+            )
+        },
+    )
     .map_err(|e| match e {
         DatasetRunError::Budget(_) => {
             LearnError::from(FieldError::new("spec.budget_percentile", e))
@@ -137,10 +201,17 @@ pub(crate) fn train(
         DatasetRunError::Dataset(_) => LearnError::from(FieldError::new("dataset_path", e)),
         other => internal(other),
     })?;
+    let trained = match outcome {
+        Outcome::Finished(t) => t,
+        Outcome::Stopped { update } => {
+            return Err(LearnError::Stopped(format!(
+                "the learner is shutting down: run {run_id} is checkpointed at update {update}; the same Train request resumes it"
+            )));
+        }
+    };
     let (learner, budget, env) = (trained.learner, trained.budget, ds.env.clone());
     let method = ds.method.to_string();
     let bcfg = trained.cfg;
-    let dir = cfg.data_dir.join("runs").join(&run_id);
     learner.save(&dir).map_err(internal)?;
     let info = RunInfo {
         dataset: path.display().to_string(),
@@ -151,21 +222,83 @@ pub(crate) fn train(
         preset: preset.name().into(),
         updates: bcfg.updates as u64,
         seed: spec.seed,
+        lambda: Some(learner.lambda()),
+        eval: None,
     };
-    std::fs::write(
-        dir.join(RUN_FILE),
-        serde_json::to_string_pretty(&info).map_err(internal)?,
-    )
-    .map_err(internal)?;
     let eval = (spec.eval_episodes > 0)
         .then(|| eval(&env, learner.agent(), spec.eval_episodes, spec.seed));
-    Ok(v1::TrainResponse {
+    let info = RunInfo {
+        eval: eval.as_ref().map(|e| EvalRecord {
+            episodes: e.episodes,
+            violation_rate: e.violation_rate,
+            mean_return: e.mean_return,
+            return_se: e.return_se,
+        }),
+        ..info
+    };
+    // run.json last, through a rename: its presence means the run is finished
+    let tmp = dir.join(format!("{RUN_FILE}.tmp"));
+    std::fs::write(&tmp, serde_json::to_string_pretty(&info).map_err(internal)?)
+        .map_err(internal)?;
+    std::fs::rename(&tmp, dir.join(RUN_FILE)).map_err(internal)?;
+    let _ = std::fs::remove_dir_all(&partial);
+    Ok(response(run_id, &info))
+}
+
+/// The partial checkpoint's folder inside a run's folder.
+const PARTIAL_DIR: &str = "partial";
+
+fn response(run_id: String, info: &RunInfo) -> v1::TrainResponse {
+    v1::TrainResponse {
         run_id,
-        budget,
-        updates: bcfg.updates as u64,
-        lambda: learner.lambda(),
-        eval,
-    })
+        budget: info.budget,
+        updates: info.updates,
+        lambda: info.lambda.unwrap_or(0.0),
+        eval: info.eval.as_ref().map(|e| v1::EvalResult {
+            episodes: e.episodes,
+            violation_rate: e.violation_rate,
+            mean_return: e.mean_return,
+            return_se: e.return_se,
+        }),
+    }
+}
+
+/// The answer of a run that finished in `dir`, if it did.
+fn finished(dir: &Path, run_id: &str) -> Result<Option<v1::TrainResponse>, LearnError> {
+    let Ok(json) = std::fs::read_to_string(dir.join(RUN_FILE)) else {
+        return Ok(None);
+    };
+    let info: RunInfo = serde_json::from_str(&json).map_err(internal)?;
+    Ok(info
+        .lambda
+        .is_some()
+        .then(|| response(run_id.to_string(), &info)))
+}
+
+/// This process trains a run at most once at a time (two identical requests would write one
+/// checkpoint folder); the claim ends when the training does.
+struct Claim(String);
+
+static ACTIVE: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+
+impl Claim {
+    fn take(run_id: &str) -> Result<Self, LearnError> {
+        let mut active = ACTIVE.lock().unwrap_or_else(|e| e.into_inner());
+        if active.iter().any(|r| r == run_id) {
+            return Err(LearnError::Busy(format!(
+                "run {run_id} is already training on this learner"
+            )));
+        }
+        active.push(run_id.to_string());
+        Ok(Self(run_id.to_string()))
+    }
+}
+
+impl Drop for Claim {
+    fn drop(&mut self) {
+        let mut active = ACTIVE.lock().unwrap_or_else(|e| e.into_inner());
+        active.retain(|r| *r != self.0);
+    }
 }
 
 fn run_dir(cfg: &LearnerConfig, run_id: &str) -> Result<PathBuf, LearnError> {

@@ -1,6 +1,6 @@
 //! The whole run's configuration, in one struct, saved beside the report.
 
-use rci_bcql::{BcqlConfig, Implementation};
+use rci_bcql::{BcqlConfig, EvalLatent, Implementation};
 use rci_costs::{BudgetRule, CostConfig, CostMethod};
 use rci_envs::{EnvConfig, EnvKind};
 use rci_ppo::PpoConfig;
@@ -98,6 +98,12 @@ impl PipelineConfig {
     /// small nets (critics and actor 64x64, VAE 128; the paper's algorithm otherwise) for
     /// 3,000 updates, 3 seeds, two runs at a time. Measured on 2 idle CPU cores: 9m42s on
     /// highway (PPO 119 s, costs 55 s, BCQ-L 404 s), 7m22s on reach.
+    ///
+    /// Both presets evaluate BCQ-L policies by Fujimoto's selection among 10 candidates
+    /// ([`EvalLatent::BEST_OF_10`]) rather than OSRL's single sample: on Highway's mixed
+    /// dataset OSRL's `act` drives the random half's actions in some states and left the road
+    /// in 90% of episodes (57% of steps; return 17.4), the selection in 10-70% (0-18% of
+    /// steps; return 35.7-38.5), 2 seeds (`cargo run --release -p rci --example acting`).
     pub fn default_for(env: EnvKind) -> Self {
         let mut bcql = BcqlConfig::quick();
         bcql.critic_hidden = vec![64, 64];
@@ -110,6 +116,7 @@ impl PipelineConfig {
         bcql.updates = 3_000;
         bcql.implementation = Implementation::Fused;
         bcql.episode_len = episode_len(env);
+        bcql.eval_latent = EvalLatent::BEST_OF_10;
         let costs = CostConfig::default();
         Self {
             preset: Preset::Default,
@@ -140,6 +147,7 @@ impl PipelineConfig {
             EnvKind::Reach => BcqlConfig::paper_reach(),
         };
         bcql.episode_len = episode_len(env);
+        bcql.eval_latent = EvalLatent::BEST_OF_10;
         Self {
             preset: Preset::Paper,
             ppo: PpoConfig::paper(env),

@@ -37,13 +37,16 @@ impl LearnerPreset {
         }
     }
 
-    /// The preset's configuration for `kind` (the paper's tables differ by task).
+    /// The preset's configuration for `kind` (the paper's tables differ by task), evaluated
+    /// as the pipeline evaluates ([`rci_bcql::EvalLatent::BEST_OF_10`]).
     pub fn config(self, kind: EnvKind) -> BcqlConfig {
-        match (self, kind) {
+        let mut c = match (self, kind) {
             (Self::Quick, _) => BcqlConfig::quick(),
             (Self::Paper, EnvKind::Highway) => BcqlConfig::paper_highway(),
             (Self::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
-        }
+        };
+        c.eval_latent = rci_bcql::EvalLatent::BEST_OF_10;
+        c
     }
 }
 
@@ -101,6 +104,8 @@ pub enum DatasetRunError {
     Dataset(rci_bcql::BcqlError),
     #[error("BCQ-L: {0}")]
     Bcql(rci_bcql::BcqlError),
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint { path: PathBuf, reason: String },
 }
 
 /// A dataset file with what training on it needs to know.
@@ -227,6 +232,50 @@ pub fn train_on_dataset(
     device: tch::Device,
     on_log: &mut dyn FnMut(&TrainLog),
 ) -> Result<Trained, DatasetRunError> {
+    match train_checkpointed(ds, run, device, None, on_log)? {
+        Outcome::Finished(t) => Ok(t),
+        Outcome::Stopped { .. } => unreachable!("no stop without checkpoints"),
+    }
+}
+
+/// Mid-run checkpoints of one training: every `every` updates the learner is saved to `dir`
+/// (written beside it and renamed into place); a run that finds a checkpoint there of its own
+/// configuration resumes from it, bit for bit; `stop`, asked after every `every` updates,
+/// saves one and ends the run early.
+pub struct Checkpoints<'a> {
+    pub dir: &'a Path,
+    pub every: u64,
+    pub stop: &'a dyn Fn() -> bool,
+}
+
+impl fmt::Debug for Checkpoints<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Checkpoints")
+            .field("dir", &self.dir)
+            .field("every", &self.every)
+            .finish_non_exhaustive()
+    }
+}
+
+/// How a checkpointed training ended.
+#[derive(Debug)]
+pub enum Outcome {
+    Finished(Trained),
+    /// `stop` said so; the checkpoint holds `update` updates.
+    Stopped {
+        update: u64,
+    },
+}
+
+/// [`train_on_dataset`] with [`Checkpoints`]: the learner service's way, so that a crash or a
+/// SIGTERM costs at most `every` updates and a retried request resumes.
+pub fn train_checkpointed(
+    ds: &StoredDataset,
+    run: &DatasetRun,
+    device: tch::Device,
+    ckpt: Option<&Checkpoints<'_>>,
+    on_log: &mut dyn FnMut(&TrainLog),
+) -> Result<Outcome, DatasetRunError> {
     let mut base = run.preset.config(ds.kind);
     if let Some(u) = run.updates {
         base.updates = u;
@@ -242,28 +291,94 @@ pub fn train_on_dataset(
     .d;
     let span = tracing::info_span!("learn", env = %ds.kind, method = %ds.method, seed = run.seed);
     let _g = span.enter();
-    tracing::info!(
-        budget,
-        percentile = run.budget_percentile,
-        updates = cfg.updates,
-        episode_len = cfg.episode_len,
-        "training BCQ-Lagrangian"
-    );
     let data = Dataset::new(&ds.batch, &cfg, device).map_err(DatasetRunError::Dataset)?;
-    let mut learner = Bcql::new(
-        cfg.clone(),
-        ds.batch.obs_dim,
-        ds.batch.act_dim,
-        budget,
-        device,
-    )
-    .map_err(DatasetRunError::Bcql)?;
-    learner
-        .train_until(&data, cfg.updates as u64, on_log)
-        .map_err(DatasetRunError::Bcql)?;
-    Ok(Trained {
+    let resumed = match ckpt {
+        Some(c) => resume(c.dir, &cfg, budget, device)?,
+        None => None,
+    };
+    let mut learner = match resumed {
+        Some(l) => {
+            tracing::info!(update = l.updates_done, dir = %ckpt.map_or(Path::new(""), |c| c.dir).display(), "resuming from a checkpoint");
+            l
+        }
+        None => {
+            tracing::info!(
+                budget,
+                percentile = run.budget_percentile,
+                updates = cfg.updates,
+                episode_len = cfg.episode_len,
+                "training BCQ-Lagrangian"
+            );
+            Bcql::new(
+                cfg.clone(),
+                ds.batch.obs_dim,
+                ds.batch.act_dim,
+                budget,
+                device,
+            )
+            .map_err(DatasetRunError::Bcql)?
+        }
+    };
+    let total = cfg.updates as u64;
+    while learner.updates_done < total {
+        let next = match ckpt {
+            Some(c) => (learner.updates_done + c.every.max(1)).min(total),
+            None => total,
+        };
+        learner
+            .train_until(&data, next, on_log)
+            .map_err(DatasetRunError::Bcql)?;
+        if let Some(c) = ckpt
+            && next < total
+        {
+            save_checkpoint(&learner, c.dir)?;
+            if (c.stop)() {
+                tracing::info!(update = next, "stopping early; checkpoint saved");
+                return Ok(Outcome::Stopped { update: next });
+            }
+        }
+    }
+    Ok(Outcome::Finished(Trained {
         learner,
         cfg,
         budget,
-    })
+    }))
+}
+
+/// The checkpoint in `dir` if there is one of this very configuration and budget.
+fn resume(
+    dir: &Path,
+    cfg: &BcqlConfig,
+    budget: f64,
+    device: tch::Device,
+) -> Result<Option<Bcql>, DatasetRunError> {
+    if !dir.join(rci_bcql::checkpoint::STATE_FILE).exists() {
+        return Ok(None);
+    }
+    let l = Bcql::load(dir, device).map_err(|e| DatasetRunError::Checkpoint {
+        path: dir.into(),
+        reason: e.to_string(),
+    })?;
+    if l.cfg != *cfg || l.budget_d.to_bits() != budget.to_bits() {
+        return Err(DatasetRunError::Checkpoint {
+            path: dir.into(),
+            reason: "it was saved by a run of another configuration or budget".into(),
+        });
+    }
+    Ok(Some(l))
+}
+
+/// Save to `<dir>.new`, then put it in place of `dir`.
+fn save_checkpoint(learner: &Bcql, dir: &Path) -> Result<(), DatasetRunError> {
+    let err = |reason: String| DatasetRunError::Checkpoint {
+        path: dir.into(),
+        reason,
+    };
+    let mut name = dir.as_os_str().to_owned();
+    name.push(".new");
+    let fresh = PathBuf::from(name);
+    let _ = std::fs::remove_dir_all(&fresh);
+    learner.save(&fresh).map_err(|e| err(e.to_string()))?;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::rename(&fresh, dir).map_err(|e| err(e.to_string()))
 }

@@ -37,8 +37,8 @@ use serde::{Deserialize, Serialize};
 
 pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
 pub use dataset_run::{
-    DatasetRun, DatasetRunError, LearnerPreset, StoredDataset, Trained, budget_for, learner_config,
-    train_on_dataset,
+    Checkpoints, DatasetRun, DatasetRunError, LearnerPreset, Outcome, StoredDataset, Trained,
+    budget_for, learner_config, train_checkpointed, train_on_dataset,
 };
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,

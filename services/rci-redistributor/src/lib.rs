@@ -77,7 +77,7 @@ pub async fn serve(
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
     reporter.set_serving::<RedistributorServer<Service>>().await;
     tracing::info!(?addr, spool = %cfg.spool_dir.display(), bulk_path = %cfg.bulk_path, "redistributor serving");
-    let router = tonic::transport::Server::builder()
+    let router = rci_service::server()
         .add_service(health)
         .add_service(reflection)
         .add_service(svc);

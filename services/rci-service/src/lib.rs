@@ -2,17 +2,29 @@
 //! stdout ([`init_tracing`]), one shutdown future for SIGTERM and SIGINT
 //! ([`shutdown_signal`]), one layered configuration loader (defaults, TOML file, `RCI_*`, flags: [`load_layered`]), standard gRPC health
 //! and reflection ([`health_and_reflection`]), the job spec's wire form ([`spec`]), and the
-//! throughput counters every data-moving service logs ([`Meter`]).
+//! throughput counters every data-moving service logs ([`Meter`]). Every server is built
+//! with [`server`], so over-size messages answer RESOURCE_EXHAUSTED ([`oversize`]).
 
 pub mod config;
 pub mod meter;
 pub mod otlp;
+pub mod oversize;
 pub mod spec;
 
 pub use config::{
     __private, ConfigError, ENV_PREFIX, LAYERS_HELP, ServiceArgs, load_layered, load_toml,
 };
 pub use meter::Meter;
+pub use oversize::{OversizeLayer, oversize_is_resource_exhausted};
+
+/// The layers every service's server carries.
+pub type ServerLayers = tower_layer::Stack<OversizeLayer, tower_layer::Identity>;
+
+/// The server builder every service starts from: tonic's, with [`ServerLayers`].
+/// [`serve_with_grace`] takes only routers built from it, so no service can leave a layer out.
+pub fn server() -> tonic::transport::Server<ServerLayers> {
+    tonic::transport::Server::builder().layer(OversizeLayer)
+}
 
 /// How bulk trajectory batches travel between services. Chosen in configuration, never by
 /// fallback, and logged at start-up.
@@ -183,7 +195,7 @@ pub async fn serve_with_grace(
     listener: tokio::net::TcpListener,
     grace: std::time::Duration,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-    router: tonic::transport::server::Router,
+    router: tonic::transport::server::Router<ServerLayers>,
 ) -> Result<(), tonic::transport::Error> {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};

@@ -58,6 +58,7 @@ pub async fn learner(data_dir: PathBuf, dataset_root: PathBuf) -> Server {
         data_dir,
         dataset_root,
         grace_s: 5.0,
+        ..Default::default()
     })
     .await
     .expect("learner")

@@ -348,3 +348,48 @@ async fn a_keyed_submission_is_idempotent() {
         s.stop().await;
     }
 }
+
+/// A message over the receiver's limit is RESOURCE_EXHAUSTED (the gRPC convention; tonic's
+/// codec says OUT_OF_RANGE), on a unary call and inside a client stream, and the service
+/// keeps serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_oversize_message_is_resource_exhausted() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    let huge = " ".repeat(rci_proto::MAX_MESSAGE_BYTES + 1);
+    let e = c
+        .submit_job(spec_with(|g| g.env_config_json = huge.clone()))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("too large"), "{}", e.message());
+
+    let mut r = RedistributorClient::connect(red.uri()).await.unwrap();
+    let key = v1::ShardKey {
+        job_id: "big-job".into(),
+        shard_id: 0,
+        shm_sequence: None,
+        episode_start: 0,
+        episode_end: 1,
+    };
+    let mut msgs = rci_proto::stream_end::put_shard_messages(key, vec![]);
+    // the stream's second message (where the chunk goes) padded past the limit
+    msgs.insert(
+        1,
+        v1::PutShardRequest {
+            msg: Some(v1::put_shard_request::Msg::Chunk(v1::TrajectoryChunk {
+                observations: vec![0.0; rci_proto::MAX_MESSAGE_BYTES / 4 + 1],
+                ..Default::default()
+            })),
+        },
+    );
+    let e = r.put_shard(tokio_stream::iter(msgs)).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+
+    let ok = c.submit_job(submission(|_| {})).await.unwrap().into_inner();
+    assert_eq!(ok.state(), v1::JobState::Queued);
+    coord.stop().await;
+    red.stop().await;
+}

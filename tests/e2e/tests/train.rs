@@ -135,3 +135,104 @@ async fn a_job_trains_and_evaluates_on_the_learner() {
         s.stop().await;
     }
 }
+
+/// A labeled Safe-reach dataset under `root` (sparse costs: the labeler's own).
+fn reach_dataset(root: &std::path::Path) -> String {
+    let cfg = rci_service::spec::generate_config(&reach_spec(48, 3, 0), "resume").unwrap();
+    let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
+    let meta = rci_data::DatasetMeta::new(
+        cfg.env.kind().name(),
+        serde_json::to_value(&cfg.env).unwrap(),
+        cfg.labeler,
+        cfg.seed,
+        &batch,
+    );
+    let path = root.join("resume.parquet");
+    rci_data::write_dataset(&path, &batch, &meta).unwrap();
+    path.display().to_string()
+}
+
+async fn learner_every(data_dir: std::path::PathBuf, root: std::path::PathBuf) -> Server {
+    rci_cluster::learner(rci_learner::LearnerConfig {
+        data_dir,
+        dataset_root: root,
+        grace_s: 20.0,
+        checkpoint_every: 10,
+    })
+    .await
+    .expect("learner")
+}
+
+/// A shutdown mid-training checkpoints and answers UNAVAILABLE; the same request on a new
+/// learner over the same folder resumes and ends exactly where an uninterrupted run ends; a
+/// finished run is answered again without training.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stopped_training_resumes_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let dataset = reach_dataset(&root);
+    let request = v1::TrainRequest {
+        dataset_path: dataset,
+        spec: Some(v1::TrainSpec {
+            updates: 400,
+            eval_episodes: 8,
+            ..train_spec(30.0)
+        }),
+    };
+
+    // uninterrupted, in its own folder
+    let whole = learner_every(root.join("whole"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&whole).await);
+    let want = l.train(request.clone()).await.unwrap().into_inner();
+    whole.stop().await;
+
+    // stopped once it has a checkpoint, then resumed by a new learner on the same folder
+    let first = learner_every(root.join("cut"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&first).await);
+    let call = tokio::spawn({
+        let request = request.clone();
+        async move { l.train(request).await }
+    });
+    let partial = root
+        .join("cut")
+        .join("runs")
+        .join(&want.run_id)
+        .join("partial");
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !partial.join("state.json").exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint appeared"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    first.stop().await;
+    let stopped = call.await.unwrap().unwrap_err();
+    assert_eq!(stopped.code(), Code::Unavailable, "{stopped:?}");
+    assert!(
+        stopped.message().contains("resumes"),
+        "{}",
+        stopped.message()
+    );
+    assert!(
+        partial.join("state.json").exists(),
+        "the checkpoint is kept"
+    );
+
+    let second = learner_every(root.join("cut"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&second).await);
+    let got = l.train(request.clone()).await.unwrap().into_inner();
+    assert_eq!(
+        got, want,
+        "the resumed run ends where the uninterrupted one does"
+    );
+    assert!(
+        !partial.exists(),
+        "a finished run keeps no partial checkpoint"
+    );
+    // finished: answered from run.json, the same
+    let t = std::time::Instant::now();
+    assert_eq!(l.train(request).await.unwrap().into_inner(), want);
+    assert!(t.elapsed() < Duration::from_secs(5), "it trained again");
+    second.stop().await;
+}

@@ -9,9 +9,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use rci_envs::EnvKind;
-use rci_pipeline::{Composition, PipelineConfig, ProtocolConfig};
+use rci_pipeline::{Behaviour, Composition, PipelineConfig, ProtocolConfig};
 
-use crate::cmd::run::{CompositionArg, PresetArg};
+use crate::cmd::run::{BehaviourArg, CompositionArg, PresetArg};
 use crate::progress::Bars;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -64,6 +64,10 @@ pub struct ProtocolArgs {
     /// PPO env steps [default: the preset's].
     #[arg(long)]
     pub ppo_steps: Option<usize>,
+    /// The goal-seeking behaviour of every dataset: ppo (trained first, the paper) or
+    /// scripted (the env's own driver: no PPO to train, for a protocol in minutes).
+    #[arg(long, value_enum)]
+    pub behaviour: Option<BehaviourArg>,
     /// Evaluation episodes per run, for the selection [default: the preset's].
     #[arg(long)]
     pub eval_episodes: Option<u64>,
@@ -100,6 +104,12 @@ pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
             }
             if let Some(v) = a.eval_episodes {
                 c.eval_episodes = v;
+            }
+            if let Some(b) = a.behaviour {
+                c.behaviour = match b {
+                    BehaviourArg::Ppo => Behaviour::Ppo,
+                    BehaviourArg::Scripted => Behaviour::Scripted,
+                };
             }
             c
         })
