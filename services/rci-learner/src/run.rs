@@ -202,7 +202,7 @@ pub(crate) fn train(
         other => internal(other),
     })?;
     let trained = match outcome {
-        Outcome::Finished(t) => t,
+        Outcome::Finished(t) => *t,
         Outcome::Stopped { update } => {
             return Err(LearnError::Stopped(format!(
                 "the learner is shutting down: run {run_id} is checkpointed at update {update}; the same Train request resumes it"

@@ -233,7 +233,7 @@ pub fn train_on_dataset(
     on_log: &mut dyn FnMut(&TrainLog),
 ) -> Result<Trained, DatasetRunError> {
     match train_checkpointed(ds, run, device, None, on_log)? {
-        Outcome::Finished(t) => Ok(t),
+        Outcome::Finished(t) => Ok(*t),
         Outcome::Stopped { .. } => unreachable!("no stop without checkpoints"),
     }
 }
@@ -260,7 +260,7 @@ impl fmt::Debug for Checkpoints<'_> {
 /// How a checkpointed training ended.
 #[derive(Debug)]
 pub enum Outcome {
-    Finished(Trained),
+    Finished(Box<Trained>),
     /// `stop` said so; the checkpoint holds `update` updates.
     Stopped {
         update: u64,
@@ -338,11 +338,11 @@ pub fn train_checkpointed(
             }
         }
     }
-    Ok(Outcome::Finished(Trained {
+    Ok(Outcome::Finished(Box::new(Trained {
         learner,
         cfg,
         budget,
-    }))
+    })))
 }
 
 /// The checkpoint in `dir` if there is one of this very configuration and budget.
