@@ -138,6 +138,11 @@ fn write_raw(path: &Path, batches: &[RecordBatch], kv: Vec<KeyValue>) {
     let props = WriterProperties::builder()
         .set_key_value_metadata(Some(kv))
         .build();
+    write_raw_with(path, batches, props);
+}
+
+/// The same with the writer's properties given.
+fn write_raw_with(path: &Path, batches: &[RecordBatch], props: WriterProperties) {
     let mut w = ArrowWriter::try_new(
         fs::File::create(path).unwrap(),
         batches[0].schema(),
@@ -775,16 +780,7 @@ fn a_file_from_before_checksums_still_reads() {
         .set_created_by(format!("rci-data {}", env!("CARGO_PKG_VERSION")))
         .build();
     let older = dir.path().join("older.parquet");
-    let mut w = ArrowWriter::try_new(
-        fs::File::create(&older).unwrap(),
-        batches[0].schema(),
-        Some(props),
-    )
-    .unwrap();
-    for b in &batches {
-        w.write(b).unwrap();
-    }
-    w.close().unwrap();
+    write_raw_with(&older, &batches, props);
     let (b2, m2) = read_dataset(&older).unwrap();
     assert_eq!((b2, m2), (b, m));
 }
