@@ -6,9 +6,11 @@
 #
 # Every container runs the one locally built image `rci:local` (deploy/build-image.sh).
 # Shared memory (iceoryx2) works across containers because they share one IPC namespace
-# (/dev/shm, owned by the coordinator container) and one iceoryx2 directory (/tmp/iceoryx2, a
-# named volume); they also share the coordinator's PID namespace so iceoryx2 can tell a dead
-# node from a live one and clean up after a killed container. Actors hand their shards to the
+# (/dev/shm) and one iceoryx2 directory (/tmp/iceoryx2, a named volume); they also share one
+# PID namespace so iceoryx2 can tell a dead node from a live one and clean up after a killed
+# container. Both namespaces belong to `namespaces`, a container that does nothing else
+# (`rci-probe --hold`, like Kubernetes' pause container), so any service can crash and come
+# back without taking the others down. Actors hand their shards to the
 # redistributor through that shared memory (RCI_BULK_PATH=shm); an actor on another host would
 # set RCI_BULK_PATH=grpc, which the redistributor accepts as well.
 version: "2.4"
@@ -20,14 +22,28 @@ x-service: &service
   stop_grace_period: 30s
   environment: &env
     RCI_LOG: info
+    # Prometheus /metrics of every service (scraped over the compose network, not published)
+    RCI_METRICS_LISTEN: 0.0.0.0:9464
   volumes:
     - iceoryx2:/tmp/iceoryx2
 
 services:
+  # Owns the IPC and PID namespaces the services share; it runs nothing that can fail.
+  namespaces:
+    image: ${RCI_IMAGE:-rci:local}
+    restart: unless-stopped
+    init: true
+    stop_grace_period: 5s
+    entrypoint: ["/usr/local/bin/rci-probe", "--hold"]
+    ipc: shareable
+
   coordinator:
     <<: *service
     entrypoint: ["/usr/local/bin/rci-coordinator"]
-    ipc: shareable
+    ipc: "service:namespaces"
+    pid: "service:namespaces"
+    depends_on:
+      - namespaces
     environment:
       <<: *env
       RCI_LISTEN: 0.0.0.0:50051
@@ -51,8 +67,8 @@ services:
   redistributor:
     <<: *service
     entrypoint: ["/usr/local/bin/rci-redistributor"]
-    ipc: "service:coordinator"
-    pid: "service:coordinator"
+    ipc: "service:namespaces"
+    pid: "service:namespaces"
     environment:
       <<: *env
       RCI_LISTEN: 0.0.0.0:50053
@@ -63,6 +79,7 @@ services:
       - iceoryx2:/tmp/iceoryx2
       - spool:/data
     depends_on:
+      - namespaces
       - coordinator
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50053"]
@@ -73,8 +90,8 @@ services:
   learner:
     <<: *service
     entrypoint: ["/usr/local/bin/rci-learner"]
-    ipc: "service:coordinator"
-    pid: "service:coordinator"
+    ipc: "service:namespaces"
+    pid: "service:namespaces"
     environment:
       <<: *env
       RCI_LISTEN: 0.0.0.0:50054
@@ -86,6 +103,7 @@ services:
       - jobs:/data:ro
       - learner:/learner
     depends_on:
+      - namespaces
       - coordinator
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50054"]
@@ -96,8 +114,8 @@ services:
   actor-1: &actor
     <<: *service
     entrypoint: ["/usr/local/bin/rci-actor"]
-    ipc: "service:coordinator"
-    pid: "service:coordinator"
+    ipc: "service:namespaces"
+    pid: "service:namespaces"
     environment:
       <<: *env
       RCI_LISTEN: 0.0.0.0:50052
@@ -108,6 +126,7 @@ services:
       RCI_BULK_PATH: shm
       RCI_SHM_PREFIX: rci-cluster
     depends_on:
+      - namespaces
       - coordinator
       - redistributor
     healthcheck:
@@ -127,6 +146,44 @@ services:
       RCI_THREADS: "1"
       RCI_BULK_PATH: shm
       RCI_SHM_PREFIX: rci-cluster
+
+  # --- optional: `docker-compose --profile observability up` (images from Docker Hub) ---
+  # Prometheus scrapes every service's /metrics, Promtail ships the JSON logs to Loki, and
+  # Grafana shows both (dashboards in deploy/observability/grafana). Not run by the tests:
+  # the build machines have no image registry, and none of these is a Debian package that
+  # could be copied into a bare image (Prometheus is, Loki, Promtail and Grafana are not).
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    profiles: ["observability"]
+    volumes:
+      - ./observability/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+    ports:
+      - "127.0.0.1:9090:9090"
+
+  loki:
+    image: grafana/loki:3.1.0
+    profiles: ["observability"]
+    command: ["-config.file=/etc/loki/local-config.yaml"]
+
+  promtail:
+    image: grafana/promtail:3.1.0
+    profiles: ["observability"]
+    command: ["-config.file=/etc/promtail/promtail.yml"]
+    volumes:
+      - ./observability/promtail.yml:/etc/promtail/promtail.yml:ro
+      - /var/run/docker.sock:/var/run/docker.sock:ro
+
+  grafana:
+    image: grafana/grafana:11.1.0
+    profiles: ["observability"]
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+    volumes:
+      - ./observability/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./observability/grafana/dashboards:/var/lib/grafana/dashboards:ro
+    ports:
+      - "127.0.0.1:3000:3000"
 
 volumes:
   iceoryx2:

@@ -4,7 +4,8 @@
 #    a cache outside the repository, with the CUDA libraries it needs so the same build uses
 #    a GPU when one is present;
 #  * a Python venv for the test-time references only (highway-env 1.12.1 for parity,
-#    pyarrow + pandas for Parquet interop); nothing of the product runs Python;
+#    pyarrow + pandas for Parquet interop, h5py/minari/DSRL/OSRL for the dataset exports);
+#    nothing of the product runs Python;
 #  * .cargo/config.toml (git-ignored) telling cargo where libtorch is and baking its
 #    library path into every binary's rpath, so no environment variable is ever needed.
 set -euo pipefail
@@ -39,13 +40,19 @@ fi
 LIBTORCH="$TORCH_DIR/torch"
 
 # --- Python references for tests --------------------------------------------------------
-REQS="highway-env==1.12.1 gymnasium==1.4.0 numpy pyarrow pandas"
-if [ ! -f "$VENV/.complete" ] || [ "$(cat "$VENV/.complete")" != "$REQS" ]; then
-    say "creating the test-reference venv in $VENV ($REQS)"
+REQS="highway-env==1.12.1 gymnasium==1.4.0 numpy pyarrow pandas h5py minari==0.5.4 pillow tqdm scipy pyyaml kubernetes-validate==1.37.0"
+# DSRL's loader and OSRL's dataset code, for the interop tests. Without their dependencies:
+# they pin wandb and scipy~=1.10 (no wheel for this Python), and what their dataset paths
+# import is above (OSRL's torch is the libtorch wheel, put on sys.path by the test).
+NODEPS="dsrl==0.1.0 osrl-lib==0.1.0"
+STAMP="$REQS | $NODEPS"
+if [ ! -f "$VENV/.complete" ] || [ "$(cat "$VENV/.complete")" != "$STAMP" ]; then
+    say "creating the test-reference venv in $VENV ($STAMP)"
     rm -rf "$VENV"
     "$PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check $REQS
-    echo "$REQS" > "$VENV/.complete"
+    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps $NODEPS
+    echo "$STAMP" > "$VENV/.complete"
 else
     say "test-reference venv ready in $VENV"
 fi

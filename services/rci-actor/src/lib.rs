@@ -51,6 +51,8 @@ rci_service::service_config! {
         grace_s: f64 = 10.0,
         /// Whether to pull work from the coordinator (false: serve `RunRollouts` only).
         pull_work: bool = true,
+        /// Address of the Prometheus `/metrics` endpoint (e.g. 0.0.0.0:9464); unset = off.
+        metrics_listen: Option<String> = None,
     }
 }
 
@@ -64,6 +66,10 @@ pub enum ServeError {
     Pool(String),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("metrics: {0}")]
+    Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("metrics endpoint {0}: {1}")]
+    MetricsListen(String, std::io::Error),
 }
 
 #[derive(Debug)]
@@ -190,6 +196,28 @@ pub async fn serve(
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
     let meter = std::sync::Arc::new(Meter::default());
     let _reporter = meter.spawn_reporter(METER_EVERY);
+    let metrics = rci_service::Metrics::new("actor");
+    metrics.meter(&meter)?;
+    // where /dev/shm exists at all (it is what the shm bulk path and iceoryx2 fill)
+    if rci_shm::shm_usage().is_some() {
+        let shm = metrics.gauges(
+            "shm_bytes",
+            "The /dev/shm filesystem: total and free bytes",
+            &["kind"],
+        )?;
+        metrics.on_scrape(move || {
+            if let Some((total, free)) = rci_shm::shm_usage() {
+                shm.with_label_values(&["total"]).set(total as i64);
+                shm.with_label_values(&["free"]).set(free as i64);
+            }
+        });
+    }
+    let _metrics_endpoint =
+        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics)
+            .await
+            .map_err(|e| {
+                ServeError::MetricsListen(cfg.metrics_listen.clone().unwrap_or_default(), e)
+            })?;
     // The work loop runs inside this future (not spawned), so dropping `serve` stops it too:
     // a crashed actor leaves its lease to expire, as a killed process would.
     let worker = {

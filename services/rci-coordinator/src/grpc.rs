@@ -375,11 +375,16 @@ impl ActorRegistry for Api {
         };
         let spec: StoredSpec = serde_json::from_str(&l.spec_json)
             .map_err(|e| Status::internal(format!("stored spec of {}: {e}", l.job_id)))?;
+        self.state.metrics.shards_leased.inc();
+        if l.after_expiry {
+            self.state.metrics.lease_expiries.inc();
+        }
         tracing::info!(
             job_id = %l.job_id,
             shard_id = l.shard_id,
             attempt = l.attempt,
             actor_id = %id,
+            after_expiry = l.after_expiry,
             "shard leased"
         );
         Ok(Response::new(v1::PullWorkResponse {
@@ -422,6 +427,7 @@ impl ActorRegistry for Api {
             "shard completion"
         );
         if c == Completion::Recorded {
+            self.state.metrics.shards_completed.inc();
             self.state.wake.notify_one();
         }
         Ok(Response::new(v1::CompleteShardResponse {
@@ -440,6 +446,7 @@ impl ActorRegistry for Api {
             .store
             .release_shard(&r.job_id, r.shard_id, r.attempt, &r.error, now_ms())
             .map_err(store_status)?;
+        self.state.metrics.shard_failures.inc();
         tracing::warn!(
             job_id = %r.job_id,
             shard_id = r.shard_id,

@@ -56,6 +56,8 @@ rci_service::service_config! {
         poll_ms: u64 = 200,
         /// Seconds in-flight work may run on after a shutdown signal.
         grace_s: f64 = 10.0,
+        /// Address of the Prometheus `/metrics` endpoint (e.g. 0.0.0.0:9464); unset = off.
+        metrics_listen: Option<String> = None,
     }
 }
 
@@ -67,6 +69,70 @@ pub enum ServeError {
     Store(#[from] rci_jobs::StoreError),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("metrics: {0}")]
+    Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("metrics endpoint {0}: {1}")]
+    MetricsListen(String, std::io::Error),
+}
+
+/// The coordinator's own metrics (the job store's gauges are read at scrape time).
+#[derive(Debug)]
+pub(crate) struct CoordinatorMetrics {
+    pub shards_leased: prometheus::IntCounter,
+    pub shards_completed: prometheus::IntCounter,
+    /// Shards handed out again after their lease expired (a dead or hung actor).
+    pub lease_expiries: prometheus::IntCounter,
+    /// Shards an actor gave back with an error.
+    pub shard_failures: prometheus::IntCounter,
+}
+
+impl CoordinatorMetrics {
+    fn register(m: &rci_service::Metrics) -> Result<Self, rci_service::metrics::MetricError> {
+        Ok(Self {
+            shards_leased: m.counter("shards_leased_total", "Shard leases handed to actors")?,
+            shards_completed: m.counter("shards_completed_total", "Shards recorded done")?,
+            lease_expiries: m.counter(
+                "lease_expiries_total",
+                "Shards leased again after their lease expired (the actor died or hung)",
+            )?,
+            shard_failures: m.counter(
+                "shard_failures_total",
+                "Shards an actor failed and gave back",
+            )?,
+        })
+    }
+
+    /// Jobs by state and shards by lease state, read from the store at every scrape.
+    fn watch_store(
+        m: &rci_service::Metrics,
+        state: std::sync::Weak<State>,
+    ) -> Result<(), rci_service::metrics::MetricError> {
+        let jobs = m.gauges("jobs", "Jobs by state", &["state"])?;
+        let shards = m.gauges(
+            "shards",
+            "Shards of open jobs: pending (waiting for an actor), leased (live lease), expired (lease ran out, not yet re-leased)",
+            &["state"],
+        )?;
+        m.on_scrape(move || {
+            let Some(st) = state.upgrade() else { return };
+            match st.store.gauges(rci_service::now_ms()) {
+                Ok(g) => {
+                    for (s, n) in g.jobs {
+                        jobs.with_label_values(&[s.name()]).set(n as i64);
+                    }
+                    for (s, n) in [
+                        ("pending", g.shards_pending),
+                        ("leased", g.shards_leased),
+                        ("expired", g.shards_expired),
+                    ] {
+                        shards.with_label_values(&[s]).set(n as i64);
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "metrics: reading the job store"),
+            }
+        });
+        Ok(())
+    }
 }
 
 /// A job's spec as the store keeps it (the JSON in `jobs.spec_json`).
@@ -159,6 +225,7 @@ pub(crate) struct State {
     /// restarted mid-request); bounded by `max_attempts`. In memory: a coordinator restart
     /// gives every job a fresh budget.
     pub train_attempts: std::sync::Mutex<std::collections::HashMap<String, u32>>,
+    pub metrics: CoordinatorMetrics,
 }
 
 impl State {
@@ -191,12 +258,20 @@ pub async fn serve(
         tracing::info!(job_id = %j.job_id, shards_done = j.shards_done, shards_total = j.shards_total, "resuming job");
     }
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
+    let metrics = rci_service::Metrics::new("coordinator");
+    let coordinator_metrics = CoordinatorMetrics::register(&metrics)?;
+    let metrics_listen = cfg.metrics_listen.clone();
     let state = Arc::new(State {
         store,
         cfg,
         wake: Notify::new(),
         train_attempts: Default::default(),
+        metrics: coordinator_metrics,
     });
+    CoordinatorMetrics::watch_store(&metrics, Arc::downgrade(&state))?;
+    let _metrics_endpoint = rci_service::metrics::maybe_serve(metrics_listen.as_deref(), &metrics)
+        .await
+        .map_err(|e| ServeError::MetricsListen(metrics_listen.clone().unwrap_or_default(), e))?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let driver = tokio::spawn(driver::run(state.clone(), stop_rx));
 

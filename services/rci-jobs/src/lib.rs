@@ -132,6 +132,21 @@ pub struct Lease {
     pub deadline_ms: i64,
     /// The job's spec, so the actor needs no second call.
     pub spec_json: String,
+    /// The shard was leased before and that lease expired (its actor died or hung).
+    pub after_expiry: bool,
+}
+
+/// What the store holds now, for the metrics (see [`Store::gauges`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct StoreGauges {
+    /// Jobs per state, every state listed (0 where none).
+    pub jobs: Vec<(JobState, u64)>,
+    /// Shards of open jobs waiting for an actor (never leased, or given back).
+    pub shards_pending: u64,
+    /// Shards of open jobs under a live lease.
+    pub shards_leased: u64,
+    /// Shards of open jobs whose lease expired and that no actor has taken again yet.
+    pub shards_expired: u64,
 }
 
 /// The outcome of [`Store::complete_shard`].
@@ -414,7 +429,8 @@ impl Store {
         // back of the queue, so it cannot starve the jobs behind it.
         let found = tx
             .query_row(
-                "SELECT s.job_id, s.shard_id, s.attempt, s.episode_start, s.episode_end, j.spec_json \
+                "SELECT s.job_id, s.shard_id, s.attempt, s.episode_start, s.episode_end, j.spec_json, \
+                        s.state = 'leased' \
                  FROM shards s JOIN jobs j ON j.job_id = s.job_id \
                  WHERE j.state IN ('queued', 'running') \
                    AND (s.state = 'pending' OR (s.state = 'leased' AND s.lease_deadline_ms <= ?1)) \
@@ -428,11 +444,12 @@ impl Store {
                         r.get::<_, i64>(3)?,
                         r.get::<_, i64>(4)?,
                         r.get::<_, String>(5)?,
+                        r.get::<_, bool>(6)?,
                     ))
                 },
             )
             .optional()?;
-        let Some((job_id, shard_id, attempt, start, end, spec_json)) = found else {
+        let Some((job_id, shard_id, attempt, start, end, spec_json, after_expiry)) = found else {
             tx.commit()?; // keep the failures recorded above
             return Ok(None);
         };
@@ -458,6 +475,7 @@ impl Store {
             episodes: start as u64..end as u64,
             deadline_ms: deadline,
             spec_json,
+            after_expiry,
         }))
     }
 
@@ -586,6 +604,35 @@ impl Store {
             ))
         })?;
         Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
+    /// Jobs per state and the shards of open jobs by lease state, at `now_ms`.
+    pub fn gauges(&self, now_ms: i64) -> Result<StoreGauges> {
+        let conn = self.conn();
+        let mut jobs: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
+        let mut q = conn.prepare("SELECT state, COUNT(*) FROM jobs GROUP BY state")?;
+        let rows = q.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)?)))?;
+        for row in rows {
+            let (state, n) = row?;
+            if let Some(slot) = jobs.iter_mut().find(|(s, _)| s.name() == state) {
+                slot.1 = n as u64;
+            }
+        }
+        let (pending, leased, expired): (i64, i64, i64) = conn.query_row(
+            "SELECT COALESCE(SUM(s.state = 'pending'), 0), \
+                    COALESCE(SUM(s.state = 'leased' AND s.lease_deadline_ms > ?1), 0), \
+                    COALESCE(SUM(s.state = 'leased' AND s.lease_deadline_ms <= ?1), 0) \
+             FROM shards s JOIN jobs j ON j.job_id = s.job_id \
+             WHERE j.state IN ('queued', 'running')",
+            [now_ms],
+            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+        )?;
+        Ok(StoreGauges {
+            jobs,
+            shards_pending: pending as u64,
+            shards_leased: leased as u64,
+            shards_expired: expired as u64,
+        })
     }
 
     /// Counts that must not change when a request is refused (tests of bad input).

@@ -307,3 +307,41 @@ fn a_lease_that_expires_on_its_last_attempt_fails_the_job() {
     assert_eq!(j.state, JobState::Failed);
     assert!(j.error.unwrap().contains("expired"));
 }
+
+#[test]
+fn gauges_count_jobs_and_lease_states() {
+    let s = Store::open_in_memory().unwrap();
+    s.create_job(&job("a", 6), &[0..2, 2..4, 4..6], 0).unwrap();
+    s.create_job(&job("b", 2), &[0..2], 1).unwrap();
+    let g = s.gauges(0).unwrap();
+    let jobs = |g: &StoreGauges, st: JobState| g.jobs.iter().find(|(s, _)| *s == st).unwrap().1;
+    assert_eq!(jobs(&g, JobState::Queued), 2);
+    assert_eq!(jobs(&g, JobState::Failed), 0);
+    assert_eq!(
+        (g.shards_pending, g.shards_leased, g.shards_expired),
+        (4, 0, 0)
+    );
+    let first = s.lease_shard("x", 10, 100).unwrap().unwrap();
+    assert!(!first.after_expiry);
+    s.lease_shard("x", 10, 100).unwrap().unwrap();
+    let g = s.gauges(50).unwrap();
+    assert_eq!(
+        (g.shards_pending, g.shards_leased, g.shards_expired),
+        (2, 2, 0)
+    );
+    assert_eq!(jobs(&g, JobState::Running), 1);
+    // both leases run out; the next lease takes an expired shard before a fresh one
+    let g = s.gauges(200).unwrap();
+    assert_eq!(
+        (g.shards_pending, g.shards_leased, g.shards_expired),
+        (2, 0, 2)
+    );
+    let again = s.lease_shard("y", 200, 100).unwrap().unwrap();
+    assert_eq!(again.attempt, 1, "fewest attempts first: a fresh shard");
+    assert!(!again.after_expiry);
+    s.cancel_job("b", 210).unwrap();
+    let l = s.lease_shard("y", 220, 100).unwrap().unwrap();
+    assert!(l.after_expiry && l.attempt == 2, "{l:?}");
+    let g = s.gauges(220).unwrap();
+    assert_eq!(jobs(&g, JobState::Cancelled), 1);
+}

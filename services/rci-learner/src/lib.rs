@@ -34,6 +34,8 @@ rci_service::service_config! {
         /// Save a running training's checkpoint every this many updates: a crash loses at
         /// most these, and a shutdown signal is acted on within them.
         checkpoint_every: u64 = 250,
+        /// Address of the Prometheus `/metrics` endpoint (e.g. 0.0.0.0:9464); unset = off.
+        metrics_listen: Option<String> = None,
     }
 }
 
@@ -43,6 +45,79 @@ pub enum ServeError {
     Dir(PathBuf, std::io::Error),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("metrics: {0}")]
+    Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("metrics endpoint {0}: {1}")]
+    MetricsListen(String, std::io::Error),
+}
+
+/// `InvalidArgument` -> `invalid_argument`: gRPC code names as Prometheus label values.
+fn snake(camel: &str) -> String {
+    let mut out = String::new();
+    for (i, c) in camel.chars().enumerate() {
+        if c.is_ascii_uppercase() && i > 0 {
+            out.push('_');
+        }
+        out.push(c.to_ascii_lowercase());
+    }
+    out
+}
+
+/// Trainings and evaluations by outcome, and how many run now.
+#[derive(Debug, Clone)]
+struct LearnerMetrics {
+    trainings: prometheus::IntCounterVec,
+    evaluations: prometheus::IntCounterVec,
+    active: prometheus::IntGaugeVec,
+}
+
+impl LearnerMetrics {
+    fn register(m: &rci_service::Metrics) -> Result<Self, rci_service::metrics::MetricError> {
+        Ok(Self {
+            trainings: m.counters(
+                "learner_trainings_total",
+                "Train requests answered, by gRPC outcome (ok; unavailable = stopped and checkpointed; aborted = a duplicate running)",
+                &["outcome"],
+            )?,
+            evaluations: m.counters(
+                "learner_evaluations_total",
+                "Evaluate requests answered, by gRPC outcome",
+                &["outcome"],
+            )?,
+            active: m.gauges("learner_active", "Requests running now, by kind", &["kind"])?,
+        })
+        .inspect(|lm| {
+            // the series a dashboard expects exist from the start, at 0
+            for kind in ["train", "evaluate"] {
+                lm.active.with_label_values(&[kind]);
+            }
+            lm.trainings.with_label_values(&["ok"]);
+            lm.evaluations.with_label_values(&["ok"]);
+        })
+    }
+
+    /// Count `result` under its outcome, and `kind` as active while `f` runs.
+    async fn observe<T>(
+        &self,
+        kind: &str,
+        f: impl std::future::Future<Output = Result<T, Status>>,
+    ) -> Result<T, Status> {
+        let active = self.active.with_label_values(&[kind]);
+        active.inc();
+        let out = f.await;
+        active.dec();
+        let outcome = match &out {
+            Ok(_) => "ok".to_string(),
+            Err(s) => snake(&format!("{:?}", s.code())),
+        };
+        let family = if kind == "train" {
+            &self.trainings
+        } else {
+            &self.evaluations
+        };
+        family.with_label_values(&[&outcome]).inc();
+        out
+    }
 }
 
 #[derive(Debug)]
@@ -50,6 +125,7 @@ struct Service {
     cfg: Arc<LearnerConfig>,
     /// Set by the shutdown signal: running trainings checkpoint and answer UNAVAILABLE.
     stopping: Arc<AtomicBool>,
+    metrics: LearnerMetrics,
 }
 
 impl From<LearnError> for Status {
@@ -83,20 +159,24 @@ impl Learner for Service {
         request: Request<v1::TrainRequest>,
     ) -> Result<Response<v1::TrainResponse>, Status> {
         let r = request.into_inner();
-        let spec = r
-            .spec
-            .ok_or_else(|| Status::from(rci_proto::FieldError::new("spec", "is required")))?;
-        let span = tracing::info_span!(
-            "train",
-            dataset = %r.dataset_path,
-            seed = spec.seed,
-            budget_percentile = spec.budget_percentile
-        );
         let (cfg, stopping) = (self.cfg.clone(), self.stopping.clone());
-        let stop = move || stopping.load(Ordering::SeqCst);
-        let out = blocking(move || run::train(&cfg, &r.dataset_path, &spec, &stop))
-            .instrument(span)
-            .await?;
+        // counted whatever the outcome, refusals of bad requests included
+        let work = async move {
+            let spec = r
+                .spec
+                .ok_or_else(|| Status::from(rci_proto::FieldError::new("spec", "is required")))?;
+            let span = tracing::info_span!(
+                "train",
+                dataset = %r.dataset_path,
+                seed = spec.seed,
+                budget_percentile = spec.budget_percentile
+            );
+            let stop = move || stopping.load(Ordering::SeqCst);
+            blocking(move || run::train(&cfg, &r.dataset_path, &spec, &stop))
+                .instrument(span)
+                .await
+        };
+        let out = self.metrics.observe("train", work).await?;
         Ok(Response::new(out))
     }
 
@@ -107,9 +187,9 @@ impl Learner for Service {
         let r = request.into_inner();
         let span = tracing::info_span!("evaluate", run_id = %r.run_id, seed = r.seed);
         let cfg = self.cfg.clone();
-        let out = blocking(move || run::evaluate_run(&cfg, &r.run_id, r.episodes, r.seed))
-            .instrument(span)
-            .await?;
+        let work = blocking(move || run::evaluate_run(&cfg, &r.run_id, r.episodes, r.seed))
+            .instrument(span);
+        let out = self.metrics.observe("evaluate", work).await?;
         Ok(Response::new(out))
     }
 
@@ -154,9 +234,18 @@ pub async fn serve(
         tracing::info!("shutdown signal: running trainings checkpoint and stop");
         flag.store(true, Ordering::SeqCst);
     };
+    let metrics = rci_service::Metrics::new("learner");
+    let learner_metrics = LearnerMetrics::register(&metrics)?;
+    let _metrics_endpoint =
+        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics)
+            .await
+            .map_err(|e| {
+                ServeError::MetricsListen(cfg.metrics_listen.clone().unwrap_or_default(), e)
+            })?;
     let svc = LearnerServer::new(Service {
         cfg: Arc::new(cfg),
         stopping,
+        metrics: learner_metrics,
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);

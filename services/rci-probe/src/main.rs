@@ -2,6 +2,10 @@
 //! `http://127.0.0.1:50051`, the whole server); exit 0 when it answers SERVING, 1 otherwise,
 //! with the reason on stderr. What the compose health checks run: unlike `rci health` it
 //! links neither libtorch nor the algorithms, so a probe every few seconds costs little.
+//!
+//! `rci-probe --hold` does nothing until SIGTERM or SIGINT: the compose cluster's namespace
+//! owner (Kubernetes' pause container), which holds the IPC and PID namespaces the services
+//! share, so that no service's crash takes the namespaces, and the others, with it.
 
 use std::process::ExitCode;
 use std::time::Duration;
@@ -32,11 +36,23 @@ async fn check(addr: &str, service: &str) -> Result<(), String> {
     }
 }
 
+/// Wait for SIGTERM or SIGINT.
+async fn hold() -> Result<(), String> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate()).map_err(|e| e.to_string())?;
+    tokio::select! {
+        _ = term.recv() => {}
+        r = tokio::signal::ctrl_c() => r.map_err(|e| e.to_string())?,
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let mut args = std::env::args().skip(1);
     let addr = args
         .next()
         .unwrap_or_else(|| "http://127.0.0.1:50051".into());
+    let hold_only = addr == "--hold";
     let service = args.next().unwrap_or_default();
     let rt = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -48,7 +64,14 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match rt.block_on(check(&addr, &service)) {
+    let work = async {
+        if hold_only {
+            hold().await
+        } else {
+            check(&addr, &service).await
+        }
+    };
+    match rt.block_on(work) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("rci-probe: {e}");

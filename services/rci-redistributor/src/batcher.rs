@@ -75,13 +75,26 @@ pub struct Batcher {
     tx: mpsc::Sender<Request>,
 }
 
+/// One flushed inference batch, as the metrics see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Flush {
+    pub requests: usize,
+    pub trajectories: usize,
+    pub seconds: f64,
+}
+
 impl Batcher {
     /// Start the inference thread.
     pub fn start(policy: BatchPolicy) -> Self {
+        Self::start_observed(policy, |_| {})
+    }
+
+    /// Start the inference thread; `on_flush` sees every flushed batch.
+    pub fn start_observed(policy: BatchPolicy, on_flush: impl Fn(Flush) + Send + 'static) -> Self {
         let (tx, rx) = mpsc::channel();
         std::thread::Builder::new()
             .name("rci-inference".into())
-            .spawn(move || run(rx, policy))
+            .spawn(move || run(rx, policy, on_flush))
             .expect("spawning the inference thread");
         Self { tx }
     }
@@ -107,7 +120,7 @@ impl Batcher {
     }
 }
 
-fn run(rx: mpsc::Receiver<Request>, policy: BatchPolicy) {
+fn run(rx: mpsc::Receiver<Request>, policy: BatchPolicy, on_flush: impl Fn(Flush)) {
     let mut models: Vec<(PathBuf, ReturnDecomposer)> = Vec::new();
     // Ends when every Batcher handle (the service) is gone.
     while let Ok(first) = rx.recv() {
@@ -154,6 +167,11 @@ fn run(rx: mpsc::Receiver<Request>, policy: BatchPolicy) {
             trajectories_per_s = trajectories as f64 / secs,
             "inference batch flushed"
         );
+        on_flush(Flush {
+            requests,
+            trajectories,
+            seconds: secs,
+        });
     }
 }
 

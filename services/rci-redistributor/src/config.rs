@@ -11,6 +11,8 @@ rci_service::service_config! {
         spool_dir: PathBuf = PathBuf::from("out/redistributor"),
         /// Seconds in-flight requests may run on after a shutdown signal.
         grace_s: f64 = 10.0,
+        /// Address of the Prometheus `/metrics` endpoint (e.g. 0.0.0.0:9464); unset = off.
+        metrics_listen: Option<String> = None,
         /// `shm`: also receive shards through shared memory (actors on this host); gRPC uploads
         /// are accepted either way.
         bulk_path: BulkPath = BulkPath::Grpc,

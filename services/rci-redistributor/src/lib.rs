@@ -35,6 +35,10 @@ pub enum ServeError {
     Shm(String),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("metrics: {0}")]
+    Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("metrics endpoint {0}: {1}")]
+    MetricsListen(String, std::io::Error),
 }
 
 /// Serve on `listener` until `shutdown` completes; then in-flight requests get
@@ -62,16 +66,60 @@ pub async fn serve(
     };
     let meter = Arc::new(Meter::default());
     let _reporter = meter.spawn_reporter(Duration::from_secs(10));
+    let metrics = rci_service::Metrics::new("redistributor");
+    metrics.meter(&meter)?;
+    let flush_size = metrics.histogram(
+        "batcher_flush_trajectories",
+        "Trajectories per flushed cross-request inference batch",
+        vec![1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0, 16384.0],
+    )?;
+    let flush_requests = metrics.histogram(
+        "batcher_flush_requests",
+        "Requests merged into one flushed inference batch",
+        vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0],
+    )?;
+    let flush_seconds = metrics.histogram(
+        "batcher_flush_seconds",
+        "Inference time of one flushed batch",
+        prometheus::exponential_buckets(0.001, 4.0, 8).expect("valid buckets"),
+    )?;
+    // where /dev/shm exists at all (it is what the shm bulk path and iceoryx2 fill)
+    if rci_shm::shm_usage().is_some() {
+        let shm = metrics.gauges(
+            "shm_bytes",
+            "The /dev/shm filesystem: total and free bytes",
+            &["kind"],
+        )?;
+        metrics.on_scrape(move || {
+            if let Some((total, free)) = rci_shm::shm_usage() {
+                shm.with_label_values(&["total"]).set(total as i64);
+                shm.with_label_values(&["free"]).set(free as i64);
+            }
+        });
+    }
+    let _metrics_endpoint =
+        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics)
+            .await
+            .map_err(|e| {
+                ServeError::MetricsListen(cfg.metrics_listen.clone().unwrap_or_default(), e)
+            })?;
     let (reporter, health, reflection) = rci_service::health_and_reflection();
     let svc = RedistributorServer::new(Service {
         meter,
         spool: cfg.spool_dir.clone(),
         inbox,
         shm_wait: Duration::from_secs_f64(cfg.shm_wait_s.max(0.0)),
-        batcher: batcher::Batcher::start(batcher::BatchPolicy {
-            max_trajectories: cfg.batch_max_trajectories.max(1),
-            max_wait: Duration::from_secs_f64(cfg.batch_max_wait_ms.max(0.0) / 1e3),
-        }),
+        batcher: batcher::Batcher::start_observed(
+            batcher::BatchPolicy {
+                max_trajectories: cfg.batch_max_trajectories.max(1),
+                max_wait: Duration::from_secs_f64(cfg.batch_max_wait_ms.max(0.0) / 1e3),
+            },
+            move |f| {
+                flush_size.observe(f.trajectories as f64);
+                flush_requests.observe(f.requests as f64);
+                flush_seconds.observe(f.seconds);
+            },
+        ),
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);

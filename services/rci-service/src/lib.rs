@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod meter;
+pub mod metrics;
 pub mod otlp;
 pub mod oversize;
 pub mod spec;
@@ -15,6 +16,7 @@ pub use config::{
     __private, ConfigError, ENV_PREFIX, LAYERS_HELP, ServiceArgs, load_layered, load_toml,
 };
 pub use meter::Meter;
+pub use metrics::Metrics;
 pub use oversize::{OversizeLayer, oversize_is_resource_exhausted};
 
 /// The layers every service's server carries.

@@ -428,3 +428,133 @@ fn ppo_policy_trains_and_saves() {
         stderr(&o)
     );
 }
+
+/// DSRL and Minari out, DSRL back in, and the same file through the cluster's
+/// label-my-trajectories job: one dataset, every path a user takes with other formats.
+#[test]
+fn datasets_go_out_and_come_back_in_other_formats() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    generate_reach(&dir.path().join("data.parquet"), "60");
+
+    let o = rci(&[
+        "dataset",
+        "export",
+        &p("data.parquet"),
+        "--format",
+        "dsrl",
+        "--out",
+        &p("d.h5"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("60 episodes"));
+    let before = std::fs::read(p("d.h5")).unwrap();
+    let o = rci(&[
+        "dataset",
+        "export",
+        &p("data.parquet"),
+        "--format",
+        "dsrl",
+        "--out",
+        &p("d.h5"),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("already exists"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(
+        std::fs::read(p("d.h5")).unwrap(),
+        before,
+        "an export replaced a file"
+    );
+
+    let o = rci(&["dataset", "import", &p("d.h5"), "--out", &p("back.parquet")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rci(&["dataset", "inspect", &p("back.parquet")]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains("env user") && out.contains("episodes 60"),
+        "{out}"
+    );
+    // a dataset from outside has no simulator config; the cost methods still run on it
+    let o = rci(&[
+        "costs",
+        "apply",
+        "--dataset",
+        &p("back.parquet"),
+        "--method",
+        "uniform",
+        "--out",
+        &p("u.parquet"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let mdir = p("minari/rci/reach-v0");
+    let o = rci(&[
+        "dataset",
+        "export",
+        &p("u.parquet"),
+        "--format",
+        "minari",
+        "--out",
+        &mdir,
+        "--dataset-id",
+        "rci/reach-v0",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(Path::new(&mdir).join("data/59/part-0.arrow").is_file());
+    let o = rci(&[
+        "dataset",
+        "import",
+        &p("nothing.h5"),
+        "--out",
+        &p("x.parquet"),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("nothing.h5"),
+        "{}",
+        stderr(&o)
+    );
+
+    // the cluster path: a coordinator and a redistributor in this process, the CLI outside
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (coordinator, _redistributor) = rt.block_on(async {
+        let r = rci_cluster::redistributor(rci_redistributor::RedistributorConfig {
+            spool_dir: dir.path().join("spool"),
+            grace_s: 2.0,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+        let c = rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
+            data_dir: dir.path().join("coord"),
+            redistributor: r.uri(),
+            grace_s: 2.0,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+        (c, r)
+    });
+    let o = rci(&[
+        "job",
+        "label",
+        &p("d.h5"),
+        "--method",
+        "sparse",
+        "--addr",
+        &coordinator.uri(),
+        "--out",
+        &p("job.parquet"),
+    ]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}\n{out}", stderr(&o));
+    assert!(out.contains("60 of 60 episodes"), "{out}");
+    let o = rci(&["dataset", "inspect", &p("job.parquet")]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("episodes 60"));
+}

@@ -93,6 +93,7 @@ fn forbidden_dependency_edges() {
         "rci-pipeline",
         "rci-report",
         "rci-wire",
+        "rci-interop",
     ];
     let mut broken = Vec::new();
     for c in domain {

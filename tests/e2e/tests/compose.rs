@@ -1,6 +1,8 @@
 //! The docker-compose cluster (deploy/docker-compose.yml) end to end: a job submitted over
 //! gRPC to the containerized coordinator finishes with every episode exactly once and the
-//! embedded path's exact dataset, even though one actor container is killed mid-job.
+//! embedded path's exact dataset, even though one actor container is killed mid-job; and a
+//! job during which every service's process is SIGKILLed in turn (a crash, healed by the
+//! restart policy alone) still succeeds, trained and exact.
 //!
 //! Needs a running Docker engine and the `rci:local` image (`make test` builds it with
 //! deploy/build-image.sh when Docker runs). Without an engine the test says so and passes.
@@ -246,4 +248,214 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
             .collect::<Vec<_>>()
             .join("\n")
     );
+}
+
+/// SIGKILL the service process inside `container` from the host, as a crash would (not
+/// `docker kill`, which is a manual stop that the restart policy ignores).
+fn crash(container: &str, binary: &str) {
+    let top = Command::new("docker")
+        .args(["top", container, "-eo", "pid,comm"])
+        .output()
+        .unwrap();
+    assert!(
+        top.status.success(),
+        "docker top {container}: {}",
+        String::from_utf8_lossy(&top.stderr)
+    );
+    let text = String::from_utf8_lossy(&top.stdout);
+    // comm is cut to 15 characters by the kernel
+    let name: String = binary.chars().take(15).collect();
+    let pid = text
+        .lines()
+        .find_map(|l| {
+            let mut f = l.split_whitespace();
+            let pid = f.next()?;
+            (f.next()? == name).then(|| pid.to_string())
+        })
+        .unwrap_or_else(|| panic!("no {binary} process in {container}:\n{text}"));
+    let k = Command::new("kill").args(["-9", &pid]).output().unwrap();
+    assert!(
+        k.status.success(),
+        "kill -9 {pid}: {}",
+        String::from_utf8_lossy(&k.stderr)
+    );
+}
+
+/// The job now, reconnecting while the coordinator is down (it may be the one that crashed).
+async fn job_now(port: u16, job_id: &str, deadline: Instant) -> v1::Job {
+    loop {
+        let mut c = connect(port, deadline).await;
+        if let Ok(r) = c
+            .get_job(v1::GetJobRequest {
+                job_id: job_id.into(),
+            })
+            .await
+        {
+            return r.into_inner();
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+}
+
+/// Wait until `cond` holds for the job (or it is terminal, which fails the test).
+async fn wait_until(
+    port: u16,
+    job_id: &str,
+    deadline: Instant,
+    what: &str,
+    cond: impl Fn(&v1::Job) -> bool,
+) {
+    loop {
+        let j = job_now(port, job_id, deadline).await;
+        if cond(&j) {
+            return;
+        }
+        assert!(
+            !matches!(
+                j.state(),
+                JobState::Succeeded | JobState::Failed | JobState::Cancelled
+            ),
+            "the job ended before {what}: {j:?}"
+        );
+        assert!(Instant::now() < deadline, "never reached {what}: {j:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Every service crashes once mid-job (SIGKILL of its process, no person restarting
+/// anything): the restart policy brings each back and the job still ends SUCCEEDED with
+/// every episode exactly once, trained on the learner that crashed during training.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compose_cluster_heals_from_a_crash_of_every_service() {
+    if !docker_runs() {
+        eprintln!("SKIPPED: no Docker engine answers `docker info`; the compose test needs one");
+        return;
+    }
+    let image = std::env::var("RCI_IMAGE").unwrap_or_else(|_| "rci:local".into());
+    let inspect = Command::new("docker")
+        .args(["image", "inspect", &image])
+        .output()
+        .unwrap();
+    assert!(
+        inspect.status.success(),
+        "image {image} is missing: build it with `bash deploy/build-image.sh`"
+    );
+    let project = Project {
+        name: format!("rcicrash{}", std::process::id()),
+        port: free_port(),
+    };
+    let up = compose(&project.name, project.port, &["up", "-d"]);
+    assert!(
+        up.status.success(),
+        "compose up: {}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let mut c = connect(project.port, deadline).await;
+    let spec = reach_spec(3072, 33, 0);
+    let job = c
+        .submit_job(v1::SubmitJobRequest {
+            generate: Some(spec.clone()),
+            cost_method: "sparse".into(),
+            shard_episodes: 64,
+            train: Some(v1::TrainSpec {
+                budget_percentile: 30.0,
+                preset: "quick".into(),
+                updates: 2000,
+                eval_episodes: 10,
+                seed: 1,
+            }),
+            ..Default::default()
+        })
+        .await
+        .expect("submit")
+        .into_inner();
+    let id = job.job_id.clone();
+    let ctr = |s: &str| format!("{}_{s}_1", project.name);
+    let port = project.port;
+
+    wait_until(port, &id, deadline, "a first shard", |j| j.shards_done >= 1).await;
+    crash(&ctr("actor-1"), "rci-actor");
+    wait_until(port, &id, deadline, "8 shards", |j| j.shards_done >= 8).await;
+    crash(&ctr("redistributor"), "rci-redistributor");
+    wait_until(port, &id, deadline, "16 shards", |j| j.shards_done >= 16).await;
+    crash(&ctr("coordinator"), "rci-coordinator");
+    wait_until(port, &id, deadline, "24 shards", |j| j.shards_done >= 24).await;
+    crash(&ctr("actor-2"), "rci-actor");
+    wait_until(port, &id, deadline, "the train stage", |j| {
+        j.stage == "train"
+    })
+    .await;
+    // let the learner checkpoint at least once before it dies
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    crash(&ctr("learner"), "rci-learner");
+
+    let done = loop {
+        let j = job_now(port, &id, deadline).await;
+        if matches!(
+            j.state(),
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        ) {
+            break j;
+        }
+        assert!(Instant::now() < deadline, "the job never ended: {j:?}");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
+    assert_eq!(done.episodes_done, 3072);
+    assert!(done.train.is_some(), "no training result: {done:?}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let local = dir.path().join("dataset.parquet");
+    let cp = Command::new("docker")
+        .args([
+            "cp",
+            &format!("{}:{}", ctr("coordinator"), done.output_path),
+            local.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        cp.status.success(),
+        "docker cp: {}",
+        String::from_utf8_lossy(&cp.stderr)
+    );
+    let (got, _) = rci_data::read_dataset(&local).unwrap();
+    let ids: Vec<u64> = got.episodes.iter().map(|e| e.episode_id).collect();
+    assert_eq!(
+        ids,
+        (0..3072).collect::<Vec<_>>(),
+        "every episode exactly once"
+    );
+    let cfg = rci_service::spec::generate_config(&spec, "generate").unwrap();
+    assert!(
+        got == rci_rollout::generate(&cfg, &|_| {}).unwrap(),
+        "the dataset differs from the embedded one"
+    );
+
+    // every service restarted by itself, and all are running again
+    for s in [
+        "coordinator",
+        "redistributor",
+        "learner",
+        "actor-1",
+        "actor-2",
+    ] {
+        let out = Command::new("docker")
+            .args([
+                "inspect",
+                "-f",
+                "{{.RestartCount}} {{.State.Running}}",
+                &ctr(s),
+            ])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        let (restarts, running) = text.split_once(' ').unwrap();
+        assert!(
+            restarts.parse::<u32>().unwrap() >= 1 && running == "true",
+            "{s}: restarts/running = {text}"
+        );
+        println!("{s}: restarted {restarts} time(s), running");
+    }
 }

@@ -158,6 +158,7 @@ async fn learner_every(data_dir: std::path::PathBuf, root: std::path::PathBuf) -
         dataset_root: root,
         grace_s: 20.0,
         checkpoint_every: 10,
+        ..Default::default()
     })
     .await
     .expect("learner")

@@ -114,14 +114,7 @@ fn apply(a: &ApplyArgs) -> anyhow::Result<()> {
         "largest |sum c - C(tau)|".to_string(),
         format!("{:.2e}", sm.max_label_error),
     ]);
-    let env: rci_envs::EnvConfig =
-        serde_json::from_value(meta.env_config.clone()).with_context(|| {
-            format!(
-                "{}: the stored env config does not parse",
-                a.dataset.display()
-            )
-        })?;
-    let episode_len = env.max_steps();
+    let episode_len = episode_len(&meta, &batch, &a.dataset)?;
     for q in [10.0, 20.0, 30.0, 40.0, 50.0] {
         let b = rci_costs::budget(
             &batch,
@@ -312,4 +305,25 @@ fn trajectory_chart(
         &x,
         &series,
     )
+}
+
+/// The episode length the budget rule scales by: the simulator's time limit, or for
+/// trajectories from outside (`env` = `user`: imported or labeled over gRPC) the longest
+/// raw episode, the best stand-in for a time limit nobody recorded.
+fn episode_len(
+    meta: &rci_data::DatasetMeta,
+    batch: &rci_core::TrajectoryBatch,
+    path: &std::path::Path,
+) -> anyhow::Result<usize> {
+    if meta.env == "user" {
+        return Ok(batch
+            .episodes
+            .iter()
+            .map(|e| e.raw_len as usize)
+            .max()
+            .unwrap_or(1));
+    }
+    let env: rci_envs::EnvConfig = serde_json::from_value(meta.env_config.clone())
+        .with_context(|| format!("{}: the stored env config does not parse", path.display()))?;
+    Ok(env.max_steps())
 }

@@ -1,4 +1,4 @@
-//! `rci dataset generate|inspect`.
+//! `rci dataset generate|inspect` (export and import are in `interop`).
 
 use std::path::{Path, PathBuf};
 
@@ -16,6 +16,11 @@ use crate::{progress, table};
 pub enum DatasetCmd {
     /// Roll out behaviour policies, label with stop feedback, write Parquet.
     Generate(GenerateArgs),
+    /// Write a dataset in another project's format: DSRL/OSRL's HDF5 layout, or Minari.
+    Export(crate::cmd::interop::ExportArgs),
+    /// Read a DSRL-layout file (your own trajectories), stop-label each episode at its
+    /// first `costs > 0` step, and write an RCI dataset.
+    Import(crate::cmd::interop::ImportArgs),
     /// Print a dataset's metadata and statistics.
     Inspect {
         /// A dataset written by `rci dataset generate`.
@@ -99,6 +104,8 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
             )?;
             Ok(())
         }
+        DatasetCmd::Export(a) => crate::cmd::interop::export(&a),
+        DatasetCmd::Import(a) => crate::cmd::interop::import(&a),
         DatasetCmd::Inspect { path } => inspect(&path),
     }
 }

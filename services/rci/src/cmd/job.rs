@@ -25,6 +25,9 @@ pub struct JobArgs {
 enum JobCmd {
     /// Submit a generate-and-label job; prints its id (with --watch, follows it to the end).
     Submit(Box<SubmitArgs>),
+    /// Label-my-trajectories: stream a DSRL-layout file's episodes to the coordinator,
+    /// which stop-labels them at their first `costs > 0` step and redistributes the labels.
+    Label(LabelArgs),
     /// A job's state and progress.
     Status { job_id: String },
     /// Follow a job's progress until it finishes.
@@ -36,6 +39,26 @@ enum JobCmd {
         #[arg(long, default_value_t = 20)]
         limit: u32,
     },
+}
+
+#[derive(Debug, Args)]
+struct LabelArgs {
+    /// A DSRL-layout HDF5 file (see `rci dataset import`).
+    input: std::path::PathBuf,
+    /// vanilla | sparse | uniform | hazard | rci
+    #[arg(long, default_value = "rci")]
+    method: String,
+    /// JSON of the cost methods' config (rci_costs::CostConfig).
+    #[arg(long)]
+    cost_config: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Stop-label noise k (t* moves by up to k steps).
+    #[arg(long, default_value_t = 0)]
+    label_noise: u32,
+    /// Also write the costed trajectories the coordinator streams back as a local dataset.
+    #[arg(long)]
+    out: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -142,6 +165,7 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                 watch(&mut c, job.job_id).await?;
             }
         }
+        JobCmd::Label(l) => label(&mut c, l).await?,
         JobCmd::Status { job_id } => {
             let j = c
                 .get_job(v1::GetJobRequest { job_id })
@@ -244,6 +268,73 @@ fn print_job(j: &v1::Job) {
         line += &format!(" error={:?}", j.error);
     }
     println!("{line}");
+}
+
+/// Stream a DSRL file through LabelTrajectories; print the summary, keep the costed batch
+/// with `--out`.
+async fn label(c: &mut CoordinatorClient<Channel>, l: LabelArgs) -> anyhow::Result<()> {
+    use v1::label_response::Msg;
+    let file = rci_interop::dsrl::read(&l.input)?;
+    let header = v1::LabelHeader {
+        obs_dim: file.obs_dim as u32,
+        act_dim: file.act_dim as u32,
+        cost_method: l.method.clone(),
+        cost_config_json: l.cost_config.clone().unwrap_or_default(),
+        seed: l.seed,
+        label_noise_k: l.label_noise,
+    };
+    let trajectories: Vec<v1::UserTrajectory> = (0..file.episodes.len())
+        .map(|i| {
+            let raw = &file.episodes[i];
+            v1::UserTrajectory {
+                observations: raw.observations.clone(),
+                next_observations: raw.next_observations.clone(),
+                actions: raw.actions.clone(),
+                rewards: raw.rewards.clone(),
+                first_unsafe: file.first_unsafe(i).map(|t| t as u32),
+                terminated: raw.terminated.last().copied().unwrap_or(false),
+            }
+        })
+        .collect();
+    let sent = trajectories.len();
+    let messages = rci_proto::stream_end::label_messages(header, trajectories);
+    let mut stream = c
+        .label_trajectories(tokio_stream::iter(messages))
+        .await
+        .map_err(status_error)?
+        .into_inner();
+    let mut chunks = Vec::new();
+    let mut summary = None;
+    while let Some(m) = stream.message().await.map_err(status_error)? {
+        match m.msg {
+            Some(Msg::Chunk(ch)) => chunks.push(ch),
+            Some(Msg::Summary(s)) => summary = Some(s),
+            None => {}
+        }
+    }
+    let s = summary.context("the coordinator ended the stream without a summary")?;
+    println!(
+        "job {}: {} of {sent} episodes labeled ({} steps kept, {} costs); the coordinator wrote {}",
+        s.job_id, s.episodes, s.steps, l.method, s.output_path
+    );
+    if let Some(out) = &l.out {
+        let batch = rci_proto::chunk::chunks_to_batch(chunks)?;
+        let mut meta = rci_data::DatasetMeta::new(
+            "user",
+            serde_json::json!({ "obs_dim": batch.obs_dim, "act_dim": batch.act_dim }),
+            rci_core::StopLabeler::new(l.label_noise),
+            l.seed,
+            &batch,
+        );
+        meta.extra
+            .insert("cost_method".into(), l.method.clone().into());
+        meta.extra.insert("job_id".into(), s.job_id.clone().into());
+        meta.extra
+            .insert("source".into(), "label_trajectories".into());
+        rci_data::write_dataset(out, &batch, &meta)?;
+        println!("costed trajectories written to {}", out.display());
+    }
+    Ok(())
 }
 
 fn status_error(s: tonic::Status) -> anyhow::Error {

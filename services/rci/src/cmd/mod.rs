@@ -5,6 +5,7 @@ pub mod costs;
 pub mod dataset;
 pub mod env;
 pub mod health;
+pub mod interop;
 pub mod job;
 pub mod learn;
 pub mod policy;

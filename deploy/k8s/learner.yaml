@@ -1,0 +1,74 @@
+# The learner: BCQ-Lagrangian on a job's dataset, read from the shared datasets volume.
+# Recreate, not RollingUpdate: its checkpoint volume is ReadWriteOnce. The learner uses
+# CUDA where libtorch_cuda is present, but deploy/build-image.sh copies only the CPU
+# libraries: a GPU learner needs an image with them and `nvidia.com/gpu: 1` in its limits.
+apiVersion: v1
+kind: Service
+metadata:
+  name: learner
+spec:
+  selector:
+    app.kubernetes.io/name: rci-learner
+  ports:
+    - name: grpc
+      port: 50054
+      targetPort: grpc
+      appProtocol: grpc
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: learner
+spec:
+  replicas: 1
+  strategy:
+    type: Recreate
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: rci-learner
+  template:
+    metadata:
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
+      labels:
+        app.kubernetes.io/name: rci-learner
+    spec:
+      # SIGTERM makes a training save its checkpoint before the pod goes
+      terminationGracePeriodSeconds: 60
+      containers:
+        - name: learner
+          image: rci
+          command: ["/usr/local/bin/rci-learner"]
+          env:
+            - {name: RCI_LOG, value: info}
+            - {name: RCI_METRICS_LISTEN, value: "0.0.0.0:9464"}
+            - {name: RCI_LISTEN, value: "0.0.0.0:50054"}
+            - {name: RCI_DATA_DIR, value: /learner}
+            # datasets the learner may read: the coordinator's job outputs
+            - {name: RCI_DATASET_ROOT, value: /data/jobs}
+          ports:
+            - {name: grpc, containerPort: 50054}
+            - {name: metrics, containerPort: 9464}
+          readinessProbe:
+            grpc: {port: 50054}
+            periodSeconds: 5
+          livenessProbe:
+            grpc: {port: 50054}
+            periodSeconds: 10
+            failureThreshold: 6
+          resources:
+            requests: {cpu: "2", memory: 4Gi}
+            limits: {cpu: "8", memory: 32Gi}
+          volumeMounts:
+            - {name: learner, mountPath: /learner}
+            - {name: datasets, mountPath: /data/jobs, readOnly: true}
+      volumes:
+        - name: learner
+          persistentVolumeClaim:
+            claimName: rci-learner
+        - name: datasets
+          persistentVolumeClaim:
+            claimName: rci-datasets
+            readOnly: true

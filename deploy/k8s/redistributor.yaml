@@ -1,0 +1,64 @@
+# The redistributor: batched LSTM inference over the actors' shards. Bulk data arrives over
+# gRPC here (RCI_BULK_PATH=grpc): pods on different nodes share no /dev/shm.
+apiVersion: v1
+kind: Service
+metadata:
+  name: redistributor
+spec:
+  selector:
+    app.kubernetes.io/name: rci-redistributor
+  ports:
+    - name: grpc
+      port: 50053
+      targetPort: grpc
+      appProtocol: grpc
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: redistributor
+spec:
+  replicas: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: rci-redistributor
+  template:
+    metadata:
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
+      labels:
+        app.kubernetes.io/name: rci-redistributor
+    spec:
+      terminationGracePeriodSeconds: 30
+      containers:
+        - name: redistributor
+          image: rci
+          command: ["/usr/local/bin/rci-redistributor"]
+          env:
+            - {name: RCI_LOG, value: info}
+            - {name: RCI_METRICS_LISTEN, value: "0.0.0.0:9464"}
+            - {name: RCI_LISTEN, value: "0.0.0.0:50053"}
+            - {name: RCI_SPOOL_DIR, value: /spool}
+            - {name: RCI_BULK_PATH, value: grpc}
+          ports:
+            - {name: grpc, containerPort: 50053}
+            - {name: metrics, containerPort: 9464}
+          readinessProbe:
+            grpc: {port: 50053}
+            periodSeconds: 5
+          livenessProbe:
+            grpc: {port: 50053}
+            periodSeconds: 10
+            failureThreshold: 6
+          resources:
+            requests: {cpu: "1", memory: 1Gi}
+            limits: {cpu: "4", memory: 8Gi}
+          volumeMounts:
+            - {name: spool, mountPath: /spool}
+      volumes:
+        # uploads in flight; a restarted redistributor gets the shards again from the actors
+        - name: spool
+          emptyDir:
+            sizeLimit: 10Gi
