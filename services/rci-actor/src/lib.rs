@@ -350,17 +350,23 @@ async fn work_loop(
         }
     };
     tracing::info!(%actor_id, "registered");
+    // The lease being worked on: heartbeats extend it and nothing else, so a lease this
+    // actor gave up on but could not hand back expires (see HeartbeatRequest.working_on).
+    let working_on: std::sync::Arc<std::sync::Mutex<Option<v1::HeldLease>>> = Default::default();
     let hb = {
         let (mut client, id, mut stop) = (registry.clone(), actor_id.clone(), stop.clone());
+        let working_on = working_on.clone();
         tokio::spawn(async move {
             loop {
                 tokio::select! {
                     _ = tokio::time::sleep(heartbeat) => {}
                     _ = stopped(&mut stop) => return,
                 }
+                let held = working_on.lock().unwrap_or_else(|p| p.into_inner()).clone();
                 let r = client
                     .heartbeat(v1::HeartbeatRequest {
                         actor_id: id.clone(),
+                        working_on: held,
                     })
                     .await;
                 if let Err(e) = r {
@@ -401,6 +407,14 @@ async fn work_loop(
             env = lease.generate.as_ref().map(|g| g.env.as_str()).unwrap_or(""),
             seed = lease.generate.as_ref().map_or(0, |g| g.seed),
         );
+        let set_working = |l: Option<&v1::ShardLease>| {
+            *working_on.lock().unwrap_or_else(|p| p.into_inner()) = l.map(|l| v1::HeldLease {
+                job_id: l.job_id.clone(),
+                shard_id: l.shard_id,
+                attempt: l.attempt,
+            });
+        };
+        set_working(Some(&lease));
         let outcome = {
             let work = run_shard(
                 &cfg,
@@ -425,6 +439,8 @@ async fn work_loop(
                 }
             }
         };
+        // done with it, or about to hand it back: no more heartbeats for this lease
+        set_working(None);
         let failure = match outcome {
             Some(Ok(())) => continue,
             Some(Err(e)) => e.to_string(),

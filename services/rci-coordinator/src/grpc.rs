@@ -349,12 +349,16 @@ impl ActorRegistry for Api {
         &self,
         request: Request<v1::HeartbeatRequest>,
     ) -> Result<Response<v1::HeartbeatResponse>, Status> {
-        let id = request.into_inner().actor_id;
-        job_id("actor_id", &id)?;
+        let r = request.into_inner();
+        job_id("actor_id", &r.actor_id)?;
+        let working_on = r
+            .working_on
+            .as_ref()
+            .map(|l| (l.job_id.as_str(), l.shard_id, l.attempt));
         let leases = self
             .state
             .store
-            .heartbeat(&id, now_ms(), self.state.ttl_ms())
+            .heartbeat(&r.actor_id, working_on, now_ms(), self.state.ttl_ms())
             .map_err(store_status)?;
         Ok(Response::new(v1::HeartbeatResponse { leases }))
     }

@@ -479,18 +479,32 @@ impl Store {
         }))
     }
 
-    /// Extend every live lease of `actor_id` to `now_ms + ttl_ms`; returns how many it holds.
-    pub fn heartbeat(&self, actor_id: &str, now_ms: i64, ttl_ms: i64) -> Result<u32> {
+    /// Record that `actor_id` is alive and extend the lease it works on, `working_on`
+    /// (job, shard, attempt), to `now_ms + ttl_ms`; returns how many leases were extended
+    /// (0 or 1). Only the named lease: a lease the actor abandoned without handing it back
+    /// (the coordinator was down) must expire, or it would be held as long as the actor
+    /// lives.
+    pub fn heartbeat(
+        &self,
+        actor_id: &str,
+        working_on: Option<(&str, u32, u32)>,
+        now_ms: i64,
+        ttl_ms: i64,
+    ) -> Result<u32> {
         let conn = self.conn();
         conn.execute(
             "UPDATE actors SET last_seen_ms = ?2 WHERE actor_id = ?1",
             params![actor_id, now_ms],
         )?;
+        let Some((job_id, shard_id, attempt)) = working_on else {
+            return Ok(0);
+        };
         let n = conn.execute(
             "UPDATE shards SET lease_deadline_ms = ?2 \
              WHERE actor_id = ?1 AND state = 'leased' AND lease_deadline_ms > ?3 \
+               AND job_id = ?4 AND shard_id = ?5 AND attempt = ?6 \
                AND job_id IN (SELECT job_id FROM jobs WHERE state IN ('queued', 'running'))",
-            params![actor_id, now_ms + ttl_ms, now_ms],
+            params![actor_id, now_ms + ttl_ms, now_ms, job_id, shard_id, attempt],
         )?;
         Ok(n as u32)
     }

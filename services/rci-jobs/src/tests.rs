@@ -80,8 +80,8 @@ fn expired_lease_is_reissued_and_late_completion_counts_once() {
         "lease still live"
     );
     // heartbeat of another actor does not extend it; its own does
-    assert_eq!(s.heartbeat("b", 60, 100).unwrap(), 0);
-    assert_eq!(s.heartbeat("dead", 60, 100).unwrap(), 1);
+    assert_eq!(s.heartbeat("b", Some(("a", 0, 1)), 60, 100).unwrap(), 0);
+    assert_eq!(s.heartbeat("dead", Some(("a", 0, 1)), 60, 100).unwrap(), 1);
     assert!(s.lease_shard("b", 150, 100).unwrap().is_none());
     let second = s.lease_shard("b", 160, 100).unwrap().unwrap();
     assert_eq!((second.shard_id, second.attempt), (first.shard_id, 2));
@@ -220,7 +220,10 @@ proptest! {
                         held[a as usize].push(l);
                     }
                 }
-                Op::Heartbeat(a) => { s.heartbeat(&a.to_string(), now, 100).unwrap(); }
+                Op::Heartbeat(a) => {
+                    let last = held[a as usize].last().map(|l| ("a", l.shard_id, l.attempt));
+                    s.heartbeat(&a.to_string(), last, now, 100).unwrap();
+                }
                 Op::Complete(a) => {
                     if let Some(l) = held[a as usize].pop() {
                         let n = l.episodes.end - l.episodes.start;
@@ -344,4 +347,26 @@ fn gauges_count_jobs_and_lease_states() {
     assert!(l.after_expiry && l.attempt == 2, "{l:?}");
     let g = s.gauges(220).unwrap();
     assert_eq!(jobs(&g, JobState::Cancelled), 1);
+}
+
+#[test]
+fn a_heartbeat_extends_only_the_lease_being_worked_on() {
+    let s = Store::open_in_memory().unwrap();
+    s.create_job(&job("a", 4), &[0..2, 2..4], 0).unwrap();
+    // the actor leased shard 0, could not hand it back (the coordinator was down), and
+    // went on to shard 1: its heartbeats name shard 1 only
+    let abandoned = s.lease_shard("x", 0, 100).unwrap().unwrap();
+    let current = s.lease_shard("x", 10, 100).unwrap().unwrap();
+    for t in [50, 90, 130, 170] {
+        assert_eq!(
+            s.heartbeat("x", Some(("a", current.shard_id, current.attempt)), t, 100)
+                .unwrap(),
+            1
+        );
+    }
+    let again = s.lease_shard("y", 180, 100).unwrap().unwrap();
+    assert_eq!((again.shard_id, again.attempt), (abandoned.shard_id, 2));
+    assert!(again.after_expiry);
+    // an idle actor's heartbeat extends nothing
+    assert_eq!(s.heartbeat("x", None, 190, 100).unwrap(), 0);
 }

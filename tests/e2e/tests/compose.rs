@@ -297,6 +297,31 @@ async fn job_now(port: u16, job_id: &str, deadline: Instant) -> v1::Job {
     }
 }
 
+/// The last log lines of every service of the crash test's project, for a failure message.
+fn recent_logs() -> String {
+    let project = format!("rcicrash{}", std::process::id());
+    let mut out = String::new();
+    for s in [
+        "coordinator",
+        "redistributor",
+        "learner",
+        "actor-1",
+        "actor-2",
+    ] {
+        if let Ok(o) = Command::new("docker")
+            .args(["logs", "--tail", "30", &format!("{project}_{s}_1")])
+            .output()
+        {
+            out.push_str(&format!(
+                "--- {s}\n{}{}",
+                String::from_utf8_lossy(&o.stdout),
+                String::from_utf8_lossy(&o.stderr)
+            ));
+        }
+    }
+    out
+}
+
 /// Wait until `cond` holds for the job (or it is terminal, which fails the test).
 async fn wait_until(
     port: u16,
@@ -315,9 +340,14 @@ async fn wait_until(
                 j.state(),
                 JobState::Succeeded | JobState::Failed | JobState::Cancelled
             ),
-            "the job ended before {what}: {j:?}"
+            "the job ended before {what}: {j:?}\n{}",
+            recent_logs()
         );
-        assert!(Instant::now() < deadline, "never reached {what}: {j:?}");
+        assert!(
+            Instant::now() < deadline,
+            "never reached {what}: {j:?}\n{}",
+            recent_logs()
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -350,7 +380,7 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         "compose up: {}",
         String::from_utf8_lossy(&up.stderr)
     );
-    let deadline = Instant::now() + Duration::from_secs(600);
+    let deadline = Instant::now() + Duration::from_secs(240);
     let mut c = connect(project.port, deadline).await;
     let spec = reach_spec(3072, 33, 0);
     let job = c
