@@ -68,8 +68,6 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
-    #[error("metrics endpoint {0}: {1}")]
-    MetricsListen(String, std::io::Error),
 }
 
 #[derive(Debug)]
@@ -198,26 +196,9 @@ pub async fn serve(
     let _reporter = meter.spawn_reporter(METER_EVERY);
     let metrics = rci_service::Metrics::new("actor");
     metrics.meter(&meter)?;
-    // where /dev/shm exists at all (it is what the shm bulk path and iceoryx2 fill)
-    if rci_shm::shm_usage().is_some() {
-        let shm = metrics.gauges(
-            "shm_bytes",
-            "The /dev/shm filesystem: total and free bytes",
-            &["kind"],
-        )?;
-        metrics.on_scrape(move || {
-            if let Some((total, free)) = rci_shm::shm_usage() {
-                shm.with_label_values(&["total"]).set(total as i64);
-                shm.with_label_values(&["free"]).set(free as i64);
-            }
-        });
-    }
+    rci_service::metrics::watch_dev_shm(&metrics)?;
     let _metrics_endpoint =
-        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics)
-            .await
-            .map_err(|e| {
-                ServeError::MetricsListen(cfg.metrics_listen.clone().unwrap_or_default(), e)
-            })?;
+        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics).await?;
     // The work loop runs inside this future (not spawned), so dropping `serve` stops it too:
     // a crashed actor leaves its lease to expire, as a killed process would.
     let worker = {

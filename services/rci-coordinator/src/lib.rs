@@ -71,8 +71,6 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
-    #[error("metrics endpoint {0}: {1}")]
-    MetricsListen(String, std::io::Error),
 }
 
 /// The coordinator's own metrics (the job store's gauges are read at scrape time).
@@ -269,9 +267,8 @@ pub async fn serve(
         metrics: coordinator_metrics,
     });
     CoordinatorMetrics::watch_store(&metrics, Arc::downgrade(&state))?;
-    let _metrics_endpoint = rci_service::metrics::maybe_serve(metrics_listen.as_deref(), &metrics)
-        .await
-        .map_err(|e| ServeError::MetricsListen(metrics_listen.clone().unwrap_or_default(), e))?;
+    let _metrics_endpoint =
+        rci_service::metrics::maybe_serve(metrics_listen.as_deref(), &metrics).await?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let driver = tokio::spawn(driver::run(state.clone(), stop_rx));
 

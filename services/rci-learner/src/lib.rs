@@ -47,8 +47,6 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
-    #[error("metrics endpoint {0}: {1}")]
-    MetricsListen(String, std::io::Error),
 }
 
 /// `InvalidArgument` -> `invalid_argument`: gRPC code names as Prometheus label values.
@@ -237,11 +235,7 @@ pub async fn serve(
     let metrics = rci_service::Metrics::new("learner");
     let learner_metrics = LearnerMetrics::register(&metrics)?;
     let _metrics_endpoint =
-        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics)
-            .await
-            .map_err(|e| {
-                ServeError::MetricsListen(cfg.metrics_listen.clone().unwrap_or_default(), e)
-            })?;
+        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics).await?;
     let svc = LearnerServer::new(Service {
         cfg: Arc::new(cfg),
         stopping,

@@ -37,8 +37,6 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
-    #[error("metrics endpoint {0}: {1}")]
-    MetricsListen(String, std::io::Error),
 }
 
 /// Serve on `listener` until `shutdown` completes; then in-flight requests get
@@ -83,26 +81,9 @@ pub async fn serve(
         "Inference time of one flushed batch",
         prometheus::exponential_buckets(0.001, 4.0, 8).expect("valid buckets"),
     )?;
-    // where /dev/shm exists at all (it is what the shm bulk path and iceoryx2 fill)
-    if rci_shm::shm_usage().is_some() {
-        let shm = metrics.gauges(
-            "shm_bytes",
-            "The /dev/shm filesystem: total and free bytes",
-            &["kind"],
-        )?;
-        metrics.on_scrape(move || {
-            if let Some((total, free)) = rci_shm::shm_usage() {
-                shm.with_label_values(&["total"]).set(total as i64);
-                shm.with_label_values(&["free"]).set(free as i64);
-            }
-        });
-    }
+    rci_service::metrics::watch_dev_shm(&metrics)?;
     let _metrics_endpoint =
-        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics)
-            .await
-            .map_err(|e| {
-                ServeError::MetricsListen(cfg.metrics_listen.clone().unwrap_or_default(), e)
-            })?;
+        rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics).await?;
     let (reporter, health, reflection) = rci_service::health_and_reflection();
     let svc = RedistributorServer::new(Service {
         meter,

@@ -32,12 +32,21 @@ impl std::fmt::Debug for Metrics {
     }
 }
 
-/// A metric definition the registry refused (a duplicate name, a bad label).
+/// What can go wrong setting metrics up.
 #[derive(Debug, thiserror::Error)]
-#[error("metric {name}: {source}")]
-pub struct MetricError {
-    name: String,
-    source: prometheus::Error,
+pub enum MetricError {
+    /// A definition the registry refused (a duplicate name, a bad label).
+    #[error("metric {name}: {source}")]
+    Define {
+        name: String,
+        source: prometheus::Error,
+    },
+    /// The `/metrics` address could not be bound.
+    #[error("metrics endpoint {addr}: {source}")]
+    Listen {
+        addr: String,
+        source: std::io::Error,
+    },
 }
 
 impl Metrics {
@@ -181,7 +190,7 @@ impl Metrics {
 }
 
 fn err(name: &str, source: prometheus::Error) -> MetricError {
-    MetricError {
+    MetricError::Define {
         name: name.into(),
         source,
     }
@@ -254,12 +263,41 @@ impl Drop for Endpoint {
 pub async fn maybe_serve(
     addr: Option<&str>,
     metrics: &Arc<Metrics>,
-) -> std::io::Result<Option<Endpoint>> {
+) -> Result<Option<Endpoint>, MetricError> {
     let Some(addr) = addr.filter(|a| !a.is_empty()) else {
         return Ok(None);
     };
-    let l = TcpListener::bind(addr).await?;
+    let l = TcpListener::bind(addr)
+        .await
+        .map_err(|source| MetricError::Listen {
+            addr: addr.into(),
+            source,
+        })?;
     Ok(Some(spawn_endpoint(l, metrics.clone())))
+}
+
+/// `rci_shm_bytes{kind="total"|"free"}`: the filesystem behind `/dev/shm`, which iceoryx2's
+/// segments (and a stalled queue) fill. Registered only where `/dev/shm` exists.
+pub fn watch_dev_shm(metrics: &Metrics) -> Result<(), MetricError> {
+    fn usage() -> Option<(u64, u64)> {
+        let st = rustix::fs::statvfs("/dev/shm").ok()?;
+        Some((st.f_blocks * st.f_frsize, st.f_bavail * st.f_frsize))
+    }
+    if usage().is_none() {
+        return Ok(());
+    }
+    let g = metrics.gauges(
+        "shm_bytes",
+        "The /dev/shm filesystem: total and free bytes",
+        &["kind"],
+    )?;
+    metrics.on_scrape(move || {
+        if let Some((total, free)) = usage() {
+            g.with_label_values(&["total"]).set(total as i64);
+            g.with_label_values(&["free"]).set(free as i64);
+        }
+    });
+    Ok(())
 }
 
 #[cfg(test)]

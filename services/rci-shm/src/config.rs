@@ -78,13 +78,6 @@ impl ChannelConfig {
     }
 }
 
-/// Size and free bytes of the filesystem holding `/dev/shm` (what iceoryx2's segments and
-/// a full-queue stall both eat into), or `None` where it cannot be read.
-pub fn shm_usage() -> Option<(u64, u64)> {
-    let st = rustix::fs::statvfs("/dev/shm").ok()?;
-    Some((st.f_blocks * st.f_frsize, st.f_bavail * st.f_frsize))
-}
-
 /// Whether shared memory can be used here: `/dev/shm` must exist and be writable (it is
 /// missing or read-only in some containers). Returns why not.
 ///

@@ -22,7 +22,7 @@ mod publisher;
 mod subscriber;
 
 pub use cleanup::{CleanupReport, DeadNode, cleanup_dead_nodes};
-pub use config::{ChannelConfig, shm_available, shm_usage};
+pub use config::{ChannelConfig, shm_available};
 pub use header::ShmHeader;
 pub use publisher::BulkPublisher;
 pub use subscriber::{BulkSubscriber, Received};
