@@ -21,8 +21,21 @@ pub(crate) fn temp_sibling(target: &Path) -> PathBuf {
     target.with_file_name(format!(".{name}.tmp-{}-{nanos}", std::process::id()))
 }
 
-/// Refuse an existing target, and make sure its directory exists.
-pub(crate) fn prepare(target: &Path) -> Result<(), InteropError> {
+/// Refuse an empty or invalid batch and an existing target, and make sure the target's
+/// directory exists: everything an export checks before it writes a byte.
+pub(crate) fn prepare(
+    batch: &rci_core::TrajectoryBatch,
+    target: &Path,
+) -> Result<(), InteropError> {
+    if batch.is_empty() {
+        return Err(InteropError::Empty {
+            path: target.to_path_buf(),
+        });
+    }
+    batch.validate().map_err(|e| InteropError::Invalid {
+        path: target.to_path_buf(),
+        reason: e.to_string(),
+    })?;
     if target.exists() {
         return Err(InteropError::Exists {
             path: target.to_path_buf(),

@@ -60,16 +60,7 @@ pub fn export(
     provenance: &str,
     path: &Path,
 ) -> Result<ExportReport, InteropError> {
-    if batch.is_empty() {
-        return Err(InteropError::Empty {
-            path: path.to_path_buf(),
-        });
-    }
-    batch.validate().map_err(|e| InteropError::Invalid {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    atomic::prepare(path)?;
+    atomic::prepare(batch, path)?;
     let n = batch.len() as u64;
     let (od, ad) = (batch.obs_dim as u64, batch.act_dim as u64);
     let mut timeouts = vec![false; batch.len()];
@@ -242,6 +233,18 @@ fn check_rows(path: &Path, key: &'static str, got: usize, want: usize) -> Result
     Ok(())
 }
 
+/// The dataset `key` at the file's root, or an error naming the missing key.
+fn dataset(
+    file: &File,
+    path: &Path,
+    key: &'static str,
+) -> Result<hdf5_pure::Dataset, InteropError> {
+    file.dataset(key).map_err(|_| InteropError::MissingKey {
+        path: path.to_path_buf(),
+        key,
+    })
+}
+
 /// A float dataset as f32, its rows and its row width. `want` = (rows, width) when they
 /// are fixed by another key; a width-1 key may be `(N,)` or `(N, 1)`.
 fn read_floats(
@@ -250,10 +253,7 @@ fn read_floats(
     key: &'static str,
     want: Option<(usize, usize)>,
 ) -> Result<(Vec<f32>, usize, usize), InteropError> {
-    let ds = file.dataset(key).map_err(|_| InteropError::MissingKey {
-        path: path.to_path_buf(),
-        key,
-    })?;
+    let ds = dataset(file, path, key)?;
     let bad = |problem: String| InteropError::BadKey {
         path: path.to_path_buf(),
         key,
@@ -307,10 +307,7 @@ fn read_flags(
     key: &'static str,
     n: usize,
 ) -> Result<Vec<bool>, InteropError> {
-    let ds = file.dataset(key).map_err(|_| InteropError::MissingKey {
-        path: path.to_path_buf(),
-        key,
-    })?;
+    let ds = dataset(file, path, key)?;
     let shape = ds.shape().map_err(|e| InteropError::hdf5(path, e))?;
     let rows_ok = matches!(shape.as_slice(), [r] if *r as usize == n)
         || matches!(shape.as_slice(), [r, 1] if *r as usize == n);

@@ -104,16 +104,7 @@ pub fn export(
         path: dir.to_path_buf(),
         reason,
     })?;
-    if batch.is_empty() {
-        return Err(InteropError::Empty {
-            path: dir.to_path_buf(),
-        });
-    }
-    batch.validate().map_err(|e| InteropError::Invalid {
-        path: dir.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    atomic::prepare(dir)?;
+    atomic::prepare(batch, dir)?;
     let tmp = atomic::temp_sibling(dir);
     match write_tree(batch, opts, &tmp) {
         Ok(report) => {
