@@ -58,6 +58,35 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// A compose project `<prefix><pid>` brought up from the `rci:local` image (torn down when
+/// dropped); `None`, saying so, where no Docker engine runs.
+fn up(prefix: &str) -> Option<Project> {
+    if !docker_runs() {
+        eprintln!("SKIPPED: no Docker engine answers `docker info`; the compose test needs one");
+        return None;
+    }
+    let image = std::env::var("RCI_IMAGE").unwrap_or_else(|_| "rci:local".into());
+    let inspect = Command::new("docker")
+        .args(["image", "inspect", &image])
+        .output()
+        .unwrap();
+    assert!(
+        inspect.status.success(),
+        "image {image} is missing: build it with `bash deploy/build-image.sh` (make test does)"
+    );
+    let project = Project {
+        name: format!("{prefix}{}", std::process::id()),
+        port: free_port(),
+    };
+    let up = compose(&project.name, project.port, &["up", "-d"]);
+    assert!(
+        up.status.success(),
+        "compose up: {}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    Some(project)
+}
+
 async fn connect(port: u16, deadline: Instant) -> CoordinatorClient<Channel> {
     let uri = format!("http://127.0.0.1:{port}");
     loop {
@@ -80,29 +109,9 @@ async fn connect(port: u16, deadline: Instant) -> CoordinatorClient<Channel> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
-    if !docker_runs() {
-        eprintln!("SKIPPED: no Docker engine answers `docker info`; the compose test needs one");
+    let Some(project) = up("rcie2e") else {
         return;
-    }
-    let image = std::env::var("RCI_IMAGE").unwrap_or_else(|_| "rci:local".into());
-    let inspect = Command::new("docker")
-        .args(["image", "inspect", &image])
-        .output()
-        .unwrap();
-    assert!(
-        inspect.status.success(),
-        "image {image} is missing: build it with `bash deploy/build-image.sh` (make test does)"
-    );
-    let project = Project {
-        name: format!("rcie2e{}", std::process::id()),
-        port: free_port(),
     };
-    let up = compose(&project.name, project.port, &["up", "-d"]);
-    assert!(
-        up.status.success(),
-        "compose up: {}",
-        String::from_utf8_lossy(&up.stderr)
-    );
     let deadline = Instant::now() + Duration::from_secs(120);
     let mut c = connect(project.port, deadline).await;
 
@@ -357,29 +366,9 @@ async fn wait_until(
 /// every episode exactly once, trained on the learner that crashed during training.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn compose_cluster_heals_from_a_crash_of_every_service() {
-    if !docker_runs() {
-        eprintln!("SKIPPED: no Docker engine answers `docker info`; the compose test needs one");
+    let Some(project) = up("rcicrash") else {
         return;
-    }
-    let image = std::env::var("RCI_IMAGE").unwrap_or_else(|_| "rci:local".into());
-    let inspect = Command::new("docker")
-        .args(["image", "inspect", &image])
-        .output()
-        .unwrap();
-    assert!(
-        inspect.status.success(),
-        "image {image} is missing: build it with `bash deploy/build-image.sh`"
-    );
-    let project = Project {
-        name: format!("rcicrash{}", std::process::id()),
-        port: free_port(),
     };
-    let up = compose(&project.name, project.port, &["up", "-d"]);
-    assert!(
-        up.status.success(),
-        "compose up: {}",
-        String::from_utf8_lossy(&up.stderr)
-    );
     let deadline = Instant::now() + Duration::from_secs(240);
     let mut c = connect(project.port, deadline).await;
     let spec = reach_spec(3072, 33, 0);
