@@ -115,3 +115,65 @@ pub fn bench_updates(
         achieved_gflops: ups * flops / 1e9,
     }
 }
+
+/// Stacked throughput: `k` runs of `cfg` (seeds `0..k`, one random dataset) trained as one
+/// [`crate::StackedBcql`], in run·updates/s (K times the stacked updates per second), after 2
+/// warm-up updates. Compare with [`bench_updates`]' updates/s of one run alone.
+pub fn bench_stacked(
+    cfg: &BcqlConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    k: usize,
+    updates: usize,
+) -> f64 {
+    let device = rci_nn::default_device();
+    let data = Dataset::random(20_000, obs_dim, act_dim, cfg.seed, device);
+    let runs = (0..k as u64)
+        .map(|seed| {
+            let c = BcqlConfig {
+                seed,
+                implementation: Implementation::Fused,
+                ..cfg.clone()
+            };
+            Bcql::new(c, obs_dim, act_dim, 10.0, device).expect("valid config")
+        })
+        .collect();
+    let mut st =
+        crate::StackedBcql::new(runs, &[&data], &vec![0; k]).expect("runs of one config stack");
+    for _ in 0..2 {
+        let _ = st.update();
+    }
+    let start = std::time::Instant::now();
+    let mut last = None;
+    for _ in 0..updates {
+        last = Some(st.update());
+    }
+    if let Some(s) = last {
+        let _ = s.loss_actor.sum(tch::Kind::Float).double_value(&[]);
+    }
+    (k * updates) as f64 / start.elapsed().as_secs_f64()
+}
+
+/// `runs` runs of `cfg` side by side on their own threads, one libtorch thread each (how the
+/// pipeline trained runs before stacking): the sum of their updates/s.
+pub fn bench_side_by_side(
+    cfg: &BcqlConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    runs: usize,
+    updates: usize,
+) -> f64 {
+    let threads = tch::get_num_threads();
+    tch::set_num_threads(1);
+    let total = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..runs)
+            .map(|_| s.spawn(|| bench_updates(cfg, obs_dim, act_dim, updates)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a bench thread").updates_per_s)
+            .sum()
+    });
+    tch::set_num_threads(threads);
+    total
+}

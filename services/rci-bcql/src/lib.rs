@@ -35,6 +35,11 @@
 //!   pass as one `baddbmm` per layer; one backward for both critic losses. With the same
 //!   latents (see [`Noise`]) both compute the same numbers (a test checks ~1e-5).
 //!
+//! # Stacked runs ([`StackedBcql`])
+//! K runs (seeds, budgets, multipliers, cost columns) as one model with stacked weights, the
+//! Fused update on all of them at once, each run's RNG, lambda and Adam state its own; the
+//! runs come back as K [`Bcql`]s equal to the same runs trained alone (see [`stacked`]).
+//!
 //! # Randomness and checkpoints
 //! All randomness (initialisation, minibatch indices, VAE and decoder latents, the agent's
 //! latents) comes from ChaCha8 streams of `cfg.seed`, drawn on the host, so the exact RNG
@@ -55,13 +60,15 @@ pub mod checkpoint;
 pub mod config;
 pub mod learner;
 pub mod nets;
+pub mod stacked;
 
 use serde::Serialize;
 
 pub use agent::BcqlAgent;
-pub use bench::{BenchResult, bench_updates, flops_per_update};
+pub use bench::{BenchResult, bench_side_by_side, bench_stacked, bench_updates, flops_per_update};
 pub use config::{BcqlConfig, CostMask, EvalLatent, Implementation, Multiplier, q_threshold};
 pub use learner::{Bcql, Dataset, Minibatch, Noise, StepStats};
+pub use stacked::{StackedBcql, StackedStats};
 
 use rci_core::TrajectoryBatch;
 
@@ -75,6 +82,8 @@ pub enum BcqlError {
     Checkpoint(String),
     #[error("training diverged at update {update}: a loss is not finite")]
     Diverged { update: u64 },
+    #[error("stacked run {run} diverged at update {update}: a loss is not finite")]
+    StackedDiverged { run: usize, update: u64 },
     #[error(transparent)]
     Torch(#[from] tch::TchError),
     #[error(transparent)]

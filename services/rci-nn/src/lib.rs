@@ -7,7 +7,33 @@ use tch::{Device, Kind, Tensor};
 /// The device models run on: the first CUDA device if libtorch sees one, else the CPU.
 pub fn default_device() -> Device {
     load_cuda_backend();
+    keep_freed_tensor_memory();
     Device::cuda_if_available()
+}
+
+/// Keep freed CPU tensor memory in the process instead of handing it back to the kernel.
+///
+/// libtorch's CPU allocator is plain `malloc`, and glibc serves blocks above its mmap
+/// threshold (at most 32 MiB) with `mmap` and unmaps them on free, so every update that
+/// allocates a large activation (a stacked model's target pass: `[K*E, N*B, hidden]`, 390 MB
+/// at K = 75) faults in and zeroes fresh pages again: `perf` showed page faults and
+/// `clear_page` at 20% of a stacked update. With mmap off and the trim threshold at its maximum the
+/// heap keeps those pages (2 GiB: the largest value mallopt takes); measured with `rci bench --stacked-only` on 2 cores: one default
+/// run alone 23 -> 34 updates/s, a stack of 75 runs 23 -> 58 run·updates/s. The cost is a
+/// resident set that stays at its peak, which is what a training process wants. Glibc only;
+/// once per process.
+pub fn keep_freed_tensor_memory() {
+    static DONE: std::sync::Once = std::sync::Once::new();
+    DONE.call_once(|| {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        #[allow(unsafe_code)]
+        // SAFETY: mallopt only changes glibc's allocation policy; it is thread-safe and
+        // takes plain integers.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_MAX, 0);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
+        }
+    });
 }
 
 /// Load libtorch_cuda once so libtorch registers its CUDA backend.

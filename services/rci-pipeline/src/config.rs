@@ -89,6 +89,15 @@ pub struct PipelineConfig {
     /// BCQ-L runs trained at once, each on one libtorch thread (CPU only; on CUDA runs are
     /// sequential). Results do not depend on it: every run owns its seeds.
     pub parallel_runs: usize,
+    /// BCQ-L runs trained together as one stacked model ([`rci_bcql::StackedBcql`]; 1: each
+    /// alone, `parallel_runs` at a time). Results do not depend on it beyond float rounding.
+    /// Absent in older configs: 1.
+    #[serde(default = "one")]
+    pub stack_runs: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl PipelineConfig {
@@ -137,6 +146,7 @@ impl PipelineConfig {
             curve_every: 500,
             curve_episodes: 30,
             parallel_runs: 2,
+            stack_runs: crate::DEFAULT_STACK_RUNS,
         }
     }
 
@@ -208,6 +218,9 @@ impl PipelineConfig {
         }
         if self.parallel_runs == 0 {
             return bad("parallel_runs", "must be positive".into());
+        }
+        if self.stack_runs == 0 {
+            return bad("stack_runs", "must be positive".into());
         }
         self.ppo
             .validate()

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use rci_bcql::{Bcql, Dataset, TrainLog};
+use rci_bcql::{Bcql, BcqlAgent, BcqlError, Dataset, StackedBcql, TrainLog};
 use rci_core::TrajectoryBatch;
 use rci_costs::CostMethod;
 use rci_eval::{EvalConfig, EvalResult, evaluate};
@@ -74,9 +74,189 @@ pub(crate) fn run_all(
     work_dir: &Path,
     progress: &dyn Progress,
 ) -> Result<Vec<SeedRun>, PipelineError> {
+    if cfg.stack_runs > 1 && jobs.len() > 1 {
+        let mut out = Vec::with_capacity(jobs.len());
+        for stack in jobs.chunks(cfg.stack_runs) {
+            out.extend(run_stacked(cfg, batch, costs, stack, work_dir, progress)?);
+        }
+        return Ok(out);
+    }
     parallel(jobs, cfg.parallel_runs, |job| {
         run_one(cfg, batch, costs[job.costs_index], job, work_dir, progress)
     })
+}
+
+/// [`run_one`] for several jobs trained as one [`StackedBcql`]: the same curve points (each
+/// run's evaluations `parallel_runs` at a time), final evaluation and checkpoint per run.
+fn run_stacked(
+    cfg: &PipelineConfig,
+    batch: &TrajectoryBatch,
+    costs: &[&[f32]],
+    jobs: &[Job],
+    work_dir: &Path,
+    progress: &dyn Progress,
+) -> Result<Vec<SeedRun>, PipelineError> {
+    let span = tracing::info_span!("bcql stack", runs = jobs.len());
+    let _g = span.enter();
+    let fail = |k: usize, source| PipelineError::Bcql {
+        method: jobs[k].method,
+        seed: jobs[k].seed,
+        source,
+    };
+    let device = rci_nn::default_device();
+    let cfgs: Vec<_> = jobs
+        .iter()
+        .map(|j| crate::learner_config(&cfg.bcql, &cfg.env, j.method, j.seed))
+        .collect();
+    // One table per distinct cost column.
+    let mut columns: Vec<usize> = Vec::new();
+    let which: Vec<usize> = jobs
+        .iter()
+        .map(|j| match columns.iter().position(|&c| c == j.costs_index) {
+            Some(p) => p,
+            None => {
+                columns.push(j.costs_index);
+                columns.len() - 1
+            }
+        })
+        .collect();
+    let mut data = Vec::with_capacity(columns.len());
+    for &c in &columns {
+        let k = jobs
+            .iter()
+            .position(|j| j.costs_index == c)
+            .expect("a job has it");
+        let mut with_costs = batch.clone();
+        with_costs.costs.copy_from_slice(costs[c]);
+        data.push(Dataset::new(&with_costs, &cfgs[k], device).map_err(|e| fail(k, e))?);
+    }
+    let learners = jobs
+        .iter()
+        .zip(&cfgs)
+        .enumerate()
+        .map(|(k, (j, c))| {
+            Bcql::new(c.clone(), batch.obs_dim, batch.act_dim, j.budget, device)
+                .map_err(|e| fail(k, e))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let refs: Vec<&Dataset> = data.iter().collect();
+    let mut stack = StackedBcql::new(learners, &refs, &which).map_err(|e| fail(0, e))?;
+    let total = cfgs[0].updates as u64;
+    let names: Vec<String> = jobs
+        .iter()
+        .map(|j| format!("{} s{}", j.method, j.seed))
+        .collect();
+    let bar = progress.stage(&format!("bcql stack of {}", jobs.len()), total);
+    let start = std::time::Instant::now();
+    let curve_cfgs: Vec<EvalConfig> = jobs
+        .iter()
+        .map(|j| EvalConfig::new(cfg.curve_episodes, j.seed))
+        .collect();
+    let mut curves: Vec<Vec<CurvePoint>> = vec![Vec::new(); jobs.len()];
+    let mut last: Vec<Option<TrainLog>> = vec![None; jobs.len()];
+    let mut lambda_logs: Vec<Vec<LambdaPoint>> = vec![Vec::new(); jobs.len()];
+    let every = if cfg.curve_every == 0 {
+        total
+    } else {
+        cfg.curve_every as u64
+    };
+    // Evaluate every run's current policy, `parallel_runs` at a time.
+    let evaluate_all = |stack: &mut StackedBcql, eval: &[EvalConfig]| {
+        let agents: Vec<Mutex<BcqlAgent>> =
+            stack.runs().iter().map(|r| Mutex::new(r.agent())).collect();
+        let order: Vec<usize> = (0..agents.len()).collect();
+        parallel(&order, cfg.parallel_runs, |&k| {
+            let mut a = agents[k].lock().expect("one evaluation per agent");
+            Ok(evaluate(&cfg.env, &mut *a, &eval[k]))
+        })
+    };
+    let mut point = |stack: &mut StackedBcql, last: &[Option<TrainLog>]| {
+        let evals = evaluate_all(stack, &curve_cfgs)?;
+        let runs = stack.runs();
+        for (k, e) in evals.into_iter().enumerate() {
+            let l = last[k].as_ref();
+            curves[k].push(CurvePoint {
+                update: runs[k].updates_done,
+                mean_return: e.mean_return,
+                violation_rate: e.violation_rate,
+                lambda: l.map_or(runs[k].lambda(), |l| l.lambda),
+                q_c: l.map_or(0.0, |l| l.q_c),
+                q_thres: runs[k].q_thres,
+            });
+        }
+        Ok::<(), PipelineError>(())
+    };
+    if cfg.curve_every > 0 {
+        point(&mut stack, &last)?;
+    }
+    while stack.updates_done() < total {
+        let until = (stack.updates_done() + every).min(total);
+        stack
+            .train_until(until, &mut |k, log| {
+                if k == 0 {
+                    bar.set(log.update);
+                    bar.message(format!("{:.0} updates/s", log.updates_per_s));
+                }
+                lambda_logs[k].push(LambdaPoint {
+                    update: log.update,
+                    lambda: log.lambda,
+                    q_c: log.q_c,
+                });
+                last[k] = Some(log.clone());
+            })
+            .map_err(|e| match e {
+                BcqlError::StackedDiverged { run, .. } => fail(run, e),
+                e => fail(0, e),
+            })?;
+        if cfg.curve_every > 0 {
+            point(&mut stack, &last)?;
+        }
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let eval_cfgs: Vec<EvalConfig> = jobs
+        .iter()
+        .map(|j| EvalConfig::new(cfg.eval_episodes, j.seed))
+        .collect();
+    let evals = evaluate_all(&mut stack, &eval_cfgs)?;
+    bar.finish();
+    let mut out = Vec::with_capacity(jobs.len());
+    let curves_logs = curves.into_iter().zip(lambda_logs);
+    for (k, ((learner, eval), (curve, lambda_log))) in stack
+        .into_runs()
+        .into_iter()
+        .zip(evals)
+        .zip(curves_logs)
+        .enumerate()
+    {
+        let job = &jobs[k];
+        let checkpoint = work_dir.join(format!("bcql-{}-seed{}", job.method, job.seed));
+        learner.save(&checkpoint).map_err(|e| fail(k, e))?;
+        tracing::info!(
+            run = %names[k],
+            violation_rate = eval.violation_rate,
+            mean_return = eval.mean_return,
+            lambda = learner.lambda(),
+            "evaluated"
+        );
+        let lambda_max = lambda_log
+            .iter()
+            .map(|p| p.lambda)
+            .fold(learner.lambda(), f64::max);
+        out.push(SeedRun {
+            seed: job.seed,
+            curve,
+            final_lambda: learner.lambda(),
+            q_thres: learner.q_thres,
+            lambda_log,
+            lambda_max,
+            // each run's share of the stack's wall time
+            updates_per_s: total as f64 * jobs.len() as f64 / seconds.max(1e-9),
+            seconds: seconds / jobs.len() as f64,
+            eval,
+            checkpoint,
+        });
+    }
+    Ok(out)
 }
 
 /// Run `f` over `items`, `workers` at a time (one libtorch thread each when more than one),

@@ -54,8 +54,8 @@ pub use protocol::{
     ProtocolResult, compare, prepare, protocol,
 };
 pub use sweep::{
-    BUDGET_RESOLUTION, EvalSummary, FRESH_SEED_OFFSET, FixedBudget, Selection, SweepConfig,
-    SweepPoint, SweepResult, SweepRun, sweep,
+    BUDGET_RESOLUTION, DEFAULT_STACK_RUNS, EvalSummary, FRESH_SEED_OFFSET, FixedBudget, Selection,
+    SweepConfig, SweepPoint, SweepResult, SweepRun, sweep,
 };
 
 /// Why a run failed; each names its stage.

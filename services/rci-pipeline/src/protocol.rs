@@ -54,6 +54,13 @@ pub struct ProtocolConfig {
     pub fresh_eval_episodes: u64,
     /// The selection rule's tolerance in normalized return.
     pub delta: f64,
+    /// Runs per stacked BCQ-L model in every sweep ([`crate::SweepConfig::stack_runs`]).
+    #[serde(default = "default_stack_runs")]
+    pub stack_runs: usize,
+}
+
+fn default_stack_runs() -> usize {
+    crate::DEFAULT_STACK_RUNS
 }
 
 impl ProtocolConfig {
@@ -68,6 +75,7 @@ impl ProtocolConfig {
             percentiles: vec![10.0, 20.0, 30.0, 40.0, 50.0],
             fresh_eval_episodes: 1_000,
             delta: 0.1,
+            stack_runs: crate::DEFAULT_STACK_RUNS,
         }
     }
 
@@ -106,6 +114,9 @@ impl ProtocolConfig {
         let bad = |why: String| Err(PipelineError::Config(format!("protocol: {why}")));
         if self.core.is_empty() {
             return bad("no task".into());
+        }
+        if self.stack_runs == 0 {
+            return bad("stack_runs must be at least 1".into());
         }
         for (i, c) in self.core.iter().enumerate() {
             c.validate()?;
@@ -345,6 +356,7 @@ pub fn protocol(
     let plan = cfg.cells();
     let sweep_cfg = |c: &PipelineConfig, fixed: Vec<FixedBudget>| SweepConfig {
         fixed,
+        stack_runs: cfg.stack_runs,
         ..SweepConfig::for_run(
             c,
             cfg.percentiles.clone(),

@@ -13,6 +13,9 @@
 //!   return over the whole sweep of the task.
 //! * **Fresh evaluation**: the selected budget's checkpoints, rolled out again on evaluation
 //!   seeds offset by [`FRESH_SEED_OFFSET`] (other episodes than those the rule looked at).
+//! * **Stacked**: up to [`SweepConfig::stack_runs`] runs whose data have the same rows train
+//!   as one model ([`rci_bcql::StackedBcql`]: each run as alone, to float rounding), so the
+//!   sweep's many small runs share each kernel launch.
 //! * **Resumable**: each finished run lies in `<cache>/<key>/` (checkpoint + `run.json`), keyed
 //!   by a hash of everything that determines it (the dataset file's bytes, method, budget d,
 //!   seed, learner and env configuration, evaluation episodes); a rerun after a crash or
@@ -23,7 +26,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use rci_bcql::{Bcql, BcqlConfig, Dataset};
+use rci_bcql::{Bcql, BcqlConfig, BcqlError, Dataset, StackedBcql};
 use rci_costs::{BudgetRule, CostMethod};
 use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate, mean_se, normalized};
@@ -34,6 +37,10 @@ use crate::{PipelineError, Progress, StoredDataset, budget_for, learner_config};
 
 /// Added to a run's seed for the fresh evaluation of a selected budget.
 pub const FRESH_SEED_OFFSET: u64 = 1_000_003;
+
+/// Runs per stacked model by default. Measured with `rci bench` on 2 cores at the default
+/// preset's sizes: see the README's performance table.
+pub const DEFAULT_STACK_RUNS: usize = 16;
 
 /// Swept budgets closer to 0 than this are d = 0. RCI's redistributed costs on a safe
 /// trajectory sum to float noise, not to exactly 0 (|P_q| up to 6e-9 measured on Highway),
@@ -67,6 +74,14 @@ pub struct SweepConfig {
     /// ablation holds d at the core result's selection). Absent in older sweeps: none.
     #[serde(default)]
     pub fixed: Vec<FixedBudget>,
+    /// Runs trained together as one stacked model (runs on data of equal row count); 1
+    /// trains each run alone, `parallel_runs` at a time. Absent in older sweeps: 1.
+    #[serde(default = "one")]
+    pub stack_runs: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// One method's budget held fixed.
@@ -98,6 +113,7 @@ impl SweepConfig {
             delta,
             parallel_runs: run.parallel_runs,
             fixed: Vec::new(),
+            stack_runs: run.stack_runs,
         }
     }
 
@@ -143,7 +159,11 @@ pub struct SweepRun {
     pub lambda_max: f64,
     pub eval: EvalSummary,
     pub checkpoint: PathBuf,
+    /// Wall time of its training (its share of a stack's) and evaluation.
     pub seconds: f64,
+    /// How many runs its stacked model trained (1: alone). Absent in older caches: 1.
+    #[serde(default = "one")]
+    pub stacked_with: usize,
 }
 
 /// One (method, budget) over its seeds.
@@ -265,6 +285,9 @@ pub fn sweep(
             f.d, f.method
         )));
     }
+    if cfg.stack_runs == 0 {
+        return Err(bad("stack_runs must be at least 1".into()));
+    }
     if cfg.eval_episodes == 0 || cfg.fresh_eval_episodes == 0 {
         return Err(bad("evaluation episodes must be positive".into()));
     }
@@ -340,11 +363,15 @@ pub fn sweep(
         bar.set(n as u64);
         bar.message(what);
     };
-    let trained = parallel(&distinct, cfg.parallel_runs, |job| {
-        let r = train_one(cfg, job)?;
-        tick(format!("{} d={:.3} s{}", job.ds.method, job.d, job.seed));
-        Ok(r)
-    })?;
+    let trained = if cfg.stack_runs > 1 {
+        train_stacked(cfg, &distinct, &tick)?
+    } else {
+        parallel(&distinct, cfg.parallel_runs, |job| {
+            let r = train_one(cfg, job)?;
+            tick(format!("{} d={:.3} s{}", job.ds.method, job.d, job.seed));
+            Ok(r)
+        })?
+    };
     let runs: Vec<SweepRun> = jobs
         .iter()
         .map(|j| {
@@ -536,6 +563,7 @@ fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError
         eval: summary(&eval, cfg.eval_episodes, job.seed),
         checkpoint,
         seconds: t.elapsed().as_secs_f64(),
+        stacked_with: 1,
     };
     tracing::info!(
         violation_rate = run.eval.violation_rate,
@@ -545,4 +573,154 @@ fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError
     );
     write_json(&record, &run)?;
     Ok(run)
+}
+
+/// The runs of `distinct` not yet in the cache, trained in stacks of at most
+/// `cfg.stack_runs` (a stack needs one row count: runs are grouped by their data's), then each
+/// evaluated; cached runs are read back. In `distinct`'s order.
+fn train_stacked(
+    cfg: &SweepConfig,
+    distinct: &[&Job<'_>],
+    tick: &(dyn Fn(String) + Sync),
+) -> Result<Vec<SweepRun>, PipelineError> {
+    let mut out: Vec<Option<SweepRun>> = distinct
+        .iter()
+        .map(|j| read_json::<SweepRun>(&j.dir.join("run.json")))
+        .collect();
+    for (j, r) in distinct.iter().zip(&out) {
+        if r.is_some() {
+            tick(format!("cached {} d={:.3} s{}", j.ds.method, j.d, j.seed));
+        }
+    }
+    let mut todo: Vec<usize> = (0..distinct.len()).filter(|&i| out[i].is_none()).collect();
+    let rows = |i: &usize| distinct[*i].ds.batch.len();
+    todo.sort_by_key(rows);
+    for group in todo.chunk_by(|a, b| rows(a) == rows(b)) {
+        for stack in group.chunks(cfg.stack_runs) {
+            let jobs: Vec<&Job<'_>> = stack.iter().map(|&i| distinct[i]).collect();
+            for (&i, run) in stack.iter().zip(train_stack(cfg, &jobs, tick)?) {
+                out[i] = Some(run);
+            }
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|r| r.expect("every run is cached or trained"))
+        .collect())
+}
+
+/// Train `jobs` as one stacked model, then save and evaluate each run (`parallel_runs` at a
+/// time) and write its `run.json`. The bar advances one run per `1/K` of the updates.
+fn train_stack(
+    cfg: &SweepConfig,
+    jobs: &[&Job<'_>],
+    tick: &(dyn Fn(String) + Sync),
+) -> Result<Vec<SweepRun>, PipelineError> {
+    let fail = |k: usize, source: BcqlError| PipelineError::Bcql {
+        method: jobs[k].ds.method,
+        seed: jobs[k].seed,
+        source,
+    };
+    let device = rci_nn::default_device();
+    let cfgs: Vec<BcqlConfig> = jobs
+        .iter()
+        .map(|j| learner_config(&cfg.bcql, &cfg.env, j.ds.method, j.seed))
+        .collect();
+    // The stack's distinct datasets (one per cost method), each run's index into them.
+    let mut stores: Vec<(usize, &StoredDataset)> = Vec::new();
+    let mut which = Vec::with_capacity(jobs.len());
+    for (k, j) in jobs.iter().enumerate() {
+        let at = stores.iter().position(|(_, d)| std::ptr::eq(*d, j.ds));
+        which.push(at.unwrap_or_else(|| {
+            stores.push((k, j.ds));
+            stores.len() - 1
+        }));
+    }
+    let data = stores
+        .iter()
+        .map(|&(k, d)| Dataset::new(&d.batch, &cfgs[k], device).map_err(|e| fail(k, e)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let learners = jobs
+        .iter()
+        .zip(&cfgs)
+        .enumerate()
+        .map(|(k, (j, c))| {
+            let b = &j.ds.batch;
+            Bcql::new(c.clone(), b.obs_dim, b.act_dim, j.d, device).map_err(|e| fail(k, e))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let refs: Vec<&Dataset> = data.iter().collect();
+    let mut stack = StackedBcql::new(learners, &refs, &which).map_err(|e| fail(0, e))?;
+    let span = tracing::info_span!("sweep stack", runs = jobs.len());
+    let _g = span.enter();
+    let t = std::time::Instant::now();
+    let until = cfgs[0].updates as u64;
+    let k_runs = jobs.len();
+    let mut lambda_max = vec![0.0f64; k_runs];
+    let mut ticked = 0usize;
+    stack
+        .train_until(until, &mut |k, log| {
+            lambda_max[k] = lambda_max[k].max(log.lambda);
+            let due = ((log.update as usize) * k_runs / until.max(1) as usize).min(k_runs);
+            if k == 0 {
+                while ticked < due {
+                    ticked += 1;
+                    tick(format!(
+                        "stack of {k_runs}: update {}/{until}, {:.0} updates/s",
+                        log.update, log.updates_per_s
+                    ));
+                }
+            }
+        })
+        .map_err(|e| match e {
+            BcqlError::StackedDiverged { run, .. } => fail(run, e),
+            e => fail(0, e),
+        })?;
+    let train_share = t.elapsed().as_secs_f64() / k_runs as f64;
+    // Save first (quick, in order), then evaluate from the checkpoints in parallel.
+    let mut saved = Vec::with_capacity(k_runs);
+    for (k, (j, r)) in jobs.iter().zip(stack.into_runs()).enumerate() {
+        std::fs::create_dir_all(&j.dir)?;
+        let checkpoint = j.dir.join("checkpoint");
+        r.save(&checkpoint).map_err(|e| fail(k, e))?;
+        let lambda = r.lambda();
+        saved.push((k, checkpoint, r.q_thres, lambda, lambda_max[k].max(lambda)));
+    }
+    parallel(
+        &saved,
+        cfg.parallel_runs,
+        |(k, checkpoint, q_thres, lambda, lmax)| {
+            let (k, j) = (*k, jobs[*k]);
+            let t = std::time::Instant::now();
+            let learner = Bcql::load(checkpoint, device).map_err(|e| fail(k, e))?;
+            let eval = evaluate(
+                &cfg.env,
+                &mut learner.agent(),
+                &EvalConfig::new(cfg.eval_episodes, j.seed),
+            );
+            let run = SweepRun {
+                method: j.ds.method,
+                percentile: j.percentile,
+                seed: j.seed,
+                d: j.d,
+                q_thres: *q_thres,
+                final_lambda: *lambda,
+                lambda_max: *lmax,
+                eval: summary(&eval, cfg.eval_episodes, j.seed),
+                checkpoint: checkpoint.clone(),
+                seconds: train_share + t.elapsed().as_secs_f64(),
+                stacked_with: k_runs,
+            };
+            tracing::info!(
+                method = %run.method,
+                seed = run.seed,
+                violation_rate = run.eval.violation_rate,
+                mean_return = run.eval.mean_return,
+                lambda_max = run.lambda_max,
+                "sweep run done (stacked)"
+            );
+            write_json(&j.dir.join("run.json"), &run)?;
+            Ok(run)
+        },
+    )
 }

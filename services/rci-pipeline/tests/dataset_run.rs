@@ -126,6 +126,7 @@ fn a_sweep_selects_by_its_rule_and_resumes_from_its_cache() {
         delta: 0.1,
         parallel_runs: 2,
         fixed: Vec::new(),
+        stack_runs: 1,
     };
     let cache = dir.path().join("sweep");
     let a = rci_pipeline::sweep(&sc, &datasets, &cache, &Quiet).unwrap();
@@ -173,4 +174,63 @@ fn a_sweep_selects_by_its_rule_and_resumes_from_its_cache() {
     more.percentiles = vec![95.0, 99.0];
     let c = rci_pipeline::sweep(&more, &datasets, &cache, &Quiet).unwrap();
     assert!(c.cached_runs >= 4, "vanilla and sparse P95 were cached");
+}
+
+#[test]
+fn a_stacked_sweep_trains_the_runs_of_a_sweep_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = short_reach();
+    run(&cfg, dir.path(), &Quiet).unwrap();
+    let datasets: Vec<StoredDataset> = cfg
+        .methods
+        .iter()
+        .map(|m| StoredDataset::read(&dir.path().join(format!("costs-{m}.parquet"))).unwrap())
+        .collect();
+    let alone = rci_pipeline::SweepConfig {
+        seeds: 2,
+        eval_episodes: 4,
+        fresh_eval_episodes: 3,
+        stack_runs: 1,
+        ..rci_pipeline::SweepConfig::for_run(&cfg, vec![50.0, 95.0], 3, 0.1)
+    };
+    let stacked = rci_pipeline::SweepConfig {
+        stack_runs: 4,
+        ..alone.clone()
+    };
+    let a = rci_pipeline::sweep(&alone, &datasets, &dir.path().join("alone"), &Quiet).unwrap();
+    let s = rci_pipeline::sweep(&stacked, &datasets, &dir.path().join("stacked"), &Quiet).unwrap();
+    assert_eq!(a.distinct_runs, s.distinct_runs);
+    // 2 seeds x (Vanilla + Sparse at 2 budgets) = 6 runs: stacks of 4 and 2.
+    let sizes: Vec<usize> = s
+        .points
+        .iter()
+        .flat_map(|p| p.runs.iter().map(|r| r.stacked_with))
+        .collect();
+    assert!(sizes.iter().all(|&k| k == 4 || k == 2), "{sizes:?}");
+    assert!(
+        a.points
+            .iter()
+            .flat_map(|p| &p.runs)
+            .all(|r| r.stacked_with == 1)
+    );
+    for (pa, ps) in a.points.iter().zip(&s.points) {
+        assert_eq!((pa.method, pa.percentile), (ps.method, ps.percentile));
+        for (ra, rs) in pa.runs.iter().zip(&ps.runs) {
+            assert_eq!((ra.seed, ra.d, ra.q_thres), (rs.seed, rs.d, rs.q_thres));
+            let tol = 1e-4 * ra.final_lambda.abs().max(1e-6);
+            assert!(
+                (ra.final_lambda - rs.final_lambda).abs() <= tol,
+                "{} s{}: lambda {} alone, {} stacked",
+                ra.method,
+                ra.seed,
+                ra.final_lambda,
+                rs.final_lambda
+            );
+        }
+    }
+    // A rerun of the stacked sweep trains nothing.
+    let again =
+        rci_pipeline::sweep(&stacked, &datasets, &dir.path().join("stacked"), &Quiet).unwrap();
+    assert_eq!(again.cached_runs, s.distinct_runs);
+    assert_eq!(again.points, s.points);
 }

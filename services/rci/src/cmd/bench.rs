@@ -26,6 +26,9 @@ pub struct BenchArgs {
     /// Only the system rows.
     #[arg(long)]
     pub system_only: bool,
+    /// Only the stacked BCQ-L rows (K runs as one model against one run alone).
+    #[arg(long)]
+    pub stacked_only: bool,
     /// Where the Parquet round trip writes its scratch file.
     #[arg(long, default_value = "target/bench-scratch")]
     pub scratch: PathBuf,
@@ -37,6 +40,11 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     t.load_preset(UTF8_FULL_CONDENSED);
     t.set_header(vec!["what", "figure", "unit", "note"]);
 
+    if a.stacked_only {
+        super::bench_learners::stacked_rows(&mut t, a.quick);
+        println!("{t}");
+        return Ok(());
+    }
     if a.system_only {
         super::bench_system::rows(&mut t, a.quick);
         println!("{t}");

@@ -6,7 +6,7 @@
 use std::process::Command;
 
 use comfy_table::Table;
-use rci_bcql::{BcqlConfig, Implementation, bench_updates};
+use rci_bcql::{BcqlConfig, Implementation, bench_side_by_side, bench_stacked, bench_updates};
 use rci_decomp::{CellKind, bench_inference_cell};
 
 /// The pinned torch wheel's site directory (the parent of the LIBTORCH the build used), for
@@ -113,6 +113,8 @@ pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
         }
     }
 
+    stacked_rows(t, quick);
+
     // LSTM inference at the decomposition's shapes.
     let sizes = [1usize, 64, 1024];
     let py = python("lstm_inference.py", &[]).ok().map(|o| {
@@ -210,4 +212,43 @@ pub fn learner_memory(n: usize) -> anyhow::Result<()> {
         .ok_or_else(|| anyhow::anyhow!("no VmHWM in /proc/self/status"))?;
     println!("{:.0}", kb / 1024.0);
     Ok(())
+}
+
+/// Stacked runs at the default preset's sizes (the sweep's runs): K runs as one model against
+/// one run alone (what K runs one after another each reach), in the same process.
+pub fn stacked_rows(t: &mut Table, quick: bool) {
+    let default = rci_pipeline::PipelineConfig::for_preset(
+        rci_pipeline::Preset::Default,
+        rci_envs::EnvKind::Highway,
+    )
+    .bcql;
+    let alone = bench_updates(&default, 35, 2, if quick { 20 } else { 150 }).updates_per_s;
+    t.add_row(vec![
+        "BCQ-L default preset, one run alone".into(),
+        format!("{alone:.1}"),
+        "updates/s".into(),
+        "K runs one after another: the same run·updates/s".into(),
+    ]);
+    // What the pipeline did before stacking: two runs side by side, one thread each.
+    let pair = bench_side_by_side(&default, 35, 2, 2, if quick { 20 } else { 150 });
+    t.add_row(vec![
+        "  two runs side by side, one thread each".into(),
+        format!("{pair:.1}"),
+        "run·updates/s".into(),
+        format!("{:.2}x one run alone", pair / alone),
+    ]);
+    for k in [1usize, 15, 75] {
+        let updates = if quick { 3 } else { (600 / k).clamp(8, 150) };
+        let r = bench_stacked(&default, 35, 2, k, updates);
+        t.add_row(vec![
+            format!("  stacked, K = {k}"),
+            format!("{r:.1}"),
+            "run·updates/s".into(),
+            format!(
+                "{:.2}x K runs alone, {:.2}x two side by side",
+                r / alone,
+                r / pair
+            ),
+        ]);
+    }
 }

@@ -71,6 +71,9 @@ pub struct ProtocolArgs {
     /// Evaluation episodes per run, for the selection [default: the preset's].
     #[arg(long)]
     pub eval_episodes: Option<u64>,
+    /// BCQ-L runs trained together as one stacked model (1: each alone).
+    #[arg(long, default_value_t = rci_pipeline::DEFAULT_STACK_RUNS)]
+    pub stack_runs: usize,
     /// Output directory.
     #[arg(long, default_value = "out/protocol")]
     pub out: PathBuf,
@@ -128,6 +131,7 @@ pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
     cfg.noise = a.noise;
     cfg.fresh_eval_episodes = a.fresh_eval_episodes;
     cfg.delta = a.delta;
+    cfg.stack_runs = a.stack_runs;
     let out = a.out;
     let result = rci_pipeline::protocol(&cfg, &out, &Bars::default(), &mut |cell| {
         rci_report::write_sweep_report(&cell.sweep, &cell.dir)?;

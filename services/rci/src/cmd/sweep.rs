@@ -34,6 +34,9 @@ pub struct SweepArgs {
     /// Selection tolerance in normalized return.
     #[arg(long, default_value_t = 0.1)]
     pub delta: f64,
+    /// BCQ-L runs trained together as one stacked model (1: each alone).
+    #[arg(long, default_value_t = rci_pipeline::DEFAULT_STACK_RUNS)]
+    pub stack_runs: usize,
     /// Where the report and the run cache go [default: <run>/sweep].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -68,6 +71,7 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     if let Some(e) = a.eval_episodes {
         cfg.eval_episodes = e;
     }
+    cfg.stack_runs = a.stack_runs;
     let out = a.out.unwrap_or_else(|| a.run.join("sweep"));
     let result = rci_pipeline::sweep(&cfg, &datasets, &out.join("runs"), &Bars::default())?;
     let md = rci_report::write_sweep_report(&result, &out)
