@@ -196,6 +196,12 @@ fn run_stacked(
                 if k == 0 {
                     bar.set(log.update);
                     bar.message(format!("{:.0} updates/s", log.updates_per_s));
+                    tracing::info!(
+                        update = log.update,
+                        of = total,
+                        run_updates_per_s = log.updates_per_s * jobs.len() as f64,
+                        "stack training"
+                    );
                 }
                 lambda_logs[k].push(LambdaPoint {
                     update: log.update,

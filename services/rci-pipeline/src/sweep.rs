@@ -663,6 +663,13 @@ fn train_stack(
             lambda_max[k] = lambda_max[k].max(log.lambda);
             let due = ((log.update as usize) * k_runs / until.max(1) as usize).min(k_runs);
             if k == 0 {
+                // the bar is hidden without a terminal: the log says how far the stack is
+                tracing::info!(
+                    update = log.update,
+                    of = until,
+                    run_updates_per_s = log.updates_per_s * k_runs as f64,
+                    "stack training"
+                );
                 while ticked < due {
                     ticked += 1;
                     tick(format!(
