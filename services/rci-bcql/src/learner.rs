@@ -10,7 +10,7 @@ use rci_core::TrajectoryBatch;
 use crate::BcqlError;
 use crate::adam::Adam;
 use crate::config::{BcqlConfig, CostMask, Implementation, Multiplier, q_threshold};
-use crate::nets::{Actor, QEnsemble, Vae, scalar};
+use crate::nets::{Actor, QEnsemble, Vae, scalar, soft_update};
 
 /// RNG streams derived from the seed.
 pub(crate) const STREAM_INIT: u64 = 0;
@@ -476,18 +476,11 @@ impl Bcql {
         self.opt_actor.step(&g);
 
         // 4. Soft target updates: tgt <- tau * src + (1 - tau) * tgt.
-        tch::no_grad(|| {
-            let pairs = self
-                .critics_old
-                .params()
-                .into_iter()
-                .zip(self.critics.params())
-                .chain(self.actor_old.params().into_iter().zip(self.actor.params()));
-            for (mut t, s) in pairs {
-                let v = &s * tau + &t * (1.0 - tau);
-                t.copy_(&v);
-            }
-        });
+        let mut targets = self.critics_old.params();
+        targets.extend(self.actor_old.params());
+        let mut sources = self.critics.params();
+        sources.extend(self.actor.params());
+        soft_update(targets.iter_mut().zip(&sources), tau);
         self.updates_done += 1;
         StepStats {
             loss_vae: loss_vae.detach(),

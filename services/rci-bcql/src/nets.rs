@@ -374,6 +374,16 @@ impl QEnsemble {
     }
 }
 
+/// Soft target update `tgt <- tau * src + (1 - tau) * tgt` over (target, source) pairs.
+pub fn soft_update<'a>(pairs: impl Iterator<Item = (&'a mut Tensor, &'a Tensor)>, tau: f64) {
+    tch::no_grad(|| {
+        for (t, src) in pairs {
+            let v = src * tau + &*t * (1.0 - tau);
+            t.copy_(&v);
+        }
+    });
+}
+
 /// `kind` helper: a scalar f32 tensor on `device`.
 pub fn scalar(v: f64, device: Device) -> Tensor {
     Tensor::from_slice(&[v as f32])

@@ -31,6 +31,7 @@ use tch::{Device, Kind, Tensor};
 use crate::adam::Adam;
 use crate::config::{BcqlConfig, EvalLatent, Implementation, Multiplier};
 use crate::learner::{Bcql, Dataset};
+use crate::nets::soft_update;
 use crate::{BcqlError, TrainLog};
 
 /// How one single-run parameter maps into its stacked tensor.
@@ -529,17 +530,12 @@ impl StackedBcql {
         self.actor.opt.step(&g);
 
         // 4. Soft target updates.
-        tch::no_grad(|| {
-            let pairs = self
-                .critics_old
-                .iter_mut()
-                .zip(&self.critics.params)
-                .chain(self.actor_old.iter_mut().zip(&self.actor.params));
-            for (t, src) in pairs {
-                let v = src * tau + &*t * (1.0 - tau);
-                t.copy_(&v);
-            }
-        });
+        let pairs = self
+            .critics_old
+            .iter_mut()
+            .zip(&self.critics.params)
+            .chain(self.actor_old.iter_mut().zip(&self.actor.params));
+        soft_update(pairs, tau);
         self.updates_done += 1;
         StackedStats {
             loss_vae: loss_vae.detach(),

@@ -142,10 +142,6 @@ fn run_stacked(
     let refs: Vec<&Dataset> = data.iter().collect();
     let mut stack = StackedBcql::new(learners, &refs, &which).map_err(|e| fail(0, e))?;
     let total = cfgs[0].updates as u64;
-    let names: Vec<String> = jobs
-        .iter()
-        .map(|j| format!("{} s{}", j.method, j.seed))
-        .collect();
     let bar = progress.stage(&format!("bcql stack of {}", jobs.len()), total);
     let start = std::time::Instant::now();
     let curve_cfgs: Vec<EvalConfig> = jobs
@@ -234,33 +230,12 @@ fn run_stacked(
         .zip(curves_logs)
         .enumerate()
     {
-        let job = &jobs[k];
-        let checkpoint = work_dir.join(format!("bcql-{}-seed{}", job.method, job.seed));
-        learner.save(&checkpoint).map_err(|e| fail(k, e))?;
-        tracing::info!(
-            run = %names[k],
-            violation_rate = eval.violation_rate,
-            mean_return = eval.mean_return,
-            lambda = learner.lambda(),
-            "evaluated"
+        // each run's share of the stack's wall time
+        let share = seconds / jobs.len() as f64;
+        out.push(
+            finish(&jobs[k], learner, eval, curve, lambda_log, share, work_dir)
+                .map_err(|e| fail(k, e))?,
         );
-        let lambda_max = lambda_log
-            .iter()
-            .map(|p| p.lambda)
-            .fold(learner.lambda(), f64::max);
-        out.push(SeedRun {
-            seed: job.seed,
-            curve,
-            final_lambda: learner.lambda(),
-            q_thres: learner.q_thres,
-            lambda_log,
-            lambda_max,
-            // each run's share of the stack's wall time
-            updates_per_s: total as f64 * jobs.len() as f64 / seconds.max(1e-9),
-            seconds: seconds / jobs.len() as f64,
-            eval,
-            checkpoint,
-        });
     }
     Ok(out)
 }
@@ -391,10 +366,26 @@ fn run_one(
     }
     let seconds = start.elapsed().as_secs_f64();
     let eval = evaluate(&cfg.env, &mut learner.agent(), &eval_cfg);
-    let checkpoint = work_dir.join(format!("bcql-{}-seed{}", job.method, job.seed));
-    learner.save(&checkpoint).map_err(err)?;
     bar.finish();
+    finish(job, learner, eval, curve, lambda_log, seconds, work_dir).map_err(err)
+}
+
+/// Save a trained run's checkpoint and assemble its record (`seconds`: its training time,
+/// or its share of a stack's).
+fn finish(
+    job: &Job,
+    learner: Bcql,
+    eval: EvalResult,
+    curve: Vec<CurvePoint>,
+    lambda_log: Vec<LambdaPoint>,
+    seconds: f64,
+    work_dir: &Path,
+) -> Result<SeedRun, BcqlError> {
+    let checkpoint = work_dir.join(format!("bcql-{}-seed{}", job.method, job.seed));
+    learner.save(&checkpoint)?;
     tracing::info!(
+        method = %job.method,
+        seed = job.seed,
         violation_rate = eval.violation_rate,
         mean_return = eval.mean_return,
         lambda = learner.lambda(),
@@ -411,7 +402,7 @@ fn run_one(
         q_thres: learner.q_thres,
         lambda_log,
         lambda_max,
-        updates_per_s: total as f64 / seconds.max(1e-9),
+        updates_per_s: learner.updates_done as f64 / seconds.max(1e-9),
         seconds,
         eval,
         checkpoint,
