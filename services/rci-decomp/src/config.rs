@@ -29,6 +29,21 @@ pub enum ResidualMode {
     Uniform,
 }
 
+/// What happens to negative per-step costs after the redistribution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NegativeCosts {
+    /// Kept as they are (the spec: "costs can be negative: keep them"). The default. A safe
+    /// trajectory's costs then sum to 0 through positive and negative steps.
+    #[default]
+    Keep,
+    /// An ablation: per trajectory, negative costs become 0 and the positive ones are scaled
+    /// so that the sum is still C(tau). A safe trajectory (C = 0) then costs 0 on every step,
+    /// as under Sparse; an unsafe one keeps RCI's placement of the blame. If no step is
+    /// positive, the label goes to the last step, as Sparse puts it. Return equivalence holds.
+    ClipRescale,
+}
+
 /// How unsafe and safe trajectories are weighted in the loss.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -122,6 +137,8 @@ pub struct DecompConfig {
     pub threads: Option<i32>,
     /// Where the residual C(tau) - C^_T goes. Reference: `FoldEnd` (paper §5).
     pub residual: ResidualMode,
+    /// Negative costs: kept, or clipped with the label rescaled. Reference: `Keep`.
+    pub negative: NegativeCosts,
     /// Most trajectories per inference minibatch in `redistribute` (sorted by length first
     /// so a minibatch holds similar lengths). Reference: 1024.
     pub infer_batch: usize,
@@ -152,6 +169,7 @@ impl Default for DecompConfig {
             seed: 0,
             threads: None,
             residual: ResidualMode::FoldEnd,
+            negative: NegativeCosts::Keep,
             infer_batch: 1024,
             bucket_width: 8,
         }

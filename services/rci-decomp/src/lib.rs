@@ -28,10 +28,10 @@ use rci_core::{BatchError, TrajectoryBatch};
 use tch::{Device, Tensor, nn};
 
 pub use bench::{bench_inference, bench_inference_cell};
-pub use config::{CellKind, ClassBalance, DecompConfig, PriorMode, ResidualMode};
+pub use config::{CellKind, ClassBalance, DecompConfig, NegativeCosts, PriorMode, ResidualMode};
 pub use fit::{FitProgress, fit};
 pub use model::{Calibration, FitSummary, ModelMeta, auc};
-pub use redistribute::{Redistribution, decompose_trajectory};
+pub use redistribute::{Redistribution, clip_rescale, decompose_trajectory};
 
 use model::{FORMAT, Net};
 
@@ -192,6 +192,7 @@ impl ReturnDecomposer {
             values,
             self.meta.prior,
             mode,
+            self.cfg.negative,
             padding_efficiency,
         ))
     }
@@ -301,6 +302,7 @@ fn redistribute_predictions(
     predictions: Vec<f32>,
     prior: f32,
     mode: ResidualMode,
+    negative: NegativeCosts,
     padding_efficiency: f64,
 ) -> Redistribution {
     let n = batch.num_episodes();
@@ -317,6 +319,9 @@ fn redistribute_predictions(
             mode,
             &mut costs[rows.clone()],
         );
+        if negative == NegativeCosts::ClipRescale {
+            clip_rescale(label, &mut costs[rows.clone()]);
+        }
         residuals.push(r);
         let sum: f64 = costs[rows].iter().map(|&c| f64::from(c)).sum();
         max_return_error = max_return_error.max((sum - f64::from(label)).abs());

@@ -16,7 +16,7 @@ pub struct Redistribution {
     pub predictions: Vec<f32>,
     /// C(tau) - C^_T per trajectory: the prediction error the residual mode spread.
     pub residuals: Vec<f64>,
-    /// Share of rows whose cost is negative (kept, not clipped).
+    /// Share of rows whose cost is negative (0 under [`crate::NegativeCosts::ClipRescale`]).
     pub negative_share: f64,
     /// Real steps / padded steps of the inference minibatches.
     pub padding_efficiency: f64,
@@ -81,6 +81,36 @@ pub fn decompose_trajectory(
     residual
 }
 
+/// [`crate::NegativeCosts::ClipRescale`] on one trajectory's costs: negatives to 0, the
+/// positives scaled to sum to `label` (all 0 when `label` is 0; the label on the last step
+/// when nothing is positive). Scaled in f64; the largest cost absorbs the f32 rounding, so
+/// the sum equals `label` as tightly as [`decompose_trajectory`]'s does.
+pub fn clip_rescale(label: f32, costs: &mut [f32]) {
+    let label = f64::from(label);
+    let positive: f64 = costs.iter().map(|&c| f64::from(c.max(0.0))).sum();
+    if label == 0.0 || positive == 0.0 {
+        costs.fill(0.0);
+        if let Some(last) = costs.last_mut() {
+            *last = label as f32;
+        }
+        return;
+    }
+    let scale = label / positive;
+    for c in costs.iter_mut() {
+        *c = (f64::from(c.max(0.0)) * scale) as f32;
+    }
+    let largest = (0..costs.len())
+        .max_by(|&a, &b| costs[a].total_cmp(&costs[b]))
+        .unwrap_or(0);
+    let others: f64 = costs
+        .iter()
+        .enumerate()
+        .filter(|&(t, _)| t != largest)
+        .map(|(_, &c)| f64::from(c))
+        .sum();
+    costs[largest] = (label - others) as f32;
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -129,6 +159,27 @@ mod tests {
     }
 
     #[test]
+    fn clip_rescale_keeps_the_label_and_drops_negatives() {
+        // (costs, label, expected)
+        let cases: &[(&[f32], f32, &[f32])] = &[
+            (&[0.2, 0.3, -0.5], 0.0, &[0.0, 0.0, 0.0]),
+            (&[0.5, -0.25, 0.75], 1.0, &[0.4, 0.0, 0.6]),
+            (&[-0.1, -0.2, 1.3], 1.0, &[0.0, 0.0, 1.0]),
+            (&[-0.5, -0.5], 1.0, &[0.0, 1.0]),
+            (&[0.25, 0.75], 1.0, &[0.25, 0.75]),
+        ];
+        for (costs, label, want) in cases {
+            let mut c = costs.to_vec();
+            clip_rescale(*label, &mut c);
+            for (g, w) in c.iter().zip(want.iter()) {
+                assert!((g - w).abs() < 1e-6, "{costs:?}: {c:?} vs {want:?}");
+            }
+            assert!(c.iter().all(|&x| x >= 0.0), "{c:?}");
+            assert!((sum64(&c) - f64::from(*label)).abs() < 1e-7, "{c:?}");
+        }
+    }
+
+    #[test]
     fn prior_moves_from_step_zero_to_the_residual() {
         // C^_{-1} = 0.4: step 0 is charged only what it adds to the prior.
         let mut out = [0.0f32; 3];
@@ -158,6 +209,10 @@ mod tests {
             let mut out = vec![0.0; preds.len()];
             decompose_trajectory(&preds, label, prior, mode, &mut out);
             prop_assert!((sum64(&out) - f64::from(label)).abs() <= 1e-5);
+            let mut clipped = out.clone();
+            clip_rescale(label, &mut clipped);
+            prop_assert!((sum64(&clipped) - f64::from(label)).abs() <= 1e-5);
+            prop_assert!(clipped.iter().all(|&c| c >= 0.0));
             // Away from the last step the costs are the prediction differences (plus the
             // uniform share).
             let share = match mode {

@@ -178,6 +178,21 @@ impl Learner for Service {
         Ok(Response::new(out))
     }
 
+    async fn train_many(
+        &self,
+        request: Request<v1::TrainManyRequest>,
+    ) -> Result<Response<v1::TrainManyResponse>, Status> {
+        let r = request.into_inner();
+        let (cfg, stopping) = (self.cfg.clone(), self.stopping.clone());
+        let span =
+            tracing::info_span!("train_many", dataset = %r.dataset_path, runs = r.specs.len());
+        let stop = move || stopping.load(Ordering::SeqCst);
+        let work = blocking(move || run::train_many(&cfg, &r.dataset_path, &r.specs, &stop))
+            .instrument(span);
+        let runs = self.metrics.observe("train", work).await?;
+        Ok(Response::new(v1::TrainManyResponse { runs }))
+    }
+
     async fn evaluate(
         &self,
         request: Request<v1::EvaluateRequest>,

@@ -6,6 +6,11 @@
 //! request always means the same run: after a crash or a SIGTERM it resumes from the run's
 //! last checkpoint (`runs/<run_id>/partial/`, at most `checkpoint_every` updates old), and
 //! once finished it is answered from `run.json` without training again.
+//!
+//! TrainMany is the same runs, several at once: the unfinished ones train as one stacked
+//! model ([`rci_pipeline::train_stack_checkpointed`]), each in its own folder with its own
+//! checkpoint, so a TrainMany and a Train of one of its specs name, resume and cache the
+//! same run.
 
 use std::path::{Path, PathBuf};
 
@@ -14,7 +19,7 @@ use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate};
 use rci_pipeline::{
     Checkpoints, DatasetRun, DatasetRunError, LearnerPreset, Outcome, StoredDataset,
-    train_checkpointed,
+    train_checkpointed, train_stack_checkpointed,
 };
 use rci_proto::{FieldError, v1};
 use serde::{Deserialize, Serialize};
@@ -71,11 +76,16 @@ struct EvalRecord {
     return_se: f64,
 }
 
-/// The run a Train request means: the XXH3 of the dataset's bytes and every spec field.
-fn run_id_for(dataset: &Path, spec: &v1::TrainSpec) -> Result<String, LearnError> {
+/// The XXH3 of a dataset file's bytes, the part of every run id that names the data.
+fn dataset_hash(dataset: &Path) -> Result<u64, LearnError> {
     let bytes = std::fs::read(dataset).map_err(internal)?;
+    Ok(xxhash_rust::xxh3::xxh3_64(&bytes))
+}
+
+/// The run a Train spec means: the dataset's hash and every spec field.
+fn run_id_for(dataset_hash: u64, spec: &v1::TrainSpec) -> String {
     let mut h = xxhash_rust::xxh3::Xxh3::new();
-    h.update(&xxhash_rust::xxh3::xxh3_64(&bytes).to_le_bytes());
+    h.update(&dataset_hash.to_le_bytes());
     h.update(spec.preset.as_bytes());
     for v in [
         spec.budget_percentile.to_bits(),
@@ -85,7 +95,7 @@ fn run_id_for(dataset: &Path, spec: &v1::TrainSpec) -> Result<String, LearnError
     ] {
         h.update(&v.to_le_bytes());
     }
-    Ok(format!("run-{:016x}", h.digest()))
+    format!("run-{:016x}", h.digest())
 }
 
 fn run_id_ok(id: &str) -> Result<(), LearnError> {
@@ -139,41 +149,96 @@ fn eval(env: &EnvConfig, mut agent: BcqlAgent, episodes: u64, seed: u64) -> v1::
     }
 }
 
+/// A checked Train spec: the run it asks for and the folder it lives in.
+struct Planned {
+    spec: v1::TrainSpec,
+    run: DatasetRun,
+    run_id: String,
+    dir: PathBuf,
+}
+
+/// Check `spec` (its fields named under `field`) and name its run.
+fn plan(
+    cfg: &LearnerConfig,
+    data_hash: u64,
+    spec: &v1::TrainSpec,
+    field: &str,
+) -> Result<Planned, LearnError> {
+    let preset = rci_service::spec::check_train(spec, field).map_err(LearnError::Invalid)?;
+    let preset: LearnerPreset = preset
+        .parse()
+        .map_err(|e: String| LearnError::from(FieldError::new(format!("{field}.preset"), e)))?;
+    let run = DatasetRun {
+        preset,
+        budget_percentile: spec.budget_percentile,
+        updates: (spec.updates > 0).then_some(spec.updates as usize),
+        seed: spec.seed,
+    };
+    let run_id = run_id_for(data_hash, spec);
+    let dir = cfg.data_dir.join("runs").join(&run_id);
+    Ok(Planned {
+        spec: spec.clone(),
+        run,
+        run_id,
+        dir,
+    })
+}
+
+fn read_stored(path: &Path) -> Result<StoredDataset, LearnError> {
+    StoredDataset::read(path).map_err(|e| match e {
+        DatasetRunError::Read { .. }
+        | DatasetRunError::UnknownEnv { .. }
+        | DatasetRunError::EnvConfig { .. }
+        | DatasetRunError::Method { .. } => LearnError::from(FieldError::new("dataset_path", e)),
+        other => internal(other),
+    })
+}
+
+/// A training error as the caller's fault (the field named under `field`) or ours.
+fn train_error(e: DatasetRunError, field: &str) -> LearnError {
+    match e {
+        DatasetRunError::Budget(_) => {
+            LearnError::from(FieldError::new(format!("{field}.budget_percentile"), e))
+        }
+        DatasetRunError::Dataset(_) => LearnError::from(FieldError::new("dataset_path", e)),
+        other => internal(other),
+    }
+}
+
+fn log_progress(log: &rci_bcql::TrainLog) {
+    tracing::info!(
+        update = log.update,
+        lambda = log.lambda,
+        q_c = log.q_c,
+        updates_per_s = log.updates_per_s,
+        "bcql progress"
+    )
+}
+
+fn stopped(run_id: &str, update: u64) -> LearnError {
+    LearnError::Stopped(format!(
+        "the learner is shutting down: run {run_id} is checkpointed at update {update}; the same Train request resumes it"
+    ))
+}
+
 pub(crate) fn train(
     cfg: &LearnerConfig,
     dataset: &str,
     spec: &v1::TrainSpec,
     stop: &dyn Fn() -> bool,
 ) -> Result<v1::TrainResponse, LearnError> {
-    let preset = rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
-    let q = spec.budget_percentile;
+    rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
     let path = dataset_path(cfg, dataset)?;
-    let ds = StoredDataset::read(&path).map_err(|e| match e {
-        DatasetRunError::Read { .. }
-        | DatasetRunError::UnknownEnv { .. }
-        | DatasetRunError::EnvConfig { .. }
-        | DatasetRunError::Method { .. } => LearnError::from(FieldError::new("dataset_path", e)),
-        other => internal(other),
-    })?;
-    let preset: LearnerPreset = preset
-        .parse()
-        .map_err(|e: String| LearnError::from(FieldError::new("spec.preset", e)))?;
-    let run = DatasetRun {
-        preset,
-        budget_percentile: q,
-        updates: (spec.updates > 0).then_some(spec.updates as usize),
-        seed: spec.seed,
-    };
-    let run_id = run_id_for(&path, spec)?;
-    let dir = cfg.data_dir.join("runs").join(&run_id);
-    if let Some(done) = finished(&dir, &run_id)? {
-        tracing::info!(%run_id, "already trained; answering from run.json");
+    let ds = read_stored(&path)?;
+    let p = plan(cfg, dataset_hash(&path)?, spec, "spec")?;
+    if let Some(done) = finished(&p.dir, &p.run_id)? {
+        tracing::info!(run_id = %p.run_id, "already trained; answering from run.json");
         return Ok(done);
     }
-    let _claim = Claim::take(&run_id)?;
-    tracing::info!(%run_id, env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian");
-    let partial = dir.join(PARTIAL_DIR);
-    std::fs::create_dir_all(&dir).map_err(internal)?;
+    let _claim = Claim::take(&p.run_id)?;
+    tracing::info!(run_id = %p.run_id, env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian");
+    let partial = p.dir.join(PARTIAL_DIR);
+    std::fs::create_dir_all(&p.dir).map_err(internal)?;
     let ckpt = Checkpoints {
         dir: &partial,
         every: cfg.checkpoint_every.max(1),
@@ -181,52 +246,162 @@ pub(crate) fn train(
     };
     let outcome = train_checkpointed(
         &ds,
-        &run,
+        &p.run,
         rci_nn::default_device(),
         Some(&ckpt),
-        &mut |log| {
-            tracing::info!(
-                update = log.update,
-                lambda = log.lambda,
-                q_c = log.q_c,
-                updates_per_s = log.updates_per_s,
-                "bcql progress"
-            )
-        },
+        &mut |log| log_progress(log),
     )
-    .map_err(|e| match e {
-        DatasetRunError::Budget(_) => {
-            LearnError::from(FieldError::new("spec.budget_percentile", e))
-        }
-        DatasetRunError::Dataset(_) => LearnError::from(FieldError::new("dataset_path", e)),
-        other => internal(other),
-    })?;
-    let trained = match outcome {
-        Outcome::Finished(t) => *t,
-        Outcome::Stopped { update } => {
-            return Err(LearnError::Stopped(format!(
-                "the learner is shutting down: run {run_id} is checkpointed at update {update}; the same Train request resumes it"
+    .map_err(|e| train_error(e, "spec"))?;
+    match outcome {
+        Outcome::Finished(t) => finish(&path, &ds, &p, *t),
+        Outcome::Stopped { update } => Err(stopped(&p.run_id, update)),
+    }
+}
+
+/// Most specs one TrainMany request may carry.
+pub const MAX_STACK_SPECS: usize = 64;
+
+/// TrainMany: every spec's Train answer, the runs not yet finished trained as one stack.
+pub(crate) fn train_many(
+    cfg: &LearnerConfig,
+    dataset: &str,
+    specs: &[v1::TrainSpec],
+    stop: &dyn Fn() -> bool,
+) -> Result<Vec<v1::TrainResponse>, LearnError> {
+    if specs.is_empty() || specs.len() > MAX_STACK_SPECS {
+        return Err(LearnError::from(FieldError::new(
+            "specs",
+            format!("{} specs: 1..={MAX_STACK_SPECS} expected", specs.len()),
+        )));
+    }
+    for (i, s) in specs.iter().enumerate() {
+        rci_service::spec::check_train(s, &format!("specs[{i}]")).map_err(LearnError::Invalid)?;
+    }
+    let preset0 = rci_service::spec::check_train(&specs[0], "specs[0]")?;
+    for (i, s) in specs.iter().enumerate().skip(1) {
+        if rci_service::spec::check_train(s, "")? != preset0 {
+            return Err(LearnError::from(FieldError::new(
+                format!("specs[{i}].preset"),
+                format!("must equal specs[0]'s (`{preset0}`): one stack trains one configuration"),
             )));
         }
-    };
+        if s.updates != specs[0].updates {
+            return Err(LearnError::from(FieldError::new(
+                format!("specs[{i}].updates"),
+                format!(
+                    "{} must equal specs[0]'s ({}): one stack trains one configuration",
+                    s.updates, specs[0].updates
+                ),
+            )));
+        }
+    }
+    let path = dataset_path(cfg, dataset)?;
+    let ds = read_stored(&path)?;
+    let hash = dataset_hash(&path)?;
+    let plans = specs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| plan(cfg, hash, s, &format!("specs[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut answers: Vec<Option<v1::TrainResponse>> = Vec::with_capacity(plans.len());
+    for p in &plans {
+        answers.push(finished(&p.dir, &p.run_id)?);
+    }
+    // each distinct unfinished run once, however often the request names it
+    let mut todo: Vec<usize> = Vec::new();
+    for (i, p) in plans.iter().enumerate() {
+        if answers[i].is_none() && !todo.iter().any(|&j| plans[j].run_id == p.run_id) {
+            todo.push(i);
+        }
+    }
+    if !todo.is_empty() {
+        let _claims = todo
+            .iter()
+            .map(|&i| Claim::take(&plans[i].run_id))
+            .collect::<Result<Vec<_>, _>>()?;
+        tracing::info!(runs = todo.len(), cached = plans.len() - todo.len(), env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian runs as one stack");
+        let partials: Vec<PathBuf> = todo
+            .iter()
+            .map(|&i| plans[i].dir.join(PARTIAL_DIR))
+            .collect();
+        for &i in &todo {
+            std::fs::create_dir_all(&plans[i].dir).map_err(internal)?;
+        }
+        let ckpts: Vec<Checkpoints<'_>> = partials
+            .iter()
+            .map(|dir| Checkpoints {
+                dir,
+                every: cfg.checkpoint_every.max(1),
+                stop,
+            })
+            .collect();
+        let runs: Vec<DatasetRun> = todo.iter().map(|&i| plans[i].run).collect();
+        let outcomes = train_stack_checkpointed(
+            &ds,
+            &runs,
+            rci_nn::default_device(),
+            &ckpts,
+            &mut |k, log| {
+                if k == 0 {
+                    log_progress(log)
+                }
+            },
+        )
+        .map_err(|e| train_error(e, "specs"))?;
+        let mut halted = None;
+        for (&i, outcome) in todo.iter().zip(outcomes) {
+            match outcome {
+                Outcome::Finished(t) => answers[i] = Some(finish(&path, &ds, &plans[i], *t)?),
+                Outcome::Stopped { update } => {
+                    halted.get_or_insert(stopped(&plans[i].run_id, update));
+                }
+            }
+        }
+        if let Some(e) = halted {
+            return Err(e);
+        }
+    }
+    // a run named twice has one answer
+    for i in 0..plans.len() {
+        if answers[i].is_none() {
+            let j = todo
+                .iter()
+                .copied()
+                .find(|&j| plans[j].run_id == plans[i].run_id)
+                .expect("every unfinished run was trained");
+            answers[i] = answers[j].clone();
+        }
+    }
+    Ok(answers
+        .into_iter()
+        .map(|a| a.expect("every spec answered"))
+        .collect())
+}
+
+/// A finished training: save the run, evaluate it, and write `run.json` last.
+fn finish(
+    path: &Path,
+    ds: &StoredDataset,
+    p: &Planned,
+    trained: rci_pipeline::Trained,
+) -> Result<v1::TrainResponse, LearnError> {
     let (learner, budget, env) = (trained.learner, trained.budget, ds.env.clone());
-    let method = ds.method.to_string();
-    let bcfg = trained.cfg;
-    learner.save(&dir).map_err(internal)?;
+    let dir = &p.dir;
+    learner.save(dir).map_err(internal)?;
     let info = RunInfo {
         dataset: path.display().to_string(),
         env: env.clone(),
-        method,
-        budget_percentile: q,
+        method: ds.method.to_string(),
+        budget_percentile: p.spec.budget_percentile,
         budget,
-        preset: preset.name().into(),
-        updates: bcfg.updates as u64,
-        seed: spec.seed,
+        preset: p.run.preset.name().into(),
+        updates: trained.cfg.updates as u64,
+        seed: p.spec.seed,
         lambda: Some(learner.lambda()),
         eval: None,
     };
-    let eval = (spec.eval_episodes > 0)
-        .then(|| eval(&env, learner.agent(), spec.eval_episodes, spec.seed));
+    let eval = (p.spec.eval_episodes > 0)
+        .then(|| eval(&env, learner.agent(), p.spec.eval_episodes, p.spec.seed));
     let info = RunInfo {
         eval: eval.as_ref().map(|e| EvalRecord {
             episodes: e.episodes,
@@ -241,8 +416,8 @@ pub(crate) fn train(
     std::fs::write(&tmp, serde_json::to_string_pretty(&info).map_err(internal)?)
         .map_err(internal)?;
     std::fs::rename(&tmp, dir.join(RUN_FILE)).map_err(internal)?;
-    let _ = std::fs::remove_dir_all(&partial);
-    Ok(response(run_id, &info))
+    let _ = std::fs::remove_dir_all(dir.join(PARTIAL_DIR));
+    Ok(response(p.run_id.clone(), &info))
 }
 
 /// The partial checkpoint's folder inside a run's folder.

@@ -14,7 +14,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use rci_bcql::{Bcql, BcqlConfig, Dataset, Multiplier, TrainLog};
+use rci_bcql::{Bcql, BcqlConfig, Dataset, Multiplier, StackedBcql, TrainLog};
 use rci_core::TrajectoryBatch;
 use rci_costs::{BudgetRule, CostMethod};
 use rci_envs::{EnvConfig, EnvKind};
@@ -276,49 +276,14 @@ pub fn train_checkpointed(
     ckpt: Option<&Checkpoints<'_>>,
     on_log: &mut dyn FnMut(&TrainLog),
 ) -> Result<Outcome, DatasetRunError> {
-    let mut base = run.preset.config(ds.kind);
-    if let Some(u) = run.updates {
-        base.updates = u;
-    }
-    let cfg = learner_config(&base, &ds.env, ds.method, run.seed);
-    let budget = budget_for(
-        &ds.batch,
-        &ds.batch.costs,
-        BudgetRule::Episodic,
-        run.budget_percentile,
-        &cfg,
-    )?
-    .d;
     let span = tracing::info_span!("learn", env = %ds.kind, method = %ds.method, seed = run.seed);
     let _g = span.enter();
+    let Started {
+        cfg,
+        budget,
+        mut learner,
+    } = start(ds, run, device, ckpt.map(|c| c.dir))?;
     let data = Dataset::new(&ds.batch, &cfg, device).map_err(DatasetRunError::Dataset)?;
-    let resumed = match ckpt {
-        Some(c) => resume(c.dir, &cfg, budget, device)?,
-        None => None,
-    };
-    let mut learner = match resumed {
-        Some(l) => {
-            tracing::info!(update = l.updates_done, dir = %ckpt.map_or(Path::new(""), |c| c.dir).display(), "resuming from a checkpoint");
-            l
-        }
-        None => {
-            tracing::info!(
-                budget,
-                percentile = run.budget_percentile,
-                updates = cfg.updates,
-                episode_len = cfg.episode_len,
-                "training BCQ-Lagrangian"
-            );
-            Bcql::new(
-                cfg.clone(),
-                ds.batch.obs_dim,
-                ds.batch.act_dim,
-                budget,
-                device,
-            )
-            .map_err(DatasetRunError::Bcql)?
-        }
-    };
     let total = cfg.updates as u64;
     while learner.updates_done < total {
         let next = match ckpt {
@@ -343,6 +308,164 @@ pub fn train_checkpointed(
         cfg,
         budget,
     })))
+}
+
+/// A run's configuration, budget and learner, before its first update of this process.
+struct Started {
+    cfg: BcqlConfig,
+    budget: f64,
+    learner: Bcql,
+}
+
+/// `run` on `ds`: resumed from the checkpoint in `dir` if there is one of this run, else new.
+fn start(
+    ds: &StoredDataset,
+    run: &DatasetRun,
+    device: tch::Device,
+    dir: Option<&Path>,
+) -> Result<Started, DatasetRunError> {
+    let mut base = run.preset.config(ds.kind);
+    if let Some(u) = run.updates {
+        base.updates = u;
+    }
+    let cfg = learner_config(&base, &ds.env, ds.method, run.seed);
+    let budget = budget_for(
+        &ds.batch,
+        &ds.batch.costs,
+        BudgetRule::Episodic,
+        run.budget_percentile,
+        &cfg,
+    )?
+    .d;
+    let resumed = match dir {
+        Some(d) => resume(d, &cfg, budget, device)?,
+        None => None,
+    };
+    let learner = match resumed {
+        Some(l) => {
+            tracing::info!(update = l.updates_done, dir = %dir.unwrap_or(Path::new("")).display(), seed = run.seed, "resuming from a checkpoint");
+            l
+        }
+        None => {
+            tracing::info!(
+                budget,
+                percentile = run.budget_percentile,
+                updates = cfg.updates,
+                episode_len = cfg.episode_len,
+                seed = run.seed,
+                "training BCQ-Lagrangian"
+            );
+            Bcql::new(
+                cfg.clone(),
+                ds.batch.obs_dim,
+                ds.batch.act_dim,
+                budget,
+                device,
+            )
+            .map_err(DatasetRunError::Bcql)?
+        }
+    };
+    Ok(Started {
+        cfg,
+        budget,
+        learner,
+    })
+}
+
+/// Several runs on one dataset as stacked models ([`StackedBcql`]), each with its own
+/// [`Checkpoints`] folder: what [`train_checkpointed`] gives for each run alone (equal up to
+/// float rounding; bitwise on the CPUs tested), in one pass over the updates. The runs must
+/// share the preset and update count (a stack trains one configuration); budgets and seeds
+/// may differ. Runs that resume stand at their own checkpoints' updates, so each group at
+/// one update count trains as its own stack. `stop` is asked (any run's) after every
+/// `every` updates (the smallest); it saves every run's checkpoint and ends them all.
+/// `on_log(i, log)` reports run `i` of `runs`.
+pub fn train_stack_checkpointed(
+    ds: &StoredDataset,
+    runs: &[DatasetRun],
+    device: tch::Device,
+    ckpts: &[Checkpoints<'_>],
+    on_log: &mut dyn FnMut(usize, &TrainLog),
+) -> Result<Vec<Outcome>, DatasetRunError> {
+    if runs.is_empty() || ckpts.len() != runs.len() {
+        return Err(DatasetRunError::Bcql(rci_bcql::BcqlError::Config(format!(
+            "a stack of {} runs needs one checkpoint folder each, not {}",
+            runs.len(),
+            ckpts.len()
+        ))));
+    }
+    let span =
+        tracing::info_span!("learn stack", env = %ds.kind, method = %ds.method, runs = runs.len());
+    let _g = span.enter();
+    let mut started = Vec::with_capacity(runs.len());
+    for (r, c) in runs.iter().zip(ckpts) {
+        started.push(Some(start(ds, r, device, Some(c.dir))?));
+    }
+    let first = started[0].as_ref().expect("started");
+    let (cfg0, total) = (first.cfg.clone(), first.cfg.updates as u64);
+    let data = Dataset::new(&ds.batch, &cfg0, device).map_err(DatasetRunError::Dataset)?;
+    let every = ckpts.iter().map(|c| c.every).min().unwrap_or(1).max(1);
+    let stop = || ckpts.iter().any(|c| (c.stop)());
+    let mut order: Vec<usize> = (0..runs.len()).collect();
+    order.sort_by_key(|&i| started[i].as_ref().map_or(0, |s| s.learner.updates_done));
+    let groups: Vec<Vec<usize>> = order
+        .chunk_by(|&a, &b| {
+            let at = |i: usize| started[i].as_ref().map(|s| s.learner.updates_done);
+            at(a) == at(b)
+        })
+        .map(<[usize]>::to_vec)
+        .collect();
+    let mut out: Vec<Option<Outcome>> = (0..runs.len()).map(|_| None).collect();
+    for (g, group) in groups.iter().enumerate() {
+        let parts: Vec<Started> = group
+            .iter()
+            .map(|&i| started[i].take().expect("each run is in one group"))
+            .collect();
+        let budgets: Vec<(BcqlConfig, f64)> =
+            parts.iter().map(|p| (p.cfg.clone(), p.budget)).collect();
+        let learners = parts.into_iter().map(|p| p.learner).collect();
+        let mut stack = StackedBcql::new(learners, &[&data], &vec![0; group.len()])
+            .map_err(DatasetRunError::Bcql)?;
+        while stack.updates_done() < total {
+            let next = (stack.updates_done() + every).min(total);
+            stack
+                .train_until(next, &mut |k, log| on_log(group[k], log))
+                .map_err(DatasetRunError::Bcql)?;
+            if next < total {
+                for (k, l) in stack.runs().iter().enumerate() {
+                    save_checkpoint(l, ckpts[group[k]].dir)?;
+                }
+                if stop() {
+                    tracing::info!(update = next, "stopping early; checkpoints saved");
+                    for &i in group {
+                        out[i] = Some(Outcome::Stopped { update: next });
+                    }
+                    // the groups not reached keep the checkpoints they resumed from
+                    for rest in &groups[g + 1..] {
+                        for &i in rest {
+                            let update = started[i].as_ref().map_or(0, |s| s.learner.updates_done);
+                            out[i] = Some(Outcome::Stopped { update });
+                        }
+                    }
+                    return Ok(out
+                        .into_iter()
+                        .map(|o| o.expect("every run ended"))
+                        .collect());
+                }
+            }
+        }
+        for ((&i, learner), (cfg, budget)) in group.iter().zip(stack.into_runs()).zip(budgets) {
+            out[i] = Some(Outcome::Finished(Box::new(Trained {
+                learner,
+                cfg,
+                budget,
+            })));
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|o| o.expect("every run ended"))
+        .collect())
 }
 
 /// The checkpoint in `dir` if there is one of this very configuration and budget.

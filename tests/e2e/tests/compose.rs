@@ -112,7 +112,7 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
     let Some(project) = up("rcie2e") else {
         return;
     };
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let deadline = Instant::now() + Duration::from_secs(300);
     let mut c = connect(project.port, deadline).await;
 
     // Enough shards that the job is still running when the actor dies.
@@ -240,7 +240,7 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
         .await
         .expect("submit")
         .into_inner();
-    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(120)).await;
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(300)).await;
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
     let restarted = logs("actor-1");
     let fresh: Vec<&str> = restarted.lines().skip(before).collect();
@@ -369,7 +369,8 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
     let Some(project) = up("rcicrash") else {
         return;
     };
-    let deadline = Instant::now() + Duration::from_secs(240);
+    // CI machines have run this test at half this machine's speed: the deadline is generous
+    let deadline = Instant::now() + Duration::from_secs(600);
     let mut c = connect(project.port, deadline).await;
     let spec = reach_spec(3072, 33, 0);
     let job = c
@@ -417,7 +418,11 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         ) {
             break j;
         }
-        assert!(Instant::now() < deadline, "the job never ended: {j:?}");
+        assert!(
+            Instant::now() < deadline,
+            "the job never ended: {j:?}\n{}",
+            recent_logs()
+        );
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");

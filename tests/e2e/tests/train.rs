@@ -237,3 +237,132 @@ async fn a_stopped_training_resumes_bit_for_bit() {
     assert!(t.elapsed() < Duration::from_secs(5), "it trained again");
     second.stop().await;
 }
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-6)
+}
+
+/// TrainMany trains its specs as one stacked model and answers what Train answers for each
+/// (same run ids and budgets, lambda within 1e-4); it shares Train's runs (cache, resume) and
+/// refuses a stack of unequal configurations by field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn train_many_answers_what_train_answers_for_each_spec() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let dataset = reach_dataset(&root);
+    let spec = |q: f64, seed: u64| v1::TrainSpec {
+        updates: 120,
+        eval_episodes: 4,
+        seed,
+        ..train_spec(q)
+    };
+    // two budgets, two seeds, and one spec named twice
+    let specs = vec![spec(30.0, 1), spec(50.0, 1), spec(30.0, 2), spec(30.0, 1)];
+
+    let alone = learner_every(root.join("alone"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&alone).await);
+    let mut want = Vec::new();
+    for s in &specs {
+        let r = v1::TrainRequest {
+            dataset_path: dataset.clone(),
+            spec: Some(s.clone()),
+        };
+        want.push(l.train(r).await.unwrap().into_inner());
+    }
+    alone.stop().await;
+
+    let many = |specs: Vec<v1::TrainSpec>| v1::TrainManyRequest {
+        dataset_path: dataset.clone(),
+        specs,
+    };
+    let stacked = learner_every(root.join("stacked"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&stacked).await);
+    for (req, field) in [
+        (many(vec![]), "specs"),
+        (
+            many(vec![
+                spec(30.0, 1),
+                v1::TrainSpec {
+                    updates: 60,
+                    ..spec(30.0, 2)
+                },
+            ]),
+            "specs[1].updates",
+        ),
+        (
+            many(vec![spec(30.0, 1), spec(130.0, 2)]),
+            "specs[1].budget_percentile",
+        ),
+    ] {
+        let e = l.train_many(req).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(e.message().starts_with(field), "{field}: {}", e.message());
+    }
+    let got = l
+        .train_many(many(specs.clone()))
+        .await
+        .unwrap()
+        .into_inner()
+        .runs;
+    assert_eq!(got.len(), specs.len());
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!(
+            (&g.run_id, g.budget.to_bits(), g.updates),
+            (&w.run_id, w.budget.to_bits(), w.updates)
+        );
+        assert!(
+            close(g.lambda, w.lambda),
+            "lambda {} vs {}",
+            g.lambda,
+            w.lambda
+        );
+        assert_eq!(g.eval.as_ref().map(|e| e.episodes), Some(4));
+    }
+    assert_eq!(got[0], got[3], "a spec named twice is one run");
+    assert_ne!(got[0].run_id, got[1].run_id);
+    // Train of one of the specs is the finished stacked run, answered without training
+    let t = std::time::Instant::now();
+    let one = l
+        .train(v1::TrainRequest {
+            dataset_path: dataset.clone(),
+            spec: Some(specs[2].clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(one, got[2]);
+    assert!(t.elapsed() < Duration::from_secs(5), "it trained again");
+    stacked.stop().await;
+
+    // stopped once a checkpoint exists, resumed by a new learner: the same answers
+    let first = learner_every(root.join("cut"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&first).await);
+    let call = tokio::spawn({
+        let req = many(specs.clone());
+        async move { l.train_many(req).await }
+    });
+    let partial = root
+        .join("cut")
+        .join("runs")
+        .join(&want[1].run_id)
+        .join("partial");
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !partial.join("state.json").exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint appeared"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    first.stop().await;
+    let stopped = call.await.unwrap().unwrap_err();
+    assert_eq!(stopped.code(), Code::Unavailable, "{stopped:?}");
+    let second = learner_every(root.join("cut"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&second).await);
+    let resumed = l.train_many(many(specs)).await.unwrap().into_inner().runs;
+    assert_eq!(
+        resumed, got,
+        "the resumed stack ends where the whole one does"
+    );
+    second.stop().await;
+}

@@ -88,9 +88,23 @@ pub struct RunArgs {
     /// BCQ-L runs trained at once (CPU).
     #[arg(long)]
     pub parallel_runs: Option<usize>,
+    /// Learning curves: evaluate every this many updates (0: no curve).
+    #[arg(long)]
+    pub curve_every: Option<usize>,
+    /// RCI's negative per-step costs: keep them (the default, as the spec says) or
+    /// clip-rescale (an ablation: negatives to 0, the positives scaled to sum to the label,
+    /// so safe trajectories cost 0 everywhere).
+    #[arg(long, value_enum)]
+    pub rci_negative_costs: Option<NegativeCostsArg>,
     /// Output directory (default: out/run/<env>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum NegativeCostsArg {
+    Keep,
+    ClipRescale,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -163,6 +177,15 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = a.parallel_runs {
         cfg.parallel_runs = v;
+    }
+    if let Some(v) = a.curve_every {
+        cfg.curve_every = v;
+    }
+    if let Some(v) = a.rci_negative_costs {
+        cfg.costs.decomp.negative = match v {
+            NegativeCostsArg::Keep => rci_decomp::NegativeCosts::Keep,
+            NegativeCostsArg::ClipRescale => rci_decomp::NegativeCosts::ClipRescale,
+        };
     }
     cfg.validate()?;
     let out = a
