@@ -24,6 +24,12 @@ x-service: &service
     RCI_LOG: info
     # Prometheus /metrics of every service (scraped over the compose network, not published)
     RCI_METRICS_LISTEN: 0.0.0.0:9464
+    # Five services share this host's cores: libtorch's OpenMP threads sleep instead of
+    # spinning at barriers, and each service runs one intra-op thread unless told otherwise.
+    # With the defaults (spin, one thread per core) a learner training beside another busy
+    # process fell from tens of updates/s to under 2 (measured in the compose crash test).
+    OMP_WAIT_POLICY: PASSIVE
+    OMP_NUM_THREADS: ${RCI_TORCH_THREADS:-1}
   volumes:
     - iceoryx2:/tmp/iceoryx2
 

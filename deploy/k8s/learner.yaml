@@ -44,6 +44,10 @@ spec:
           env:
             - {name: RCI_LOG, value: info}
             - {name: RCI_METRICS_LISTEN, value: "0.0.0.0:9464"}
+            # libtorch threads = the CPU request (its default is one per node core, far above
+            # the pod's quota), sleeping rather than spinning at barriers
+            - {name: OMP_NUM_THREADS, value: "2"}
+            - {name: OMP_WAIT_POLICY, value: PASSIVE}
             - {name: RCI_LISTEN, value: "0.0.0.0:50054"}
             - {name: RCI_DATA_DIR, value: /learner}
             # datasets the learner may read: the coordinator's job outputs

@@ -39,6 +39,10 @@ spec:
           env:
             - {name: RCI_LOG, value: info}
             - {name: RCI_METRICS_LISTEN, value: "0.0.0.0:9464"}
+            # libtorch threads = the CPU request (its default is one per node core, far above
+            # the pod's quota), sleeping rather than spinning at barriers
+            - {name: OMP_NUM_THREADS, value: "1"}
+            - {name: OMP_WAIT_POLICY, value: PASSIVE}
             - {name: RCI_LISTEN, value: "0.0.0.0:50053"}
             - {name: RCI_SPOOL_DIR, value: /spool}
             - {name: RCI_BULK_PATH, value: grpc}
