@@ -290,6 +290,33 @@ fn crash(container: &str, binary: &str) {
     );
 }
 
+/// Everything `container` has logged, across its restarts.
+fn docker_logs(container: &str) -> String {
+    let o = Command::new("docker")
+        .args(["logs", container])
+        .output()
+        .unwrap();
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// The highest update a learner's `bcql progress` log lines report (0 before any).
+fn learner_update(container: &str) -> u64 {
+    docker_logs(container)
+        .lines()
+        .filter(|l| l.contains("bcql progress"))
+        .filter_map(|l| {
+            let rest = &l[l.find("\"update\":")? + "\"update\":".len()..];
+            let digits: String = rest.chars().take_while(char::is_ascii_digit).collect();
+            digits.parse().ok()
+        })
+        .max()
+        .unwrap_or(0)
+}
+
 /// The job now, reconnecting while the coordinator is down (it may be the one that crashed).
 async fn job_now(port: u16, job_id: &str, deadline: Instant) -> v1::Job {
     loop {
@@ -381,7 +408,7 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
             train: Some(v1::TrainSpec {
                 budget_percentile: 30.0,
                 preset: "quick".into(),
-                updates: 2000,
+                updates: 1000,
                 eval_episodes: 10,
                 seed: 1,
             }),
@@ -406,8 +433,16 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         j.stage == "train"
     })
     .await;
-    // let the learner checkpoint at least once before it dies
-    tokio::time::sleep(Duration::from_secs(3)).await;
+    // the learner dies once it has saved a checkpoint (every 250 updates), so the retried
+    // Train must resume from it
+    while learner_update(&ctr("learner")) < 300 {
+        assert!(
+            Instant::now() < deadline,
+            "the learner never reached update 300\n{}",
+            recent_logs()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
     crash(&ctr("learner"), "rci-learner");
 
     let done = loop {
@@ -428,6 +463,10 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
     assert_eq!(done.episodes_done, 3072);
     assert!(done.train.is_some(), "no training result: {done:?}");
+    assert!(
+        docker_logs(&ctr("learner")).contains("resuming from a checkpoint"),
+        "the restarted learner did not resume the run"
+    );
 
     let dir = tempfile::tempdir().unwrap();
     let local = dir.path().join("dataset.parquet");
