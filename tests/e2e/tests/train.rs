@@ -164,6 +164,21 @@ async fn learner_every(data_dir: std::path::PathBuf, root: std::path::PathBuf) -
     .expect("learner")
 }
 
+/// The partial checkpoint folder of `run_id` under the learner data dir `data`, once the
+/// run has saved its first checkpoint there.
+async fn first_checkpoint(data: &std::path::Path, run_id: &str) -> std::path::PathBuf {
+    let partial = data.join("runs").join(run_id).join("partial");
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !partial.join("state.json").exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint appeared"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    partial
+}
+
 /// A shutdown mid-training checkpoints and answers UNAVAILABLE; the same request on a new
 /// learner over the same folder resumes and ends exactly where an uninterrupted run ends; a
 /// finished run is answered again without training.
@@ -194,19 +209,7 @@ async fn a_stopped_training_resumes_bit_for_bit() {
         let request = request.clone();
         async move { l.train(request).await }
     });
-    let partial = root
-        .join("cut")
-        .join("runs")
-        .join(&want.run_id)
-        .join("partial");
-    let deadline = std::time::Instant::now() + Duration::from_secs(60);
-    while !partial.join("state.json").exists() {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no checkpoint appeared"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    let partial = first_checkpoint(&root.join("cut"), &want.run_id).await;
     first.stop().await;
     let stopped = call.await.unwrap().unwrap_err();
     assert_eq!(stopped.code(), Code::Unavailable, "{stopped:?}");
@@ -341,19 +344,7 @@ async fn train_many_answers_what_train_answers_for_each_spec() {
         let req = many(specs.clone());
         async move { l.train_many(req).await }
     });
-    let partial = root
-        .join("cut")
-        .join("runs")
-        .join(&want[1].run_id)
-        .join("partial");
-    let deadline = std::time::Instant::now() + Duration::from_secs(60);
-    while !partial.join("state.json").exists() {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no checkpoint appeared"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    first_checkpoint(&root.join("cut"), &want[1].run_id).await;
     first.stop().await;
     let stopped = call.await.unwrap().unwrap_err();
     assert_eq!(stopped.code(), Code::Unavailable, "{stopped:?}");
