@@ -274,12 +274,14 @@ pub(crate) fn train_many(
             format!("{} specs: 1..={MAX_STACK_SPECS} expected", specs.len()),
         )));
     }
-    for (i, s) in specs.iter().enumerate() {
-        rci_service::spec::check_train(s, &format!("specs[{i}]")).map_err(LearnError::Invalid)?;
-    }
-    let preset0 = rci_service::spec::check_train(&specs[0], "specs[0]")?;
+    let presets = specs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| rci_service::spec::check_train(s, &format!("specs[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let preset0 = presets[0];
     for (i, s) in specs.iter().enumerate().skip(1) {
-        if rci_service::spec::check_train(s, "")? != preset0 {
+        if presets[i] != preset0 {
             return Err(LearnError::from(FieldError::new(
                 format!("specs[{i}].preset"),
                 format!("must equal specs[0]'s (`{preset0}`): one stack trains one configuration"),
