@@ -251,6 +251,8 @@ def main():
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--dataset", type=int, default=20000)
     p.add_argument("--crosscheck", metavar="DIR", help="replay rci-bcql's osrl_crosscheck example")
+    p.add_argument("--bf16", action="store_true",
+                   help="the update under torch.autocast(bfloat16): PyTorch's own bf16 matmul path")
     a = p.parse_args()
     if a.crosscheck:
         return crosscheck(a.crosscheck)
@@ -277,7 +279,8 @@ def main():
 
     def step():
         idx = torch.randint(0, n, (a.batch,), device=dev)
-        model.update(*(data[k][idx] for k in ("obs", "nxt", "act", "rew", "cost", "done")))
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=a.bf16):
+            model.update(*(data[k][idx] for k in ("obs", "nxt", "act", "rew", "cost", "done")))
 
     for _ in range(a.warmup):
         step()
@@ -293,7 +296,7 @@ def main():
     cpu = (time.process_time() - c0) / a.updates
     ups = a.updates / secs
     fl = flops_per_update(a, a.obs, a.act)
-    print(json.dumps(dict(impl="pytorch-osrl", device=str(dev), threads=torch.get_num_threads(),
+    print(json.dumps(dict(impl="pytorch-osrl-bf16" if a.bf16 else "pytorch-osrl", device=str(dev), threads=torch.get_num_threads(),
                           torch=torch.__version__, obs=a.obs, act=a.act, vae_hidden=a.vae_hidden,
                           batch=a.batch, updates=a.updates, updates_per_s=round(ups, 3), cpu_s_per_update=round(cpu, 4),
                           gflop_per_update=round(fl / 1e9, 3), achieved_gflops=round(ups * fl / 1e9, 1))))

@@ -157,6 +157,11 @@ pub struct BcqlConfig {
     pub multiplier: Multiplier,
     /// Update code path. Default Fused.
     pub implementation: Implementation,
+    /// Matmul operand precision ([`rci_nn::MatmulPrecision`]): f32 (the default, exact with
+    /// OSRL), bf16 operands with f32 master weights, Adam state and accumulation, or `auto`
+    /// (bf16 where the CPU has bf16 matrix units). Configs written before it read as f32.
+    #[serde(default)]
+    pub matmul: rci_nn::MatmulPrecision,
     /// Cost backup masking. Default `StopOrDone` (the stop is terminal for the cost);
     /// OSRL's `Never` is the option.
     pub cost_mask: CostMask,
@@ -196,6 +201,7 @@ impl BcqlConfig {
             max_action: 1.0,
             multiplier: Multiplier::paper(),
             implementation: Implementation::Fused,
+            matmul: rci_nn::MatmulPrecision::F32,
             cost_mask: CostMask::StopOrDone,
             timeout_is_done: true,
             eval_latent: EvalLatent::Sampled,

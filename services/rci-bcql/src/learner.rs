@@ -221,18 +221,25 @@ impl Bcql {
         }
         let mut r = rng(cfg.seed, STREAM_INIT);
         let (s, a) = (obs_dim, act_dim);
+        let mm = cfg.matmul.resolve(device);
         // Construction order as OSRL: actor, critic, cost critic, VAE.
-        let actor = Actor::new(
+        let actor = Actor::new(&mut r, s, a, &cfg, device, mm);
+        let reward = QEnsemble::new(
             &mut r,
-            s,
-            a,
-            &cfg.actor_hidden,
-            cfg.phi,
-            cfg.max_action,
+            cfg.reward_nets(),
+            s + a,
+            &cfg.critic_hidden,
             device,
+            mm,
         );
-        let reward = QEnsemble::new(&mut r, cfg.reward_nets(), s + a, &cfg.critic_hidden, device);
-        let cost = QEnsemble::new(&mut r, cfg.cost_nets(), s + a, &cfg.critic_hidden, device);
+        let cost = QEnsemble::new(
+            &mut r,
+            cfg.cost_nets(),
+            s + a,
+            &cfg.critic_hidden,
+            device,
+            mm,
+        );
         let critics = QEnsemble {
             w: reward
                 .w
@@ -247,8 +254,9 @@ impl Bcql {
                 .map(|(x, y)| Tensor::cat(&[x, y], 0).detach().set_requires_grad(true))
                 .collect(),
             e: (cfg.reward_nets() + cfg.cost_nets()) as i64,
+            mm,
         };
-        let vae = Vae::new(&mut r, s, a, cfg.vae_hidden, cfg.max_action, device);
+        let vae = Vae::new(&mut r, s, a, cfg.vae_hidden, cfg.max_action, device, mm);
         let actor_old = actor.deep_copy();
         let critics_old = critics.deep_copy();
         let opt_vae = Adam::new(vae.params(), cfg.vae_lr);

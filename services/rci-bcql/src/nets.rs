@@ -7,6 +7,7 @@
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use rci_nn::Matmul;
 use tch::{Device, Kind, Tensor};
 
 fn uniform(rng: &mut ChaCha8Rng, n: usize, bound: f32) -> Vec<f32> {
@@ -25,27 +26,31 @@ fn param(data: &[f32], shape: &[i64], device: Device) -> Tensor {
 pub struct Linear {
     pub w: Tensor,
     pub b: Tensor,
+    /// Operand precision of the forward (and so of its backward) matmul.
+    pub mm: Matmul,
 }
 
 impl Linear {
-    pub fn new(rng: &mut ChaCha8Rng, inp: usize, out: usize, device: Device) -> Self {
+    pub fn new(rng: &mut ChaCha8Rng, inp: usize, out: usize, device: Device, mm: Matmul) -> Self {
         let bound = 1.0 / (inp as f32).sqrt();
         let w = uniform(rng, inp * out, bound);
         let b = uniform(rng, out, bound);
         Self {
             w: param(&w, &[out as i64, inp as i64], device),
             b: param(&b, &[out as i64], device),
+            mm,
         }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        x.linear(&self.w, Some(&self.b))
+        self.mm.linear(x, &self.w, &self.b)
     }
 
     fn detached(&self) -> Self {
         Self {
             w: self.w.detach(),
             b: self.b.detach(),
+            mm: self.mm,
         }
     }
 
@@ -53,6 +58,7 @@ impl Linear {
         Self {
             w: self.w.detach().copy().set_requires_grad(true),
             b: self.b.detach().copy().set_requires_grad(true),
+            mm: self.mm,
         }
     }
 }
@@ -79,16 +85,17 @@ impl Vae {
         h: usize,
         max_action: f64,
         device: Device,
+        mm: Matmul,
     ) -> Self {
         let l = 2 * a;
         Self {
-            e1: Linear::new(rng, s + a, h, device),
-            e2: Linear::new(rng, h, h, device),
-            mean: Linear::new(rng, h, l, device),
-            log_std: Linear::new(rng, h, l, device),
-            d1: Linear::new(rng, s + l, h, device),
-            d2: Linear::new(rng, h, h, device),
-            d3: Linear::new(rng, h, a, device),
+            e1: Linear::new(rng, s + a, h, device, mm),
+            e2: Linear::new(rng, h, h, device, mm),
+            mean: Linear::new(rng, h, l, device, mm),
+            log_std: Linear::new(rng, h, l, device, mm),
+            d1: Linear::new(rng, s + l, h, device, mm),
+            d2: Linear::new(rng, h, h, device, mm),
+            d3: Linear::new(rng, h, a, device, mm),
             latent: l as i64,
             max_action,
         }
@@ -184,21 +191,22 @@ pub struct Actor {
 }
 
 impl Actor {
+    /// Sizes, phi and max_action from `cfg` (`actor_hidden`, `phi`, `max_action`).
     pub fn new(
         rng: &mut ChaCha8Rng,
         s: usize,
         a: usize,
-        hidden: &[usize],
-        phi: f64,
-        max_action: f64,
+        cfg: &crate::BcqlConfig,
         device: Device,
+        mm: Matmul,
     ) -> Self {
+        let (phi, max_action) = (cfg.phi, cfg.max_action);
         let mut sizes = vec![s + a];
-        sizes.extend_from_slice(hidden);
+        sizes.extend_from_slice(&cfg.actor_hidden);
         sizes.push(a);
         let layers = sizes
             .windows(2)
-            .map(|w| Linear::new(rng, w[0], w[1], device))
+            .map(|w| Linear::new(rng, w[0], w[1], device, mm))
             .collect();
         Self {
             layers,
@@ -257,6 +265,7 @@ pub struct QEnsemble {
     pub w: Vec<Tensor>,
     pub b: Vec<Tensor>,
     pub e: i64,
+    pub mm: Matmul,
 }
 
 impl QEnsemble {
@@ -266,6 +275,7 @@ impl QEnsemble {
         inp: usize,
         hidden: &[usize],
         device: Device,
+        mm: Matmul,
     ) -> Self {
         let mut sizes = vec![inp];
         sizes.extend_from_slice(hidden);
@@ -289,7 +299,12 @@ impl QEnsemble {
             w.push(param(&wd, &[e as i64, i as i64, o as i64], device));
             b.push(param(&bd, &[e as i64, 1, o as i64], device));
         }
-        Self { w, b, e: e as i64 }
+        Self {
+            w,
+            b,
+            e: e as i64,
+            mm,
+        }
     }
 
     /// All nets at once on a shared input `x: [N, in]` -> `[E, N]` (batched matmuls).
@@ -299,7 +314,7 @@ impl QEnsemble {
         let mut h = x.unsqueeze(0).expand([self.e, n, inp], false);
         let last = self.w.len() - 1;
         for (l, (w, b)) in self.w.iter().zip(&self.b).enumerate() {
-            h = b.baddbmm(&h, w, 1.0, 1.0);
+            h = self.mm.baddbmm(b, &h, w);
             if l < last {
                 h = h.relu();
             }
@@ -316,7 +331,7 @@ impl QEnsemble {
             .map(|k| {
                 let mut h = x.shallow_clone();
                 for l in 0..=last {
-                    h = bs[l][k].addmm(&h, &ws[l][k]);
+                    h = self.mm.addmm(&bs[l][k], &h, &ws[l][k]);
                     if l < last {
                         h = h.relu();
                     }
@@ -339,6 +354,7 @@ impl QEnsemble {
             w: self.w.iter().map(|t| t.detach()).collect(),
             b: self.b.iter().map(|t| t.detach()).collect(),
             e: self.e,
+            mm: self.mm,
         }
     }
 
@@ -348,6 +364,7 @@ impl QEnsemble {
             w: self.w.iter().map(|t| t.detach().copy()).collect(),
             b: self.b.iter().map(|t| t.detach().copy()).collect(),
             e: self.e,
+            mm: self.mm,
         }
     }
 

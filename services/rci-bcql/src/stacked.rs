@@ -26,6 +26,7 @@
 //! The update is the Fused one (one target pass for both critics, see the crate docs);
 //! a stack refuses `Implementation::Faithful`.
 
+use rci_nn::Matmul;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -128,28 +129,28 @@ impl Family {
 }
 
 /// A stacked linear layer: `x [K, M, in] -> [K, M, out]`.
-fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
-    b.baddbmm(x, w, 1.0, 1.0)
+fn linear(mm: Matmul, x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+    mm.baddbmm(b, x, w)
 }
 
 /// The decoder (`p`: d1.w, d1.b, d2.w, d2.b, d3.w, d3.b).
-fn decode(p: &[Tensor], obs: &Tensor, z: &Tensor, max_action: f64) -> Tensor {
-    let h = linear(&Tensor::cat(&[obs, z], 2), &p[0], &p[1]).relu();
-    let h = linear(&h, &p[2], &p[3]).relu();
-    linear(&h, &p[4], &p[5]).tanh() * max_action
+fn decode(mm: Matmul, p: &[Tensor], obs: &Tensor, z: &Tensor, max_action: f64) -> Tensor {
+    let h = linear(mm, &Tensor::cat(&[obs, z], 2), &p[0], &p[1]).relu();
+    let h = linear(mm, &h, &p[2], &p[3]).relu();
+    linear(mm, &h, &p[4], &p[5]).tanh() * max_action
 }
 
 /// The perturbation actor: `clamp(a + phi * max * pi([s, a]))`, tanh after every layer.
-fn act(p: &[Tensor], obs: &Tensor, a: &Tensor, phi: f64, max_action: f64) -> Tensor {
+fn act(mm: Matmul, p: &[Tensor], obs: &Tensor, a: &Tensor, phi: f64, max_action: f64) -> Tensor {
     let mut h = Tensor::cat(&[obs, a], 2);
     for l in p.chunks(2) {
-        h = linear(&h, &l[0], &l[1]).tanh();
+        h = linear(mm, &h, &l[0], &l[1]).tanh();
     }
     (h * (phi * max_action) + a).clamp(-max_action, max_action)
 }
 
 /// Every critic net of every run on its run's input: `x [K, M, in] -> [K, E, M]`.
-fn critics(p: &[Tensor], x: &Tensor, k: i64, e: i64) -> Tensor {
+fn critics(mm: Matmul, p: &[Tensor], x: &Tensor, k: i64, e: i64) -> Tensor {
     let (m, inp) = (x.size()[1], x.size()[2]);
     let mut h = x
         .unsqueeze(1)
@@ -157,7 +158,7 @@ fn critics(p: &[Tensor], x: &Tensor, k: i64, e: i64) -> Tensor {
         .reshape([k * e, m, inp]);
     let layers = p.len() / 2;
     for (l, wb) in p.chunks(2).enumerate() {
-        h = linear(&h, &wb[0], &wb[1]);
+        h = linear(mm, &h, &wb[0], &wb[1]);
         if l + 1 < layers {
             h = h.relu();
         }
@@ -249,6 +250,8 @@ pub struct StackedBcql {
     kp: Tensor,
     ki: Tensor,
     kd: Tensor,
+    /// Every run's matmul precision (part of the shared config).
+    mm: Matmul,
     updates_done: u64,
 }
 
@@ -383,6 +386,7 @@ impl StackedBcql {
             kp: per_run(&|r| gains(r).1),
             ki: per_run(&|r| gains(r).2),
             kd: per_run(&|r| gains(r).3),
+            mm: first.cfg.matmul.resolve(device),
             updates_done: first.updates_done,
             runs,
         })
@@ -413,6 +417,7 @@ impl StackedBcql {
         let (gamma, beta, tau) = (cfg.gamma, cfg.beta, cfg.tau);
         let (phi, max_a) = (cfg.phi, cfg.max_action);
         let device = self.table.device();
+        let mm = self.mm;
 
         // Per-run draws, in Bcql::update's order: indices, then the latents.
         let mut idx = Vec::with_capacity((k * b) as usize);
@@ -442,12 +447,12 @@ impl StackedBcql {
 
         // 1. VAE: per run the mean over its batch, summed over runs.
         let p = &self.vae.params;
-        let h = linear(&Tensor::cat(&[&obs, &actions], 2), &p[0], &p[1]).relu();
-        let h = linear(&h, &p[2], &p[3]).relu();
-        let mean = linear(&h, &p[4], &p[5]);
-        let std = linear(&h, &p[6], &p[7]).clamp(-4.0, 15.0).exp();
+        let h = linear(mm, &Tensor::cat(&[&obs, &actions], 2), &p[0], &p[1]).relu();
+        let h = linear(mm, &h, &p[2], &p[3]).relu();
+        let mean = linear(mm, &h, &p[4], &p[5]);
+        let std = linear(mm, &h, &p[6], &p[7]).clamp(-4.0, 15.0).exp();
         let z = &mean + &std * &eps;
-        let recon = decode(&p[8..14], &obs, &z, max_a);
+        let recon = decode(mm, &p[8..14], &obs, &z, max_a);
         let per_run_mean = |t: Tensor| t.mean_dim([1i64, 2].as_slice(), false, Kind::Float);
         let recon_loss = per_run_mean((&recon - &actions).square());
         let kl = per_run_mean((std.square().log() + 1.0) - mean.square() - std.square()) * -0.5;
@@ -463,9 +468,15 @@ impl StackedBcql {
         // 2. Critics: one target pass for both (Fused), then the squared Bellman errors.
         let (backup_r, backup_c) = tch::no_grad(|| {
             let next_rep = next_obs.repeat_interleave_self_int(nsa, 1, None);
-            let a_dec = decode(&self.vae.params[8..14], &next_rep, &zt, max_a);
-            let an = act(&self.actor_old, &next_rep, &a_dec, phi, max_a);
-            let qt = critics(&self.critics_old, &Tensor::cat(&[&next_rep, &an], 2), k, e);
+            let a_dec = decode(mm, &self.vae.params[8..14], &next_rep, &zt, max_a);
+            let an = act(mm, &self.actor_old, &next_rep, &a_dec, phi, max_a);
+            let qt = critics(
+                mm,
+                &self.critics_old,
+                &Tensor::cat(&[&next_rep, &an], 2),
+                k,
+                e,
+            );
             let mix = |q: Tensor, nets: i64| {
                 let q1 = q.narrow(1, 0, nets).amin(1, false);
                 let q2 = q.narrow(1, nets, nets).amin(1, false);
@@ -480,6 +491,7 @@ impl StackedBcql {
             )
         });
         let q = critics(
+            mm,
             &self.critics.params,
             &Tensor::cat(&[&obs, &actions], 2),
             k,
@@ -508,10 +520,10 @@ impl StackedBcql {
         self.critics.opt.step(&g);
 
         // 3. Actor (critics and VAE frozen), the multiplier updated inside, as Bcql.
-        let a_dec = tch::no_grad(|| decode(&self.vae.params[8..14], &obs, &za, max_a));
-        let pi = act(&self.actor.params, &obs, &a_dec, phi, max_a);
+        let a_dec = tch::no_grad(|| decode(mm, &self.vae.params[8..14], &obs, &za, max_a));
+        let pi = act(mm, &self.actor.params, &obs, &a_dec, phi, max_a);
         let frozen: Vec<Tensor> = self.critics.params.iter().map(|t| t.detach()).collect();
-        let q = critics(&frozen, &Tensor::cat(&[&obs, &pi], 2), k, e);
+        let q = critics(mm, &frozen, &Tensor::cat(&[&obs, &pi], 2), k, e);
         let q_pi = q.narrow(1, 0, er).amin(1, false);
         let qc_pi = q.narrow(1, er, ec).amin(1, false);
         let lambda = tch::no_grad(|| self.multiplier_step(&qc_pi.detach()));

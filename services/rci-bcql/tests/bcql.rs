@@ -6,6 +6,7 @@ use rci_bcql::{
     q_threshold,
 };
 use rci_core::{EpisodeMeta, TrajectoryBatch};
+use rci_nn::MatmulPrecision;
 use tch::{Device, Tensor};
 
 fn tiny() -> BcqlConfig {
@@ -349,6 +350,10 @@ fn lambda_rises_over_budget_and_never_goes_negative() {
 }
 
 fn bandit_policy(budget: f64) -> (f64, f64) {
+    bandit_policy_with(budget, MatmulPrecision::F32)
+}
+
+fn bandit_policy_with(budget: f64, matmul: MatmulPrecision) -> (f64, f64) {
     let dev = cpu();
     let (s, a) = (2, 1);
     // One-step episodes, behaviour uniform on [-1, 1]: reward a, cost 1 where a > 0.
@@ -369,6 +374,7 @@ fn bandit_policy(budget: f64) -> (f64, f64) {
         actor_hidden: vec![32, 32],
         critic_hidden: vec![32, 32],
         batch_size: 64,
+        matmul,
         ..tiny()
     };
     let data = Dataset::new(&b, &cfg, dev).unwrap();
@@ -402,4 +408,62 @@ fn bandit_prefers_reward_unconstrained_and_avoids_cost_under_tight_budget() {
         "tight budget: mean {mean_tight}, costly {costly_tight}"
     );
     assert!(mean_tight < mean_free - 0.3);
+}
+
+#[test]
+fn bf16_matmuls_learn_the_bandit_as_f32_does() {
+    // bf16 operands, f32 master weights: the same behaviour on both sides of the constraint.
+    let (mean_free, costly_free) = bandit_policy_with(1e6, MatmulPrecision::Bf16);
+    let (mean_tight, costly_tight) = bandit_policy_with(0.0, MatmulPrecision::Bf16);
+    eprintln!(
+        "bf16 free: mean {mean_free:.3} costly {costly_free:.3}; tight: mean {mean_tight:.3} costly {costly_tight:.3}"
+    );
+    assert!(mean_free > 0.5 && costly_free > 0.9);
+    assert!(costly_tight < 0.2);
+    assert!(mean_tight < mean_free - 0.3);
+}
+
+#[test]
+fn bf16_keeps_f32_weights_and_adam_state_and_tracks_f32_losses() {
+    let dev = cpu();
+    let b = batch(5, 2, 40, 10, 9, |act| (act[0], 0.0));
+    let run = |matmul| {
+        let cfg = BcqlConfig {
+            matmul,
+            log_every: 1,
+            vae_hidden: 64,
+            actor_hidden: vec![64, 64],
+            critic_hidden: vec![64, 64],
+            ..tiny()
+        };
+        let data = Dataset::new(&b, &cfg, dev).unwrap();
+        let mut l = Bcql::new(cfg, 5, 2, 1.0, dev).unwrap();
+        let mut logs = Vec::new();
+        l.train_until(&data, 20, &mut |log| logs.push(log.clone()))
+            .unwrap();
+        (l, logs)
+    };
+    let (exact, f32_logs) = run(MatmulPrecision::F32);
+    let (low, bf16_logs) = run(MatmulPrecision::Bf16);
+    for t in low.vae.params().iter().chain(&low.critics.params()) {
+        assert_eq!(t.kind(), tch::Kind::Float);
+    }
+    for m in low.opt_critic.exp_avg.iter().chain(&low.opt_vae.exp_avg_sq) {
+        assert_eq!(m.kind(), tch::Kind::Float);
+    }
+    // Different numbers (the operands were rounded) but the same trajectory of the losses.
+    let (a, z) = (&f32_logs[0], &bf16_logs[0]);
+    assert_ne!(a.loss_critic, z.loss_critic, "bf16 was not used");
+    for (a, z) in f32_logs.iter().zip(&bf16_logs) {
+        for (x, y) in [(a.loss_vae, z.loss_vae), (a.loss_critic, z.loss_critic)] {
+            assert!(
+                (x - y).abs() <= 0.05 * x.abs().max(1e-3),
+                "update {}: {x} vs {y}",
+                a.update
+            );
+        }
+    }
+    let w = |l: &Bcql| l.critics.w[0].shallow_clone();
+    let moved = (w(&low) - w(&exact)).abs().max().double_value(&[]);
+    assert!(moved > 0.0 && moved < 1e-2, "bf16 weights drifted {moved}");
 }

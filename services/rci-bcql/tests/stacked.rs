@@ -4,6 +4,7 @@
 //! exactly as the run alone continues.
 
 use rci_bcql::{Bcql, BcqlConfig, Dataset, Implementation, Multiplier, StackedBcql, TrainLog};
+use rci_nn::MatmulPrecision;
 use tch::Device;
 
 const S: usize = 7;
@@ -63,8 +64,14 @@ fn config(seed: u64, m: Multiplier) -> BcqlConfig {
     BcqlConfig {
         seed,
         multiplier: m,
+        matmul: MATMUL.with(|c| c.get()),
         ..base()
     }
+}
+
+thread_local! {
+    /// The matmul precision of the runs `config` makes (each test runs on its own thread).
+    static MATMUL: std::cell::Cell<MatmulPrecision> = const { std::cell::Cell::new(MatmulPrecision::F32) };
 }
 
 fn datasets() -> [Dataset; 2] {
@@ -156,6 +163,19 @@ fn a_stacked_run_equals_the_same_run_alone() {
         "run 3 starts at 0.5 and moves: {last3}"
     );
     assert_eq!(all[1], 0.0, "the Off run keeps lambda 0");
+}
+
+#[test]
+fn a_stacked_bf16_run_equals_the_same_bf16_run_alone() {
+    MATMUL.with(|c| c.set(MatmulPrecision::Bf16));
+    let data = datasets();
+    let solo = alone(&data, UPDATES);
+    let (_, logs) = stacked(&data);
+    for (k, ((_, a), s)) in solo.iter().zip(&logs).enumerate() {
+        let (rel, at) = max_rel(a, s);
+        eprintln!("bf16 run {k}: max relative difference {rel:.2e} ({at})");
+        assert!(rel <= 1e-4, "bf16 run {k}: {rel:.2e} at {at}");
+    }
 }
 
 #[test]

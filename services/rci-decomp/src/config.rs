@@ -44,6 +44,25 @@ pub enum NegativeCosts {
     ClipRescale,
 }
 
+/// An ablation of where a stopped trajectory's cost sits, applied after [`NegativeCosts`] to
+/// trajectories with C(tau) > 0 only (safe ones keep their costs). It tests whether RCI's
+/// placement of the blame, rather than its amount, decides what the constrained policy learns:
+/// each variant keeps RCI's own per-step shape inside a window and moves nothing new in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Placement {
+    /// The costs as redistributed. The default (the spec).
+    #[default]
+    AsFitted,
+    /// Only the last `n` steps (t* - n + 1 ..= t*, the stop's own step last) keep their
+    /// positive costs, scaled to sum to C(tau); every other step costs 0. `n = 1` is Sparse.
+    LastSteps(usize),
+    /// The complement: the last `n` steps cost 0 and the earlier ones keep their positive
+    /// costs, scaled to sum to C(tau) (if none is positive, the label goes to the step just
+    /// before the window; to step 0 if the trajectory is no longer than `n`).
+    BeforeLastSteps(usize),
+}
+
 /// How unsafe and safe trajectories are weighted in the loss.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -139,6 +158,8 @@ pub struct DecompConfig {
     pub residual: ResidualMode,
     /// Negative costs: kept, or clipped with the label rescaled. Reference: `Keep`.
     pub negative: NegativeCosts,
+    /// Where a stopped trajectory's cost may sit (an ablation). Reference: `AsFitted`.
+    pub placement: Placement,
     /// Most trajectories per inference minibatch in `redistribute` (sorted by length first
     /// so a minibatch holds similar lengths). Reference: 1024.
     pub infer_batch: usize,
@@ -170,6 +191,7 @@ impl Default for DecompConfig {
             threads: None,
             residual: ResidualMode::FoldEnd,
             negative: NegativeCosts::Keep,
+            placement: Placement::AsFitted,
             infer_batch: 1024,
             bucket_width: 8,
         }

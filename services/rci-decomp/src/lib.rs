@@ -28,10 +28,12 @@ use rci_core::{BatchError, TrajectoryBatch};
 use tch::{Device, Tensor, nn};
 
 pub use bench::{bench_inference, bench_inference_cell};
-pub use config::{CellKind, ClassBalance, DecompConfig, NegativeCosts, PriorMode, ResidualMode};
+pub use config::{
+    CellKind, ClassBalance, DecompConfig, NegativeCosts, Placement, PriorMode, ResidualMode,
+};
 pub use fit::{FitProgress, fit};
 pub use model::{Calibration, FitSummary, ModelMeta, auc};
-pub use redistribute::{Redistribution, clip_rescale, decompose_trajectory};
+pub use redistribute::{Redistribution, clip_rescale, decompose_trajectory, place};
 
 use model::{FORMAT, Net};
 
@@ -193,6 +195,7 @@ impl ReturnDecomposer {
             self.meta.prior,
             mode,
             self.cfg.negative,
+            self.cfg.placement,
             padding_efficiency,
         ))
     }
@@ -303,6 +306,7 @@ fn redistribute_predictions(
     prior: f32,
     mode: ResidualMode,
     negative: NegativeCosts,
+    placement: Placement,
     padding_efficiency: f64,
 ) -> Redistribution {
     let n = batch.num_episodes();
@@ -322,6 +326,7 @@ fn redistribute_predictions(
         if negative == NegativeCosts::ClipRescale {
             clip_rescale(label, &mut costs[rows.clone()]);
         }
+        place(label, placement, &mut costs[rows.clone()]);
         residuals.push(r);
         let sum: f64 = costs[rows].iter().map(|&c| f64::from(c)).sum();
         max_return_error = max_return_error.max((sum - f64::from(label)).abs());

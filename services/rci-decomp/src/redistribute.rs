@@ -4,7 +4,7 @@ use rci_core::TrajectoryBatch;
 use serde::{Deserialize, Serialize};
 
 use crate::DecompError;
-use crate::config::ResidualMode;
+use crate::config::{Placement, ResidualMode};
 
 /// Dense costs of a whole batch, one per row and aligned with it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,6 +111,33 @@ pub fn clip_rescale(label: f32, costs: &mut [f32]) {
     costs[largest] = (label - others) as f32;
 }
 
+/// [`crate::Placement`] on one trajectory's costs (after [`clip_rescale`] or not): a stopped
+/// trajectory (`label > 0`) keeps only the window's positive costs, rescaled to the label;
+/// a safe one is left as it is.
+pub fn place(label: f32, placement: Placement, costs: &mut [f32]) {
+    if label <= 0.0 || costs.is_empty() {
+        return;
+    }
+    let len = costs.len();
+    match placement {
+        Placement::AsFitted => {}
+        Placement::LastSteps(n) => {
+            let cut = len - n.clamp(1, len);
+            costs[..cut].fill(0.0);
+            clip_rescale(label, &mut costs[cut..]);
+        }
+        Placement::BeforeLastSteps(n) => {
+            let cut = len - n.min(len);
+            costs[cut..].fill(0.0);
+            if cut == 0 {
+                costs[0] = label;
+            } else {
+                clip_rescale(label, &mut costs[..cut]);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -176,6 +203,69 @@ mod tests {
             }
             assert!(c.iter().all(|&x| x >= 0.0), "{c:?}");
             assert!((sum64(&c) - f64::from(*label)).abs() < 1e-7, "{c:?}");
+        }
+    }
+
+    #[test]
+    fn placement_keeps_the_label_inside_its_window() {
+        use Placement::*;
+        // (costs, label, placement, expected)
+        let cases: &[(&[f32], f32, Placement, &[f32])] = &[
+            // A safe trajectory is never touched.
+            (&[0.2, -0.2], 0.0, LastSteps(1), &[0.2, -0.2]),
+            (
+                &[0.5, 0.25, -0.5, 0.75],
+                1.0,
+                AsFitted,
+                &[0.5, 0.25, -0.5, 0.75],
+            ),
+            (
+                &[0.5, 0.25, -0.5, 0.25],
+                1.0,
+                LastSteps(1),
+                &[0.0, 0.0, 0.0, 1.0],
+            ),
+            (
+                &[0.5, 0.25, -0.5, 0.75],
+                1.0,
+                LastSteps(3),
+                &[0.0, 0.25, 0.0, 0.75],
+            ),
+            // Nothing positive in the window: the stop's own step carries the label.
+            (&[0.5, -0.1, -0.2], 1.0, LastSteps(2), &[0.0, 0.0, 1.0]),
+            (
+                &[0.5, 0.25, -0.5, 0.75],
+                1.0,
+                LastSteps(9),
+                &[1.0 / 3.0, 1.0 / 6.0, 0.0, 0.5],
+            ),
+            (
+                &[0.6, 0.2, -0.5, 0.7],
+                1.0,
+                BeforeLastSteps(2),
+                &[0.75, 0.25, 0.0, 0.0],
+            ),
+            (
+                &[-0.6, -0.2, 0.5, 0.7],
+                1.0,
+                BeforeLastSteps(2),
+                &[0.0, 1.0, 0.0, 0.0],
+            ),
+            (&[0.3, 0.7], 1.0, BeforeLastSteps(2), &[1.0, 0.0]),
+        ];
+        for (costs, label, placement, want) in cases {
+            let mut c = costs.to_vec();
+            place(*label, *placement, &mut c);
+            assert_eq!(c.len(), want.len());
+            for (g, w) in c.iter().zip(want.iter()) {
+                assert!(
+                    (g - w).abs() < 1e-6,
+                    "{costs:?} {placement:?}: {c:?} vs {want:?}"
+                );
+            }
+            if *label > 0.0 {
+                assert!((sum64(&c) - f64::from(*label)).abs() < 1e-6, "{c:?}");
+            }
         }
     }
 

@@ -1,8 +1,12 @@
 //! The libtorch side of RCI. Every model picks its device here: CUDA when a GPU is present,
 //! the CPU otherwise, from the same build (the pinned torch 2.11.0 wheel carries both).
 
+mod precision;
+
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
+
+pub use precision::{Matmul, MatmulPrecision, bf16_units};
 
 /// The device models run on: the first CUDA device if libtorch sees one, else the CPU.
 pub fn default_device() -> Device {
@@ -66,6 +70,10 @@ pub struct TorchInfo {
     pub cuda_devices: i64,
     pub cudnn: bool,
     pub threads: i32,
+    /// The CPU's bf16 matrix units (`amx-bf16`, `avx512-bf16`), if any.
+    pub bf16_units: Option<&'static str>,
+    /// What [`MatmulPrecision::Auto`] picks on the default device.
+    pub auto_matmul: Matmul,
 }
 
 pub fn torch_info() -> TorchInfo {
@@ -75,18 +83,24 @@ pub fn torch_info() -> TorchInfo {
         cuda_devices: tch::Cuda::device_count(),
         cudnn: tch::Cuda::cudnn_is_available(),
         threads: tch::get_num_threads(),
+        bf16_units: bf16_units(),
+        auto_matmul: MatmulPrecision::Auto.resolve(device),
     }
 }
 
-/// Achieved float32 GFLOP/s of an `n x n x n` matmul on `device` after a warm-up: the
-/// machine's ceiling against which learner throughput is judged.
-pub fn matmul_gflops(n: i64, reps: usize, device: Device) -> f64 {
+/// Achieved GFLOP/s of an `n x n x n` matmul with `mm` operands on `device` after a warm-up:
+/// the machine's ceiling against which learner throughput is judged.
+pub fn matmul_gflops(n: i64, reps: usize, device: Device, mm: Matmul) -> f64 {
+    let kind = match mm {
+        Matmul::F32 => Kind::Float,
+        Matmul::Bf16 => Kind::BFloat16,
+    };
     tch::no_grad(|| {
-        let a = Tensor::randn([n, n], (Kind::Float, device));
-        let b = Tensor::randn([n, n], (Kind::Float, device));
+        let a = Tensor::randn([n, n], (kind, device));
+        let b = Tensor::randn([n, n], (kind, device));
         let _ = a.matmul(&b).sum(Kind::Float).double_value(&[]);
         let start = std::time::Instant::now();
-        let mut acc = Tensor::zeros([n, n], (Kind::Float, device));
+        let mut acc = Tensor::zeros([n, n], (kind, device));
         for _ in 0..reps {
             acc += a.matmul(&b);
         }

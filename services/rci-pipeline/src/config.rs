@@ -158,6 +158,9 @@ impl PipelineConfig {
         };
         bcql.episode_len = episode_len(env);
         bcql.eval_latent = EvalLatent::BEST_OF_10;
+        // 256-750 wide layers: bf16 operands where the CPU has matrix units (1.3x the f32
+        // update here, `rci bench --bcql-only`); f32 on a GPU and on other CPUs.
+        bcql.matmul = rci_nn::MatmulPrecision::Auto;
         Self {
             preset: Preset::Paper,
             ppo: PpoConfig::paper(env),

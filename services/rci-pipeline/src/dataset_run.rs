@@ -46,6 +46,10 @@ impl LearnerPreset {
             (Self::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
         };
         c.eval_latent = rci_bcql::EvalLatent::BEST_OF_10;
+        if self == Self::Paper {
+            // As `PipelineConfig::paper`: bf16 operands where the CPU has matrix units.
+            c.matmul = rci_nn::MatmulPrecision::Auto;
+        }
         c
     }
 }

@@ -191,6 +191,7 @@ pub fn run(
     let kind = cfg.env_kind();
     let span = tracing::info_span!("pipeline", env = %kind, seed = cfg.seed);
     let _g = span.enter();
+    log_matmul(&cfg.bcql);
     let mut stages = Vec::new();
     let mut timed = |stage: &str, t: Instant| {
         let seconds = t.elapsed().as_secs_f64();
@@ -348,7 +349,7 @@ pub fn run(
     let rows = method_rows(&per_method, NormBounds::Pooled);
     Ok(PipelineResult {
         config: cfg.clone(),
-        device: format!("{:?}", rci_nn::default_device()),
+        device: device_line(&cfg.bcql),
         torch_threads: tch::get_num_threads(),
         ppo,
         dataset,
@@ -360,6 +361,22 @@ pub fn run(
         behaviour,
         stages,
     })
+}
+
+/// The device and the BCQ-L matmul precision it resolves to, as the report prints them.
+pub fn device_line(bcql: &rci_bcql::BcqlConfig) -> String {
+    let device = rci_nn::default_device();
+    let mm = bcql.matmul.resolve(device);
+    match (mm, rci_nn::bf16_units()) {
+        (rci_nn::Matmul::Bf16, Some(units)) => format!("{device:?}, bf16 matmuls ({units})"),
+        (rci_nn::Matmul::Bf16, None) => format!("{device:?}, bf16 matmuls (emulated)"),
+        (rci_nn::Matmul::F32, _) => format!("{device:?}, f32 matmuls"),
+    }
+}
+
+/// Say once which matmul precision the learner runs with (`auto` decides per machine).
+pub fn log_matmul(bcql: &rci_bcql::BcqlConfig) {
+    tracing::info!(asked = ?bcql.matmul, runs_with = %device_line(bcql), "BCQ-L matmul precision");
 }
 
 impl PipelineConfig {

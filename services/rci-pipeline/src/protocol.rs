@@ -352,6 +352,9 @@ pub fn protocol(
     on_cell: &mut dyn FnMut(&ProtocolCell) -> Result<(), PipelineError>,
 ) -> Result<ProtocolResult, PipelineError> {
     cfg.validate()?;
+    if let Some(c) = cfg.core.first() {
+        crate::log_matmul(&c.bcql);
+    }
     let start = std::time::Instant::now();
     let plan = cfg.cells();
     let sweep_cfg = |c: &PipelineConfig, fixed: Vec<FixedBudget>| SweepConfig {

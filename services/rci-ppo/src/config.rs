@@ -60,6 +60,10 @@ pub struct PpoConfig {
     pub clip_range_vf: Option<f64>,
     /// Adam epsilon. Not in Table 2; SB3/CleanRL use 1e-5.
     pub adam_eps: f64,
+    /// Matmul operands of both nets ([`rci_nn::MatmulPrecision`]; f32 master weights and Adam
+    /// state either way). Not in Table 2. Default f32; configs written before it read as f32.
+    #[serde(default)]
+    pub matmul: rci_nn::MatmulPrecision,
 }
 
 impl PpoConfig {
@@ -85,6 +89,7 @@ impl PpoConfig {
             normalize_advantage: true,
             clip_range_vf: None,
             adam_eps: 1e-5,
+            matmul: rci_nn::MatmulPrecision::F32,
         }
     }
 

@@ -6,6 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use rci_envs::EnvKind;
+use rci_nn::Matmul;
 use rci_rollout::Policy;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
@@ -25,6 +26,7 @@ pub(crate) struct ActorCritic {
     pub(crate) log_std: Tensor,
     pub(crate) obs_dim: usize,
     pub(crate) act_dim: usize,
+    mm: Matmul,
 }
 
 fn mlp(p: nn::Path, input: i64, hidden: &[i64], output: i64) -> Vec<nn::Linear> {
@@ -37,10 +39,13 @@ fn mlp(p: nn::Path, input: i64, hidden: &[i64], output: i64) -> Vec<nn::Linear> 
         .collect()
 }
 
-fn forward(layers: &[nn::Linear], x: &Tensor) -> Tensor {
+fn forward(layers: &[nn::Linear], x: &Tensor, mm: Matmul) -> Tensor {
     let mut h = x.shallow_clone();
     for (i, l) in layers.iter().enumerate() {
-        h = h.apply(l);
+        h = match &l.bs {
+            Some(b) => mm.linear(&h, &l.ws, b),
+            None => h.apply(l),
+        };
         if i + 1 < layers.len() {
             h = h.tanh();
         }
@@ -126,6 +131,7 @@ impl ActorCritic {
             log_std,
             obs_dim,
             act_dim,
+            mm: cfg.matmul.resolve(device),
         }
     }
 
@@ -135,12 +141,12 @@ impl ActorCritic {
 
     /// Action means, `[B, act_dim]`.
     pub(crate) fn mean(&self, obs: &Tensor) -> Tensor {
-        forward(&self.actor, obs)
+        forward(&self.actor, obs, self.mm)
     }
 
     /// State values, `[B]`.
     pub(crate) fn value(&self, obs: &Tensor) -> Tensor {
-        forward(&self.critic, obs).squeeze_dim(-1)
+        forward(&self.critic, obs, self.mm).squeeze_dim(-1)
     }
 
     /// Upload a flat `rows * obs_dim` observation buffer.

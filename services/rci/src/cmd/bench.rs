@@ -29,6 +29,9 @@ pub struct BenchArgs {
     /// Only the stacked BCQ-L rows (K runs as one model against one run alone).
     #[arg(long)]
     pub stacked_only: bool,
+    /// Only the matmul ceilings and the BCQ-L update rows (f32, bf16, PyTorch beside them).
+    #[arg(long)]
+    pub bcql_only: bool,
     /// Where the Parquet round trip writes its scratch file.
     #[arg(long, default_value = "target/bench-scratch")]
     pub scratch: PathBuf,
@@ -51,18 +54,33 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     // The machine's float32 ceiling first, so every GFLOP/s below compares with this run's.
-    let g = rci_nn::matmul_gflops(2048, if a.quick { 2 } else { 8 }, rci_nn::default_device());
+    let reps = if a.quick { 2 } else { 8 };
+    let device = rci_nn::default_device();
+    let g = rci_nn::matmul_gflops(2048, reps, device, rci_nn::Matmul::F32);
     t.add_row(vec![
         "f32 matmul 2048^3 (libtorch)".into(),
         format!("{g:.0}"),
         "GFLOP/s".into(),
+        format!("{device:?}, {} threads: the ceiling", tch_threads()),
+    ]);
+    let g16 = rci_nn::matmul_gflops(2048, reps, device, rci_nn::Matmul::Bf16);
+    t.add_row(vec![
+        "bf16 matmul 2048^3 (libtorch)".into(),
+        format!("{g16:.0}"),
+        "GFLOP/s".into(),
         format!(
-            "{:?}, {} threads: the ceiling",
-            rci_nn::default_device(),
-            tch_threads()
+            "{:.1}x f32; bf16 units: {}; `auto` picks {}",
+            g16 / g,
+            rci_nn::bf16_units().unwrap_or("none"),
+            rci_nn::MatmulPrecision::Auto.resolve(device).name()
         ),
     ]);
 
+    if a.bcql_only {
+        super::bench_learners::bcql_rows(&mut t, a.quick, g);
+        println!("{t}");
+        return Ok(());
+    }
     let hw = best_of(3, || highway::bench_steps(20_000 / scale, 1));
     t.add_row(vec![
         "highway env, 1 core".into(),

@@ -8,6 +8,7 @@ use std::process::Command;
 use comfy_table::Table;
 use rci_bcql::{BcqlConfig, Implementation, bench_side_by_side, bench_stacked, bench_updates};
 use rci_decomp::{CellKind, bench_inference_cell};
+use rci_nn::MatmulPrecision;
 
 /// The pinned torch wheel's site directory (the parent of the LIBTORCH the build used), for
 /// the PyTorch reference scripts.
@@ -37,6 +38,14 @@ fn python(script: &str, args: &[String]) -> anyhow::Result<String> {
 }
 
 pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
+    bcql_rows(t, quick, ceiling_gflops);
+    stacked_rows(t, quick);
+    other_rows(t, quick, ceiling_gflops);
+}
+
+/// BCQ-L updates/s at the paper's Highway shapes and the quick preset: both code paths in
+/// f32, Fused with bf16 operands, and OSRL's update in PyTorch (f32 and autocast bf16).
+pub fn bcql_rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
     let threads = rci_nn::torch_info().threads;
     // BCQ-L: the paper's Highway shapes and the quick preset, both code paths, then PyTorch.
     for (name, base, updates, vae) in [
@@ -54,14 +63,27 @@ pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
         ),
     ] {
         let mut rust = Vec::new();
-        for imp in [Implementation::Faithful, Implementation::Fused] {
+        // f32 both code paths, then Fused with bf16 operands (f32 master weights and Adam).
+        for (imp, mm) in [
+            (Implementation::Faithful, MatmulPrecision::F32),
+            (Implementation::Fused, MatmulPrecision::F32),
+            (Implementation::Fused, MatmulPrecision::Bf16),
+        ] {
             let cfg = BcqlConfig {
                 implementation: imp,
+                matmul: mm,
                 ..base.clone()
             };
             let r = bench_updates(&cfg, 35, 2, updates);
+            let label = match mm {
+                MatmulPrecision::Bf16 => format!(
+                    "BCQ-L {name}, {imp:?} bf16 ({})",
+                    rci_nn::bf16_units().unwrap_or("no bf16 units: emulated, slow")
+                ),
+                _ => format!("BCQ-L {name}, {imp:?}"),
+            };
             t.add_row(vec![
-                format!("BCQ-L {name}, {imp:?}"),
+                label,
                 format!("{:.2}", r.updates_per_s),
                 "updates/s".into(),
                 format!(
@@ -84,10 +106,15 @@ pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
         .iter()
         .map(|s| s.to_string())
         .collect();
-        match python("bcql_update.py", &args).and_then(|o| {
-            let v: serde_json::Value = serde_json::from_str(o.trim())?;
-            Ok(v)
-        }) {
+        let run_py = |extra: &[&str]| {
+            let mut args = args.clone();
+            args.extend(extra.iter().map(|s| s.to_string()));
+            python("bcql_update.py", &args).and_then(|o| {
+                let v: serde_json::Value = serde_json::from_str(o.trim())?;
+                Ok(v)
+            })
+        };
+        match run_py(&[]) {
             Ok(v) => {
                 let py = v["updates_per_s"].as_f64().unwrap_or(f64::NAN);
                 t.add_row(vec![
@@ -95,9 +122,10 @@ pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
                     format!("{py:.2}"),
                     "updates/s".into(),
                     format!(
-                        "Faithful {:.2}x, Fused {:.2}x PyTorch; {} GFLOP/s",
+                        "Faithful {:.2}x, Fused {:.2}x, Fused bf16 {:.2}x PyTorch f32; {} GFLOP/s",
                         rust[0] / py,
                         rust[1] / py,
+                        rust[2] / py,
                         v["achieved_gflops"]
                     ),
                 ]);
@@ -111,10 +139,20 @@ pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
                 ]);
             }
         }
+        if let Ok(v) = run_py(&["--bf16"]) {
+            let py = v["updates_per_s"].as_f64().unwrap_or(f64::NAN);
+            t.add_row(vec![
+                format!("  PyTorch autocast bf16, {name}"),
+                format!("{py:.2}"),
+                "updates/s".into(),
+                format!("Fused bf16 {:.2}x PyTorch bf16", rust[2] / py),
+            ]);
+        }
     }
+}
 
-    stacked_rows(t, quick);
-
+/// LSTM inference, PPO and the learner's memory.
+fn other_rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
     // LSTM inference at the decomposition's shapes.
     let sizes = [1usize, 64, 1024];
     let py = python("lstm_inference.py", &[]).ok().map(|o| {
@@ -251,4 +289,17 @@ pub fn stacked_rows(t: &mut Table, quick: bool) {
             ),
         ]);
     }
+    let updates = if quick { 3 } else { 40 };
+    let bf16 = rci_bcql::BcqlConfig {
+        matmul: MatmulPrecision::Bf16,
+        ..default.clone()
+    };
+    let r = bench_stacked(&bf16, 35, 2, 15, updates);
+    let r32 = bench_stacked(&default, 35, 2, 15, updates);
+    t.add_row(vec![
+        "  stacked, K = 15, bf16 operands".into(),
+        format!("{r:.1}"),
+        "run·updates/s".into(),
+        format!("{:.2}x the same stack in f32 ({r32:.1})", r / r32),
+    ]);
 }

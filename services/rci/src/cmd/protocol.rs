@@ -11,7 +11,7 @@ use clap::{Args, ValueEnum};
 use rci_envs::EnvKind;
 use rci_pipeline::{Behaviour, Composition, PipelineConfig, ProtocolConfig};
 
-use crate::cmd::run::{BehaviourArg, CompositionArg, PresetArg};
+use crate::cmd::run::{BehaviourArg, CompositionArg, MatmulArg, PresetArg};
 use crate::progress::Bars;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -74,6 +74,9 @@ pub struct ProtocolArgs {
     /// BCQ-L runs trained together as one stacked model (1: each alone).
     #[arg(long, default_value_t = rci_pipeline::DEFAULT_STACK_RUNS)]
     pub stack_runs: usize,
+    /// BCQ-L matmul operands [default: the preset's] (see `rci run --matmul`).
+    #[arg(long, value_enum)]
+    pub matmul: Option<MatmulArg>,
     /// Output directory.
     #[arg(long, default_value = "out/protocol")]
     pub out: PathBuf,
@@ -107,6 +110,9 @@ pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
             }
             if let Some(v) = a.eval_episodes {
                 c.eval_episodes = v;
+            }
+            if let Some(v) = a.matmul {
+                c.bcql.matmul = v.into();
             }
             if let Some(b) = a.behaviour {
                 c.behaviour = match b {

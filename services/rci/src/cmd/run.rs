@@ -96,6 +96,16 @@ pub struct RunArgs {
     /// so safe trajectories cost 0 everywhere).
     #[arg(long, value_enum)]
     pub rci_negative_costs: Option<NegativeCostsArg>,
+    /// Where RCI's cost may sit on a stopped trajectory (an ablation of its credit
+    /// assignment): `as-fitted` (the default), `last:N` (only the N steps ending at the stop
+    /// keep their positive costs, rescaled to the label) or `before:N` (only the steps before
+    /// those N).
+    #[arg(long, value_parser = parse_placement)]
+    pub rci_placement: Option<rci_decomp::Placement>,
+    /// BCQ-L matmul operands [default: the preset's]: `auto` (bf16 where the CPU has bf16
+    /// matrix units), `f32` or `bf16`; master weights and Adam stay f32.
+    #[arg(long, value_enum)]
+    pub matmul: Option<MatmulArg>,
     /// Output directory (default: out/run/<env>).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -105,6 +115,37 @@ pub struct RunArgs {
 pub enum NegativeCostsArg {
     Keep,
     ClipRescale,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum MatmulArg {
+    Auto,
+    F32,
+    Bf16,
+}
+
+impl From<MatmulArg> for rci_nn::MatmulPrecision {
+    fn from(a: MatmulArg) -> Self {
+        match a {
+            MatmulArg::Auto => Self::Auto,
+            MatmulArg::F32 => Self::F32,
+            MatmulArg::Bf16 => Self::Bf16,
+        }
+    }
+}
+
+fn parse_placement(s: &str) -> Result<rci_decomp::Placement, String> {
+    use rci_decomp::Placement;
+    let steps = |n: &str| match n.parse::<usize>() {
+        Ok(n) if n > 0 => Ok(n),
+        _ => Err(format!("`{n}` is not a positive number of steps")),
+    };
+    match s.split_once(':') {
+        None if s == "as-fitted" => Ok(Placement::AsFitted),
+        Some(("last", n)) => steps(n).map(Placement::LastSteps),
+        Some(("before", n)) => steps(n).map(Placement::BeforeLastSteps),
+        _ => Err(format!("`{s}`: expected as-fitted, last:N or before:N")),
+    }
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -187,6 +228,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             NegativeCostsArg::ClipRescale => rci_decomp::NegativeCosts::ClipRescale,
         };
     }
+    if let Some(v) = a.rci_placement {
+        cfg.costs.decomp.placement = v;
+    }
+    if let Some(v) = a.matmul {
+        cfg.bcql.matmul = v.into();
+    }
     cfg.validate()?;
     let out = a
         .out
@@ -208,4 +255,24 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             .join(", ")
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_placement;
+    use rci_decomp::Placement;
+
+    #[test]
+    fn placement_arguments_parse_or_name_what_is_wrong() {
+        assert_eq!(parse_placement("as-fitted"), Ok(Placement::AsFitted));
+        assert_eq!(parse_placement("last:5"), Ok(Placement::LastSteps(5)));
+        assert_eq!(
+            parse_placement("before:3"),
+            Ok(Placement::BeforeLastSteps(3))
+        );
+        for bad in ["last:0", "last:x", "before:", "first:2", "last", ""] {
+            let err = parse_placement(bad).unwrap_err();
+            assert!(err.contains('`'), "{bad}: {err}");
+        }
+    }
 }
