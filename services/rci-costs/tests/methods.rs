@@ -336,3 +336,49 @@ fn empty_batch_is_an_error() {
         );
     }
 }
+
+#[test]
+fn rci_ablations_keep_the_label_and_the_extreme_one_is_sparse() {
+    use rci_decomp::{NegativeCosts, Placement};
+    let b = synthetic(4, 24, 0);
+    let with = |negative, placement| {
+        let mut c = cfg();
+        c.decomp.negative = negative;
+        c.decomp.placement = placement;
+        dense_costs(CostMethod::Rci, &b, &c, &mut |_, _, _| {})
+            .unwrap()
+            .costs
+    };
+    // Safe trajectories cost 0 and the whole label sits on t*: Sparse's costs, row by row.
+    let sparse = run(CostMethod::Sparse, &b).costs;
+    assert_eq!(
+        with(NegativeCosts::ClipRescale, Placement::LastSteps(1)),
+        sparse
+    );
+    for (negative, placement) in [
+        (NegativeCosts::Keep, Placement::LastSteps(3)),
+        (NegativeCosts::Keep, Placement::BeforeLastSteps(3)),
+        (NegativeCosts::ClipRescale, Placement::LastSteps(3)),
+    ] {
+        let costs = with(negative, placement);
+        assert_sums_to_label(&b, &costs, 1e-5);
+        for ep in b.iter_episodes().filter(|e| e.meta.label() > 0.0) {
+            let rows = &costs[ep.rows.clone()];
+            let cut = rows.len().saturating_sub(3);
+            let (early, late) = rows.split_at(cut);
+            let outside = match placement {
+                Placement::LastSteps(_) => early,
+                _ => late,
+            };
+            assert!(
+                outside.iter().all(|&c| c == 0.0),
+                "{placement:?}: cost outside the window in episode {}",
+                ep.meta.episode_id
+            );
+            assert!(
+                rows.iter().all(|&c| c >= 0.0),
+                "{placement:?}: negative cost"
+            );
+        }
+    }
+}
