@@ -250,8 +250,6 @@ pub struct StackedBcql {
     kp: Tensor,
     ki: Tensor,
     kd: Tensor,
-    /// Every run's matmul precision (part of the shared config).
-    mm: Matmul,
     updates_done: u64,
 }
 
@@ -386,7 +384,6 @@ impl StackedBcql {
             kp: per_run(&|r| gains(r).1),
             ki: per_run(&|r| gains(r).2),
             kd: per_run(&|r| gains(r).3),
-            mm: first.cfg.matmul.resolve(device),
             updates_done: first.updates_done,
             runs,
         })
@@ -417,7 +414,7 @@ impl StackedBcql {
         let (gamma, beta, tau) = (cfg.gamma, cfg.beta, cfg.tau);
         let (phi, max_a) = (cfg.phi, cfg.max_action);
         let device = self.table.device();
-        let mm = self.mm;
+        let mm = cfg.matmul.resolve(device);
 
         // Per-run draws, in Bcql::update's order: indices, then the latents.
         let mut idx = Vec::with_capacity((k * b) as usize);
