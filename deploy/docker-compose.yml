@@ -111,6 +111,9 @@ services:
     depends_on:
       - namespaces
       - coordinator
+    ports:
+      # rci.v1.Policy (Act, Describe) of every finished run, for clients on this host
+      - "127.0.0.1:${RCI_POLICY_PORT:-50054}:50054"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50054"]
       interval: 5s

@@ -4,7 +4,8 @@
 #    a cache outside the repository, with the CUDA libraries it needs so the same build uses
 #    a GPU when one is present;
 #  * a Python venv for the test-time references only (highway-env 1.12.1 for parity,
-#    pyarrow + pandas for Parquet interop, h5py/minari/DSRL/OSRL for the dataset exports);
+#    pyarrow + pandas for Parquet interop, h5py/minari/DSRL/OSRL for the dataset exports,
+#    grpcio and safetensors for the policy-serving examples);
 #    nothing of the product runs Python;
 #  * .cargo/config.toml (git-ignored) telling cargo where libtorch is and baking its
 #    library path into every binary's rpath, so no environment variable is ever needed.
@@ -40,7 +41,7 @@ fi
 LIBTORCH="$TORCH_DIR/torch"
 
 # --- Python references for tests --------------------------------------------------------
-REQS="highway-env==1.12.1 gymnasium==1.4.0 numpy pyarrow pandas h5py minari==0.5.4 pillow tqdm scipy pyyaml kubernetes-validate==1.37.0"
+REQS="highway-env==1.12.1 gymnasium==1.4.0 numpy pyarrow pandas h5py minari==0.5.4 pillow tqdm scipy pyyaml kubernetes-validate==1.37.0 grpcio==1.76.0 grpcio-tools==1.76.0 safetensors==0.7.0"
 # DSRL's loader and OSRL's dataset code, for the interop tests. Without their dependencies:
 # they pin wandb and scipy~=1.10 (no wheel for this Python), and what their dataset paths
 # import is above (OSRL's torch is the libtorch wheel, put on sys.path by the test).

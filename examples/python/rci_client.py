@@ -13,27 +13,16 @@ import argparse
 import os
 import random
 import sys
-import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-PROTO_ROOT = os.path.normpath(os.path.join(HERE, "..", "..", "proto"))
 
 
 def load_stubs():
-    """Compile the protos into a temp dir and import the generated modules."""
-    import grpc_tools
-    from grpc_tools import protoc
+    """The coordinator's stubs (compiled from proto/ at run time: rci_stubs.py)."""
+    sys.path.insert(0, HERE)
+    import rci_stubs
 
-    out = tempfile.mkdtemp(prefix="rci-stubs-")
-    files = [os.path.join("rci", "v1", f) for f in sorted(os.listdir(os.path.join(PROTO_ROOT, "rci", "v1")))]
-    include = os.path.join(os.path.dirname(grpc_tools.__file__), "_proto")
-    args = ["protoc", f"-I{PROTO_ROOT}", f"-I{include}", f"--python_out={out}", f"--grpc_python_out={out}", *files]
-    if protoc.main(args) != 0:
-        sys.exit("protoc failed")
-    sys.path.insert(0, out)
-    from rci.v1 import coordinator_pb2, coordinator_pb2_grpc, trajectory_pb2
-
-    return coordinator_pb2, coordinator_pb2_grpc, trajectory_pb2
+    return rci_stubs.load("coordinator_pb2", "coordinator_pb2_grpc", "trajectory_pb2")
 
 
 def state_name(pb, job):

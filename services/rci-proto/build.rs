@@ -13,6 +13,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "actor",
         "redistributor",
         "learner",
+        "policy",
     ]
     .map(|f| root.join(format!("rci/v1/{f}.proto")));
     for f in &files {

@@ -56,27 +56,23 @@ impl BcqlAgent {
     /// # Panics
     /// If `obs` or `out` does not hold `n` rows.
     pub fn act(&self, obs: &[f32], n: usize, out: &mut [f32]) {
-        assert_eq!(
-            obs.len(),
-            n * self.obs_dim,
-            "obs must hold n * obs_dim floats"
-        );
-        assert_eq!(
-            out.len(),
-            n * self.act_dim,
-            "out must hold n * act_dim floats"
-        );
-        if n == 0 {
-            return;
-        }
+        self.act_with(self.latent, obs, n, out)
+    }
+
+    /// [`BcqlAgent::act`] with another latent rule for this call (a policy server answers
+    /// deterministic and sampled calls from one agent).
+    ///
+    /// # Panics
+    /// If `obs` or `out` does not hold `n` rows.
+    pub fn act_with(&self, latent: EvalLatent, obs: &[f32], n: usize, out: &mut [f32]) {
         let l = 2 * self.act_dim;
         // candidates per state: rows are state-major (state i's k candidates are rows
         // i*k..(i+1)*k)
-        let k = match self.latent {
+        let k = match latent {
             EvalLatent::Best { candidates } => candidates.max(1) as usize,
             _ => 1,
         };
-        let z: Vec<f32> = match self.latent {
+        let z: Vec<f32> = match latent {
             EvalLatent::Zero => vec![0.0; n * l],
             EvalLatent::Sampled | EvalLatent::Best { .. } => {
                 let mut r = self.rng.lock().unwrap_or_else(|e| e.into_inner());
@@ -85,6 +81,32 @@ impl BcqlAgent {
                     .collect()
             }
         };
+        self.act_latents(k, &z, obs, n, out)
+    }
+
+    /// Actions from caller-given decoder latents: `k` candidates per state (`z`: `n * k`
+    /// rows of `2 * act_dim`, state-major), the critics' best of them when `k > 1`
+    /// ([`BcqlAgent::best_of`]'s score). What [`BcqlAgent::act_with`] computes after drawing
+    /// `z`; an exported policy given the same `z` must answer the same.
+    ///
+    /// # Panics
+    /// If `obs`, `z` or `out` does not hold `n` rows.
+    pub fn act_latents(&self, k: usize, z: &[f32], obs: &[f32], n: usize, out: &mut [f32]) {
+        let (k, l) = (k.max(1), 2 * self.act_dim);
+        assert_eq!(
+            obs.len(),
+            n * self.obs_dim,
+            "obs must hold n * obs_dim floats"
+        );
+        assert_eq!(z.len(), n * k * l, "z must hold n * k * 2 * act_dim floats");
+        assert_eq!(
+            out.len(),
+            n * self.act_dim,
+            "out must hold n * act_dim floats"
+        );
+        if n == 0 {
+            return;
+        }
         let a = tch::no_grad(|| {
             let o = Tensor::from_slice(obs)
                 .reshape([n as i64, self.obs_dim as i64])
@@ -94,7 +116,7 @@ impl BcqlAgent {
             } else {
                 o
             };
-            let z = Tensor::from_slice(&z)
+            let z = Tensor::from_slice(z)
                 .reshape([(n * k) as i64, l as i64])
                 .to_device(self.device);
             let a_dec = self.decoder.decode(&o, &z);
@@ -107,6 +129,30 @@ impl BcqlAgent {
 }
 
 impl BcqlAgent {
+    /// The VAE decoder (the behaviour model the actor perturbs).
+    pub fn decoder(&self) -> &Decoder {
+        &self.decoder
+    }
+
+    /// The perturbation actor.
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// The training's final multiplier, fixed in the agent.
+    pub fn lambda(&self) -> f64 {
+        self.lambda
+    }
+
+    /// The reward then cost critics, and how many of each.
+    pub fn critics(&self) -> (&QEnsemble, usize, usize) {
+        (
+            &self.critics,
+            self.reward_nets as usize,
+            self.cost_nets as usize,
+        )
+    }
+
     /// Of `k` candidate actions per state (`a`: `[n*k, act]`, state-major, `o` the repeated
     /// states), the one maximizing `min Q_r - lambda * min Q_c`: `[n, act]`.
     fn best_of(&self, o: &Tensor, a: &Tensor, n: usize, k: usize) -> Tensor {

@@ -47,6 +47,12 @@
 //! `nn::Optimizer` does not expose its moments), so checkpoints restore Adam's moments and
 //! step counts and resuming is bit-exact on CPU with fixed threads.
 //!
+//! # Export
+//! [`export`] writes a trained agent's policy (decoder, actor, critics, and the latent rule)
+//! as one safetensors file that plain PyTorch loads into `examples/python/rci_policy.py`.
+//! [`BcqlAgent::act_latents`] takes the latents as input, so an export can be compared with
+//! this crate's own actions exactly.
+//!
 //! # Cross-check against PyTorch
 //! `examples/osrl_crosscheck.rs` + `benchmarks/bcql_update.py --crosscheck DIR` replay two
 //! Faithful updates (same weights, minibatch and latents) in a PyTorch module written after
@@ -58,6 +64,7 @@ pub mod agent;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod export;
 pub mod learner;
 pub mod nets;
 pub mod stacked;
@@ -67,6 +74,7 @@ use serde::Serialize;
 pub use agent::BcqlAgent;
 pub use bench::{BenchResult, bench_side_by_side, bench_stacked, bench_updates, flops_per_update};
 pub use config::{BcqlConfig, CostMask, EvalLatent, Implementation, Multiplier, q_threshold};
+pub use export::POLICY_FORMAT;
 pub use learner::{Bcql, Dataset, Minibatch, Noise, StepStats};
 pub use stacked::{StackedBcql, StackedStats};
 

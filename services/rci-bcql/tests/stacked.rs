@@ -94,18 +94,27 @@ fn figures(l: &TrainLog) -> [(&'static str, f64); 8] {
     ]
 }
 
-/// Largest relative difference over every logged figure (exact zeros compare as equal).
+/// Largest difference over every logged figure, relative to that figure's largest magnitude
+/// over both logs. Relative to the value itself, a figure crossing zero (`qc_penalty` while
+/// lambda is ~0, `q_c` at ~1e-5) turned rounding into 100% "errors" on CPUs whose kernels
+/// round in another order (found on an AMD EPYC without AVX-512 or AMX).
 fn max_rel(alone: &[TrainLog], stacked: &[TrainLog]) -> (f64, String) {
     assert_eq!(alone.len(), stacked.len());
+    let n = figures(&alone[0]).len();
+    let mut scale = vec![0.0f64; n];
+    for l in alone.iter().chain(stacked) {
+        for (i, (_, v)) in figures(l).into_iter().enumerate() {
+            scale[i] = scale[i].max(v.abs());
+        }
+    }
     let mut worst = (0.0f64, String::new());
     for (x, y) in alone.iter().zip(stacked) {
         assert_eq!(x.update, y.update);
-        for ((name, a), (_, b)) in figures(x).into_iter().zip(figures(y)) {
-            let scale = a.abs().max(b.abs());
-            let rel = if scale == 0.0 {
+        for (i, ((name, a), (_, b))) in figures(x).into_iter().zip(figures(y)).enumerate() {
+            let rel = if scale[i] == 0.0 {
                 0.0
             } else {
-                (a - b).abs() / scale
+                (a - b).abs() / scale[i]
             };
             if rel > worst.0 {
                 worst = (rel, format!("{name} at update {}: {a} vs {b}", x.update));
@@ -171,10 +180,22 @@ fn a_stacked_bf16_run_equals_the_same_bf16_run_alone() {
     let data = datasets();
     let solo = alone(&data, UPDATES);
     let (_, logs) = stacked(&data);
+    // Where the CPU has bf16 units the kernels sum a stacked and a lone product in the same
+    // order. Without them libtorch emulates bf16 and rounds each product's f32 sum to bf16:
+    // a different summation order then moves a value by up to 2^-8, and those steps compound
+    // from update to update (2e-2 of a figure's scale after 200 updates on an AMD EPYC with
+    // neither AVX-512 nor AMX, 1e-4 over 200 with AMX). There the test compares the first 50
+    // updates (7e-4 measured there) at 5e-3: enough to catch runs that mix, whose figures differ
+    // at the first update.
+    let (upto, tol) = if rci_nn::bf16_units().is_some() {
+        (UPDATES as usize, 1e-4)
+    } else {
+        (50, 5e-3)
+    };
     for (k, ((_, a), s)) in solo.iter().zip(&logs).enumerate() {
-        let (rel, at) = max_rel(a, s);
-        eprintln!("bf16 run {k}: max relative difference {rel:.2e} ({at})");
-        assert!(rel <= 1e-4, "bf16 run {k}: {rel:.2e} at {at}");
+        let (rel, at) = max_rel(&a[..upto], &s[..upto]);
+        eprintln!("bf16 run {k}: max relative difference {rel:.2e} over {upto} updates ({at})");
+        assert!(rel <= tol, "bf16 run {k}: {rel:.2e} at {at}");
     }
 }
 
@@ -189,8 +210,12 @@ fn the_runs_written_back_continue_alone_as_the_runs_alone() {
         let mut logs = Vec::new();
         r.train_until(&data[w], UPDATES + 50, &mut |log| logs.push(log.clone()))
             .unwrap();
+        // Rounding differences compound with updates: 50 more updates after 200 reached
+        // 3e-4 of a figure's scale on an AMD EPYC (AVX2 only); a run resumed with another
+        // run's state would differ at its first update.
         let (rel, at) = max_rel(&ref_logs[UPDATES as usize..], &logs);
-        assert!(rel <= 1e-4, "run {k} resumed: {rel:.2e} at {at}");
+        eprintln!("run {k} resumed: max relative difference {rel:.2e} ({at})");
+        assert!(rel <= 2e-3, "run {k} resumed: {rel:.2e} at {at}");
         assert!(
             (r.lambda() - reference.lambda()).abs() <= 1e-4 * reference.lambda().abs().max(1e-6)
         );

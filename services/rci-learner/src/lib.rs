@@ -1,4 +1,5 @@
-//! The learner service: BCQ-Lagrangian on a costed dataset at a percentile budget, by the one
+//! The learner service (it also serves every finished run's policy, `rci.v1.Policy`, through
+//! [`rci_policy_server`]): BCQ-Lagrangian on a costed dataset at a percentile budget, by the one
 //! way to train on a dataset ([`rci_pipeline::train_on_dataset`]), a checkpoint per run
 //! ([`rci_bcql::Bcql::save`]), and online evaluation ([`rci_eval::evaluate`]). The
 //! algorithms are the library crates'; this crate validates, runs them off the async
@@ -36,6 +37,12 @@ rci_service::service_config! {
         checkpoint_every: u64 = 250,
         /// Address of the Prometheus `/metrics` endpoint (e.g. 0.0.0.0:9464); unset = off.
         metrics_listen: Option<String> = None,
+        /// The `rci.v1.Policy` service answers for every finished run; concurrent `Act` calls
+        /// are merged into one forward pass of at most this many rows (1 = no merging) ...
+        policy_batch_max_rows: usize = 1024,
+        /// ... waiting this many milliseconds after the first call for more (0: only the calls
+        /// already queued, which is what arrived during the previous pass).
+        policy_batch_max_wait_ms: f64 = 0.0,
     }
 }
 
@@ -47,6 +54,8 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("policy service: {0}")]
+    Policy(#[from] rci_policy_server::ServeError),
 }
 
 /// `InvalidArgument` -> `invalid_argument`: gRPC code names as Prometheus label values.
@@ -251,6 +260,18 @@ pub async fn serve(
     let learner_metrics = LearnerMetrics::register(&metrics)?;
     let _metrics_endpoint =
         rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics).await?;
+    // Finished runs only: run.json is written last, after the final checkpoint.
+    let policy = rci_policy_server::service(
+        rci_policy_server::PolicyStore::runs(cfg.data_dir.join("runs"), Some("run.json")),
+        rci_policy_server::BatchOptions {
+            max_rows: cfg.policy_batch_max_rows.max(1),
+            max_wait: Duration::from_secs_f64(cfg.policy_batch_max_wait_ms.max(0.0) / 1e3),
+        },
+        &metrics,
+    )?;
+    reporter
+        .set_serving::<rci_proto::v1::policy_server::PolicyServer<rci_policy_server::PolicyService>>()
+        .await;
     let svc = LearnerServer::new(Service {
         cfg: Arc::new(cfg),
         stopping,
@@ -261,7 +282,8 @@ pub async fn serve(
     let router = rci_service::server()
         .add_service(health)
         .add_service(reflection)
-        .add_service(svc);
+        .add_service(svc)
+        .add_service(policy);
     rci_service::serve_with_grace(listener, grace, shutdown, router).await?;
     Ok(())
 }

@@ -123,20 +123,11 @@ impl Batcher {
 fn run(rx: mpsc::Receiver<Request>, policy: BatchPolicy, on_flush: impl Fn(Flush)) {
     let mut models: Vec<(PathBuf, ReturnDecomposer)> = Vec::new();
     // Ends when every Batcher handle (the service) is gone.
-    while let Ok(first) = rx.recv() {
-        let deadline = Instant::now() + policy.max_wait;
-        let mut trajectories = first.batch.num_episodes();
-        let mut pending = vec![first];
-        while trajectories < policy.max_trajectories.max(1) {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match rx.recv_timeout(left) {
-                Ok(r) => {
-                    trajectories += r.batch.num_episodes();
-                    pending.push(r);
-                }
-                Err(_) => break,
-            }
-        }
+    let size = |r: &Request| r.batch.num_episodes();
+    while let Some(pending) =
+        rci_service::batch::gather(&rx, policy.max_trajectories, policy.max_wait, size)
+    {
+        let trajectories: usize = pending.iter().map(size).sum();
         let requests = pending.len();
         let start = Instant::now();
         // Group by model, keeping arrival order inside a group.

@@ -5,6 +5,7 @@
 //! throughput counters every data-moving service logs ([`Meter`]). Every server is built
 //! with [`server`], so over-size messages answer RESOURCE_EXHAUSTED ([`oversize`]).
 
+pub mod batch;
 pub mod config;
 pub mod meter;
 pub mod metrics;
@@ -191,6 +192,24 @@ pub fn endpoint_uri(addr: &str) -> String {
     }
 }
 
+/// The connections `listener` accepts, with Nagle's algorithm off. tonic sets `TCP_NODELAY`
+/// only on listeners it binds itself; on a stream of accepted sockets it is off, and then a
+/// response written as several segments waits for the peer's delayed ACK (40 ms on Linux):
+/// a 36 KB `Act` answer took 54 ms instead of 5 (measured, `rci bench --policy-only`).
+pub fn incoming(
+    listener: tokio::net::TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        if let Ok(s) = &s
+            && let Err(e) = s.set_nodelay(true)
+        {
+            tracing::warn!(error = %e, "setting TCP_NODELAY on an accepted connection");
+        }
+        s
+    })
+}
+
 /// Serve `router` on `listener` until `shutdown` completes, then let in-flight requests run
 /// on for at most `grace`; logs whether they drained or were cut off.
 pub async fn serve_with_grace(
@@ -204,7 +223,7 @@ pub async fn serve_with_grace(
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let signalled = Arc::new(AtomicBool::new(false));
     let flag = signalled.clone();
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let incoming = incoming(listener);
     let server = router.serve_with_incoming_shutdown(incoming, async move {
         shutdown.await;
         flag.store(true, Ordering::SeqCst);

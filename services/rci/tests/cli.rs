@@ -309,7 +309,8 @@ fn costs_then_learn_then_evaluate() {
         String::from_utf8_lossy(&o.stdout).contains("budget P30"),
         "budget candidates are printed"
     );
-    let o = rci(&[
+    let run = dir.path().join("run-uniform");
+    let learn_saved = [
         "learn",
         "--dataset",
         costed.to_str().unwrap(),
@@ -317,12 +318,59 @@ fn costs_then_learn_then_evaluate() {
         "3",
         "--eval-episodes",
         "8",
-    ]);
+        "--save",
+        run.to_str().unwrap(),
+    ];
+    let o = rci(&learn_saved);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(
         text.contains("uniform") && text.contains("violation rate"),
         "{text}"
+    );
+    // the saved run: the learner's layout, exportable, never overwritten
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(record["env"]["env"], "reach", "{record}");
+    assert_eq!(record["updates"], 3, "{record}");
+    let o = rci(&learn_saved);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("already holds a run"), "{}", stderr(&o));
+    let file = dir.path().join("policy.safetensors");
+    let o = rci(&[
+        "policy",
+        "export",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(file.metadata().unwrap().len() > 1000);
+    let o = rci(&[
+        "policy",
+        "export",
+        "--checkpoint",
+        dir.path().to_str().unwrap(),
+        "--out",
+        dir.path().join("none.safetensors").to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success(),
+        "a folder without a checkpoint is refused"
+    );
+    assert!(!dir.path().join("none.safetensors").exists());
+    let o = rci(&[
+        "policy",
+        "serve",
+        "--checkpoint",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("holds no BCQ-L checkpoint"),
+        "{}",
+        stderr(&o)
     );
     let o = rci(&[
         "learn",

@@ -27,11 +27,13 @@ fn docker_runs() -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
-/// `docker-compose -p project -f deploy/docker-compose.yml args...` with the port set.
-fn compose(project: &str, port: u16, args: &[&str]) -> std::process::Output {
+/// `docker-compose -p project -f deploy/docker-compose.yml args...` with the published
+/// ports set (the coordinator's, the learner's policy service's).
+fn compose(project: &str, (port, policy_port): (u16, u16), args: &[&str]) -> std::process::Output {
     Command::new("docker-compose")
         .current_dir(repo().join("deploy"))
         .env("RCI_PORT", port.to_string())
+        .env("RCI_POLICY_PORT", policy_port.to_string())
         .args(["-p", project, "-f", "docker-compose.yml"])
         .args(args)
         .output()
@@ -42,11 +44,13 @@ fn compose(project: &str, port: u16, args: &[&str]) -> std::process::Output {
 struct Project {
     name: String,
     port: u16,
+    policy_port: u16,
 }
 
 impl Drop for Project {
     fn drop(&mut self) {
-        let _ = compose(&self.name, self.port, &["down", "-v", "--timeout", "5"]);
+        let ports = (self.port, self.policy_port);
+        let _ = compose(&self.name, ports, &["down", "-v", "--timeout", "5"]);
     }
 }
 
@@ -77,8 +81,13 @@ fn up(prefix: &str) -> Option<Project> {
     let project = Project {
         name: format!("{prefix}{}", std::process::id()),
         port: free_port(),
+        policy_port: free_port(),
     };
-    let up = compose(&project.name, project.port, &["up", "-d"]);
+    let up = compose(
+        &project.name,
+        (project.port, project.policy_port),
+        &["up", "-d"],
+    );
     assert!(
         up.status.success(),
         "compose up: {}",
@@ -466,6 +475,42 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
     assert!(
         docker_logs(&ctr("learner")).contains("resuming from a checkpoint"),
         "the restarted learner did not resume the run"
+    );
+
+    // the restarted learner serves the run's policy on its published port
+    let run_id = done.train.as_ref().unwrap().run_id.clone();
+    let mut policy = rci_proto::v1::policy_client::PolicyClient::connect(format!(
+        "http://127.0.0.1:{}",
+        project.policy_port
+    ))
+    .await
+    .expect("the learner's policy port answers");
+    let info = policy
+        .describe(v1::DescribeRequest {
+            run_id: run_id.clone(),
+        })
+        .await
+        .expect("Describe the trained run")
+        .into_inner();
+    assert_eq!(info.updates, 1000, "{info:?}");
+    assert!(info.env_json.contains("reach"), "{info:?}");
+    let rows = 3;
+    let acted = policy
+        .act(v1::ActRequest {
+            run_id,
+            observations: vec![0.1; rows * info.obs_dim as usize],
+            rows: rows as u32,
+            deterministic: true,
+        })
+        .await
+        .expect("Act on the trained run")
+        .into_inner();
+    assert_eq!(acted.actions.len(), rows * info.act_dim as usize);
+    assert!(
+        acted
+            .actions
+            .iter()
+            .all(|a| a.is_finite() && a.abs() <= info.max_action as f32)
     );
 
     let dir = tempfile::tempdir().unwrap();

@@ -228,6 +228,26 @@ async fn every_service_exports_its_metrics() {
         0.0
     );
 
+    // the learner's policy service counts its forward passes (none yet: a Describe of an
+    // unknown run is refused before any)
+    let mut pc = rci_proto::v1::policy_client::PolicyClient::new(channel(&learner).await);
+    let e = pc
+        .describe(v1::DescribeRequest {
+            run_id: "run-none".into(),
+        })
+        .await
+        .expect_err("no such run");
+    assert_eq!(e.code(), tonic::Code::NotFound, "{e:?}");
+    let l = scrape(&m_learner).await;
+    assert_eq!(
+        value(
+            &l,
+            "rci_policy_flush_requests_count",
+            &[("service", "learner")]
+        ),
+        0.0
+    );
+
     // every metric the shipped Grafana dashboard queries is one some service exports
     let all = [c, a, r, l].concat();
     let dash = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -32,6 +32,9 @@ pub struct BenchArgs {
     /// Only the matmul ceilings and the BCQ-L update rows (f32, bf16, PyTorch beside them).
     #[arg(long)]
     pub bcql_only: bool,
+    /// Only the policy-serving rows (in process and over gRPC, batch 1 and 256, merging).
+    #[arg(long)]
+    pub policy_only: bool,
     /// Where the Parquet round trip writes its scratch file.
     #[arg(long, default_value = "target/bench-scratch")]
     pub scratch: PathBuf,
@@ -48,8 +51,14 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         println!("{t}");
         return Ok(());
     }
+    if a.policy_only {
+        super::bench_policy::rows(&mut t, a.quick);
+        println!("{t}");
+        return Ok(());
+    }
     if a.system_only {
         super::bench_system::rows(&mut t, a.quick);
+        super::bench_policy::rows(&mut t, a.quick);
         println!("{t}");
         return Ok(());
     }
@@ -181,6 +190,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     }
     if !a.no_system {
         super::bench_system::rows(&mut t, a.quick);
+        super::bench_policy::rows(&mut t, a.quick);
     }
     println!("{t}");
     Ok(())

@@ -42,6 +42,10 @@ pub struct LearnArgs {
     pub eval_episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Save the trained run here (checkpoint + `run.json`, the learner service's layout), for
+    /// `rci policy serve` and `rci policy export`. Refuses a folder that already holds a run.
+    #[arg(long)]
+    pub save: Option<PathBuf>,
 }
 
 pub fn run(a: LearnArgs) -> anyhow::Result<()> {
@@ -50,6 +54,14 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         "--budget-percentile {} is outside [0, 100]",
         a.budget_percentile
     );
+    if let Some(dir) = &a.save {
+        // checked before hours of training, not after
+        anyhow::ensure!(
+            !dir.join("run.json").exists(),
+            "--save {}: already holds a run (run.json); choose another folder",
+            dir.display()
+        );
+    }
     let ds = StoredDataset::read(&a.dataset)?;
     if let Some(want) = a.env {
         ds.expect_env(want)?;
@@ -81,6 +93,32 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         &EvalConfig::new(a.eval_episodes, a.seed),
     );
     let (kind, method, budget, cfg) = (ds.kind, ds.method.to_string(), trained.budget, trained.cfg);
+    if let Some(dir) = &a.save {
+        trained.learner.save(dir)?;
+        // the learner's record (RunInfo) field for field; written last, as the learner does
+        let record = serde_json::json!({
+            "dataset": a.dataset.display().to_string(),
+            "env": ds.env,
+            "method": method,
+            "budget_percentile": a.budget_percentile,
+            "budget": budget,
+            "preset": format!("{:?}", a.preset).to_lowercase(),
+            "updates": cfg.updates,
+            "seed": a.seed,
+            "lambda": trained.learner.lambda(),
+            "eval": {
+                "episodes": a.eval_episodes,
+                "violation_rate": result.violation_rate,
+                "mean_return": result.mean_return,
+                "return_se": result.return_se,
+            },
+        });
+        std::fs::write(dir.join("run.json"), serde_json::to_string_pretty(&record)?)?;
+        eprintln!(
+            "run saved in {} (rci policy serve --checkpoint {0})",
+            dir.display()
+        );
+    }
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED);
     t.set_header(vec![

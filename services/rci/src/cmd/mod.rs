@@ -1,5 +1,6 @@
 pub mod bench;
 pub mod bench_learners;
+pub mod bench_policy;
 pub mod bench_system;
 pub mod costs;
 pub mod dataset;

@@ -1,6 +1,10 @@
-//! `rci policy train`: a safety-unaware PPO behaviour policy (reward only, paper Table 2).
+//! `rci policy train`: a safety-unaware PPO behaviour policy (reward only, paper Table 2);
+//! `rci policy serve` and `rci policy export`: trained BCQ-L policies over gRPC and as a
+//! PyTorch-loadable file (both in `rci-policy-server`).
 
 use std::path::PathBuf;
+
+use anyhow::Context;
 
 use clap::{Args, Subcommand, ValueEnum};
 use rci_envs::EnvKind;
@@ -12,6 +16,95 @@ use crate::progress;
 pub enum PolicyCmd {
     /// Train PPO on the task's reward and save the policy (safetensors + config JSON).
     Train(TrainArgs),
+    /// Serve trained BCQ-L policies over gRPC (`rci.v1.Policy`: Act, Describe), merging
+    /// concurrent calls into one forward pass.
+    Serve(ServeArgs),
+    /// Write a BCQ-L checkpoint's policy (decoder + actor) as one safetensors file that plain
+    /// PyTorch loads (`examples/python/rci_policy.py`).
+    Export(ExportArgs),
+}
+
+#[derive(Debug, Args)]
+#[group(required = true, multiple = false)]
+pub struct ServeFrom {
+    /// A folder of run folders (the learner's `runs/`, or `rci learn --save` targets): each
+    /// is served under its folder name.
+    #[arg(long)]
+    pub runs: Option<PathBuf>,
+    /// One checkpoint folder (`rci learn --save DIR`), also answering an empty run_id.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub from: ServeFrom,
+    #[arg(long, default_value = "127.0.0.1:50055")]
+    pub listen: String,
+    /// Flush a merged forward pass at this many rows (1 = no merging) ...
+    #[arg(long, default_value_t = 1024)]
+    pub batch_max_rows: usize,
+    /// ... waiting this many milliseconds after its first call for more (0: only the calls
+    /// already queued, which is what arrived during the previous pass).
+    #[arg(long, default_value_t = 0.0)]
+    pub batch_max_wait_ms: f64,
+    /// Prometheus `/metrics` address (e.g. 127.0.0.1:9464); unset = off.
+    #[arg(long)]
+    pub metrics_listen: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// A BCQ-L checkpoint folder (`rci learn --save`, a learner run folder).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The safetensors file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.batch_max_wait_ms.is_finite() && a.batch_max_wait_ms >= 0.0,
+        "--batch-max-wait-ms {} must be a finite number >= 0",
+        a.batch_max_wait_ms
+    );
+    let store = match (a.from.runs, a.from.checkpoint) {
+        (Some(root), _) => rci_policy_server::PolicyStore::runs(root, None),
+        (_, Some(dir)) => rci_policy_server::PolicyStore::single(&dir)?,
+        (None, None) => unreachable!("clap requires one"),
+    };
+    let batch = rci_policy_server::BatchOptions {
+        max_rows: a.batch_max_rows.max(1),
+        max_wait: std::time::Duration::from_secs_f64(a.batch_max_wait_ms / 1e3),
+    };
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind(&a.listen)
+            .await
+            .with_context(|| format!("binding --listen {}", a.listen))?;
+        eprintln!("serving policies on {} (Ctrl-C stops)", a.listen);
+        rci_policy_server::serve(
+            listener,
+            store,
+            batch,
+            a.metrics_listen.as_deref(),
+            rci_service::shutdown_signal(),
+        )
+        .await?;
+        Ok(())
+    })
+}
+
+fn export(a: ExportArgs) -> anyhow::Result<()> {
+    rci_policy_server::export(&a.checkpoint, &a.out)?;
+    println!(
+        "policy of {} written to {} (load it with examples/python/rci_policy.py)",
+        a.checkpoint.display(),
+        a.out.display()
+    );
+    Ok(())
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -46,7 +139,11 @@ pub struct TrainArgs {
 }
 
 pub fn run(cmd: PolicyCmd) -> anyhow::Result<()> {
-    let PolicyCmd::Train(a) = cmd;
+    let a = match cmd {
+        PolicyCmd::Train(a) => a,
+        PolicyCmd::Serve(a) => return serve(a),
+        PolicyCmd::Export(a) => return export(a),
+    };
     let mut cfg = match a.preset {
         Preset::Quick => PpoConfig::quick(a.env),
         Preset::Paper => PpoConfig::paper(a.env),
