@@ -52,13 +52,13 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     if a.policy_only {
-        super::bench_policy::rows(&mut t, a.quick);
+        super::bench_policy::rows(&mut t, a.quick, !a.no_python);
         println!("{t}");
         return Ok(());
     }
     if a.system_only {
         super::bench_system::rows(&mut t, a.quick);
-        super::bench_policy::rows(&mut t, a.quick);
+        super::bench_policy::rows(&mut t, a.quick, !a.no_python);
         println!("{t}");
         return Ok(());
     }
@@ -190,7 +190,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     }
     if !a.no_system {
         super::bench_system::rows(&mut t, a.quick);
-        super::bench_policy::rows(&mut t, a.quick);
+        super::bench_policy::rows(&mut t, a.quick, !a.no_python);
     }
     println!("{t}");
     Ok(())

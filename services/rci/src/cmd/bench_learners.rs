@@ -17,7 +17,7 @@ fn torch_pythonpath() -> Option<String> {
     Some(std::path::Path::new(lib).parent()?.display().to_string())
 }
 
-fn python(script: &str, args: &[String]) -> anyhow::Result<String> {
+pub(crate) fn python(script: &str, args: &[String]) -> anyhow::Result<String> {
     let py = option_env!("RCI_PYTHON").unwrap_or("python3");
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../benchmarks/");
     let mut cmd = Command::new(py);

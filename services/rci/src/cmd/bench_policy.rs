@@ -34,13 +34,14 @@ fn rate(rows: usize, min: Duration, mut f: impl FnMut()) -> f64 {
     (calls * rows) as f64 / t.elapsed().as_secs_f64()
 }
 
-pub fn rows(t: &mut Table, quick: bool) {
-    if let Err(e) = measure(t, quick) {
+/// `with_python`: also the PyTorch rows (the exported module through the test venv).
+pub fn rows(t: &mut Table, quick: bool, with_python: bool) {
+    if let Err(e) = measure(t, quick, with_python) {
         t.add_row(vec!["policy serving".into(), "-".into(), "".into(), e]);
     }
 }
 
-fn measure(t: &mut Table, quick: bool) -> Result<(), String> {
+fn measure(t: &mut Table, quick: bool, with_python: bool) -> Result<(), String> {
     let min = Duration::from_millis(if quick { 300 } else { 2000 });
     let dir = tempfile::tempdir().map_err(|e| format!("no scratch dir: {e}"))?;
     let mut cfg = rci_pipeline::LearnerPreset::Paper.config(EnvKind::Highway);
@@ -65,6 +66,9 @@ fn measure(t: &mut Table, quick: bool) -> Result<(), String> {
             "actions/s".into(),
             "BcqlAgent::act_with, paper Highway nets, f32".into(),
         ]);
+    }
+    if with_python {
+        python_rows(t, dir.path(), min, &local);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -170,4 +174,39 @@ fn measure(t: &mut Table, quick: bool) -> Result<(), String> {
         };
     }
     Ok(())
+}
+
+/// The same policy in PyTorch, side by side: the exported nn.Module (z = 0) through
+/// `benchmarks/policy_act.py`, timed by the same protocol.
+fn python_rows(t: &mut Table, dir: &std::path::Path, min: Duration, local: &[f64]) {
+    let file = dir.join("policy.safetensors");
+    let py = rci_policy_server::export(&dir.join("run-bench"), &file)
+        .map_err(anyhow::Error::from)
+        .and_then(|()| {
+            let args = [file.display().to_string(), min.as_secs_f64().to_string()];
+            let out = super::bench_learners::python("policy_act.py", &args)?;
+            Ok(serde_json::from_str::<serde_json::Value>(out.trim())?)
+        });
+    for (i, n) in [1usize, 256].into_iter().enumerate() {
+        let what = format!("policy act in PyTorch, batch {n}");
+        match &py {
+            Ok(v) => {
+                let r = v[format!("batch{n}")].as_f64().unwrap_or(f64::NAN);
+                t.add_row(vec![
+                    what,
+                    format!("{r:.0}"),
+                    "actions/s".into(),
+                    format!(
+                        "the exported nn.Module, torch {} with {} threads; Rust {:.2}x",
+                        v["torch"].as_str().unwrap_or("?"),
+                        v["threads"],
+                        local[i] / r
+                    ),
+                ]);
+            }
+            Err(e) => {
+                t.add_row(vec![what, "-".into(), "".into(), e.to_string()]);
+            }
+        }
+    }
 }
