@@ -479,68 +479,33 @@ async fn run_shard(
         lease.episode_end,
     )?;
     let Worker { pool, bulk, meter } = worker;
-    let mut batch = roll_out(pool.clone(), gen_cfg, meter.clone()).await?;
-    if redistributor.is_none() {
-        let ch = connect(&cfg.redistributor)
-            .await
-            .map_err(|e| Status::unavailable(format!("redistributor: {e}")))?;
-        *redistributor = Some(
-            RedistributorClient::new(ch)
-                .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        );
-    }
-    let client = redistributor.as_mut().expect("connected above");
+    let batch = roll_out(pool.clone(), gen_cfg, meter.clone()).await?;
     let start = Instant::now();
-    let key = |shm_sequence| v1::PutShardRequest {
-        msg: Some(put_shard_request::Msg::Key(v1::ShardKey {
-            job_id: lease.job_id.clone(),
-            shard_id: lease.shard_id,
-            shm_sequence,
-            episode_start: lease.episode_start,
-            episode_end: lease.episode_end,
-        })),
-    };
-    let end = |messages| v1::PutShardRequest {
-        msg: Some(put_shard_request::Msg::End(rci_proto::stream_end::end(
-            messages,
-        ))),
-    };
-    let (put, grpc_bytes, shm_bytes) = match bulk {
-        Bulk::Grpc => {
-            let chunks = batch_to_chunks(&batch);
-            let bytes: usize = chunks.iter().map(Message::encoded_len).sum();
-            let n = chunks.len();
-            let msgs = std::iter::once(key(None))
-                .chain(chunks.into_iter().map(|c| v1::PutShardRequest {
-                    msg: Some(put_shard_request::Msg::Chunk(c)),
-                }))
-                .chain(std::iter::once(end(n)));
-            let put = client.put_shard(tokio_stream::iter(msgs)).await;
-            (put, bytes as u64, 0)
-        }
-        Bulk::Shm(sender) => {
-            let (job, shard, sender) = (lease.job_id.clone(), lease.shard_id, sender.clone());
-            // Encoding straight into the loan is synchronous and CPU-bound: off the runtime.
-            let (batch_back, sent) = tokio::task::spawn_blocking(move || {
-                let r = sender.send(&batch, &job, shard);
-                (batch, r)
-            })
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?;
-            batch = batch_back;
-            let (sequence, bytes) = sent?;
-            let put = client
-                .put_shard(tokio_stream::iter([key(Some(sequence)), end(0)]))
-                .await;
-            (put, 0, bytes)
+    // A redistributor that is down (restarting after a crash) is not the shard's fault: keep
+    // the lease (the heartbeats go on) and retry the upload, instead of giving the shard back
+    // and spending one of its attempts. Found by the compose crash test: uploads failing in
+    // 4 ms each burnt all 5 attempts of a shard in the 1.5 s a killed redistributor took to
+    // come back, and failed the job.
+    let mut backoff = UPLOAD_RETRY_FIRST;
+    let (batch, grpc_bytes, shm_bytes) = {
+        let mut batch = batch;
+        loop {
+            let (back, sent) = upload(cfg, bulk, redistributor, lease, batch).await?;
+            batch = back;
+            match sent {
+                Ok((g, m)) => break (batch, g, m),
+                Err(e)
+                    if e.code() == tonic::Code::Unavailable
+                        && start.elapsed() + backoff < UPLOAD_RETRY_FOR =>
+                {
+                    tracing::warn!(error = %e, retry_in_s = backoff.as_secs_f64(), "redistributor unavailable; retrying the upload");
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(UPLOAD_RETRY_MAX);
+                }
+                Err(e) => return Err(e),
+            }
         }
     };
-    if put.is_err() {
-        // Reconnect next time: the redistributor may have restarted.
-        *redistributor = None;
-    }
-    put?;
     Meter::add(&meter.shards, 1);
     Meter::add(&meter.grpc_bytes, grpc_bytes);
     Meter::add(&meter.shm_bytes, shm_bytes);
@@ -565,4 +530,91 @@ async fn run_shard(
         .into_inner();
     tracing::info!(recorded = done.recorded, "shard complete");
     Ok(())
+}
+
+/// How long an upload is retried while the redistributor is unavailable (it restarts in
+/// seconds, and the lease lives on through heartbeats), and the backoff between tries.
+const UPLOAD_RETRY_FOR: Duration = Duration::from_secs(30);
+const UPLOAD_RETRY_FIRST: Duration = Duration::from_millis(100);
+const UPLOAD_RETRY_MAX: Duration = Duration::from_secs(2);
+
+/// One upload of a shard's batch to the redistributor by the configured bulk path,
+/// connecting first when there is no connection. The batch comes back with the bytes sent
+/// (gRPC, shared memory) or the upload's error; after an error the connection is dropped, so
+/// the next try reconnects to a restarted redistributor. The outer error loses the batch (the
+/// encoding task panicked).
+async fn upload(
+    cfg: &ActorConfig,
+    bulk: &Bulk,
+    redistributor: &mut Option<RedistributorClient<Channel>>,
+    lease: &v1::ShardLease,
+    batch: TrajectoryBatch,
+) -> Result<(TrajectoryBatch, Result<(u64, u64), Status>), Status> {
+    if redistributor.is_none() {
+        match connect(&cfg.redistributor).await {
+            Ok(ch) => {
+                *redistributor = Some(
+                    RedistributorClient::new(ch)
+                        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                        .max_encoding_message_size(MAX_MESSAGE_BYTES),
+                )
+            }
+            Err(e) => {
+                let e = Status::unavailable(format!("redistributor: {e}"));
+                return Ok((batch, Err(e)));
+            }
+        }
+    }
+    let client = redistributor.as_mut().expect("connected above");
+    let key = |shm_sequence| v1::PutShardRequest {
+        msg: Some(put_shard_request::Msg::Key(v1::ShardKey {
+            job_id: lease.job_id.clone(),
+            shard_id: lease.shard_id,
+            shm_sequence,
+            episode_start: lease.episode_start,
+            episode_end: lease.episode_end,
+        })),
+    };
+    let end = |messages| v1::PutShardRequest {
+        msg: Some(put_shard_request::Msg::End(rci_proto::stream_end::end(
+            messages,
+        ))),
+    };
+    let (batch, put, grpc_bytes, shm_bytes) = match bulk {
+        Bulk::Grpc => {
+            let chunks = batch_to_chunks(&batch);
+            let bytes: usize = chunks.iter().map(Message::encoded_len).sum();
+            let n = chunks.len();
+            let msgs = std::iter::once(key(None))
+                .chain(chunks.into_iter().map(|c| v1::PutShardRequest {
+                    msg: Some(put_shard_request::Msg::Chunk(c)),
+                }))
+                .chain(std::iter::once(end(n)));
+            let put = client.put_shard(tokio_stream::iter(msgs)).await;
+            (batch, put, bytes as u64, 0)
+        }
+        Bulk::Shm(sender) => {
+            let (job, shard, sender) = (lease.job_id.clone(), lease.shard_id, sender.clone());
+            // Encoding straight into the loan is synchronous and CPU-bound: off the runtime.
+            let (batch, sent) = tokio::task::spawn_blocking(move || {
+                let r = sender.send(&batch, &job, shard);
+                (batch, r)
+            })
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+            let (sequence, bytes) = match sent {
+                Ok(s) => s,
+                Err(e) => return Ok((batch, Err(e))),
+            };
+            let put = client
+                .put_shard(tokio_stream::iter([key(Some(sequence)), end(0)]))
+                .await;
+            (batch, put, 0, bytes)
+        }
+    };
+    if put.is_err() {
+        // Reconnect next time: the redistributor may have restarted.
+        *redistributor = None;
+    }
+    Ok((batch, put.map(|_| (grpc_bytes, shm_bytes))))
 }

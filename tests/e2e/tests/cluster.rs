@@ -485,3 +485,74 @@ async fn upload_one_shard_by_hand(
     redc.put_shard(tokio_stream::iter(msgs)).await.unwrap();
     (reg, id, lease, part)
 }
+
+/// A redistributor that is down (a crashed one restarting) is not the shard's fault: the
+/// actor keeps its lease and retries the upload, so the shard spends no attempt. With one
+/// attempt per shard, a shard given back would fail the job (it did before the retry: the
+/// compose crash test saw a shard burn all 5 attempts in the 1.5 s a killed redistributor
+/// took to come back).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_upload_waits_for_a_restarting_redistributor_without_spending_attempts() {
+    let dir = tempfile::tempdir().unwrap();
+    // the redistributor's address, free until it starts
+    let addr = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap();
+    let uri = format!("http://{addr}");
+    let coord = rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
+        data_dir: dir.path().join("coord"),
+        redistributor: uri.clone(),
+        lease_ttl_s: 30.0,
+        heartbeat_s: 1.0,
+        shard_episodes: 16,
+        poll_ms: 50,
+        grace_s: 5.0,
+        max_attempts: 1,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let _actor = rci_cluster::actor(rci_actor::ActorConfig {
+        coordinator: coord.uri(),
+        redistributor: uri,
+        name: "patient".into(),
+        threads: 1,
+        poll_ms: 50,
+        grace_s: 5.0,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let mut c = coordinator_client(&coord).await;
+    let job = submit(&mut c, reach_spec(32, 5, 0), "sparse").await;
+    // the actor rolls out its first shard and finds no redistributor
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let now = c
+        .get_job(v1::GetJobRequest {
+            job_id: job.job_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(now.state(), JobState::Running, "{now:?}");
+    assert_eq!(now.shards_done, 0, "no redistributor yet: {now:?}");
+    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let red = tokio::spawn(rci_redistributor::serve(
+        listener,
+        rci_redistributor::RedistributorConfig {
+            spool_dir: dir.path().join("spool"),
+            grace_s: 5.0,
+            ..Default::default()
+        },
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(60)).await;
+    assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
+    assert_eq!((done.episodes_done, done.shards_done), (32, 2));
+    let _ = stop.send(());
+    red.await.unwrap().unwrap();
+}
