@@ -479,7 +479,7 @@ async fn run_shard(
         lease.episode_end,
     )?;
     let Worker { pool, bulk, meter } = worker;
-    let batch = roll_out(pool.clone(), gen_cfg, meter.clone()).await?;
+    let mut batch = roll_out(pool.clone(), gen_cfg, meter.clone()).await?;
     let start = Instant::now();
     // A redistributor that is down (restarting after a crash) is not the shard's fault: keep
     // the lease (the heartbeats go on) and retry the upload, instead of giving the shard back
@@ -487,23 +487,20 @@ async fn run_shard(
     // 4 ms each burnt all 5 attempts of a shard in the 1.5 s a killed redistributor took to
     // come back, and failed the job.
     let mut backoff = UPLOAD_RETRY_FIRST;
-    let (batch, grpc_bytes, shm_bytes) = {
-        let mut batch = batch;
-        loop {
-            let (back, sent) = upload(cfg, bulk, redistributor, lease, batch).await?;
-            batch = back;
-            match sent {
-                Ok((g, m)) => break (batch, g, m),
-                Err(e)
-                    if e.code() == tonic::Code::Unavailable
-                        && start.elapsed() + backoff < UPLOAD_RETRY_FOR =>
-                {
-                    tracing::warn!(error = %e, retry_in_s = backoff.as_secs_f64(), "redistributor unavailable; retrying the upload");
-                    tokio::time::sleep(backoff).await;
-                    backoff = (backoff * 2).min(UPLOAD_RETRY_MAX);
-                }
-                Err(e) => return Err(e),
+    let (grpc_bytes, shm_bytes) = loop {
+        let (back, sent) = upload(cfg, bulk, redistributor, lease, batch).await?;
+        batch = back;
+        match sent {
+            Ok(bytes) => break bytes,
+            Err(e)
+                if e.code() == tonic::Code::Unavailable
+                    && start.elapsed() + backoff < UPLOAD_RETRY_FOR =>
+            {
+                tracing::warn!(error = %e, retry_in_s = backoff.as_secs_f64(), "redistributor unavailable; retrying the upload");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(UPLOAD_RETRY_MAX);
             }
+            Err(e) => return Err(e),
         }
     };
     Meter::add(&meter.shards, 1);

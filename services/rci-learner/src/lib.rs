@@ -262,7 +262,10 @@ pub async fn serve(
         rci_service::metrics::maybe_serve(cfg.metrics_listen.as_deref(), &metrics).await?;
     // Finished runs only: run.json is written last, after the final checkpoint.
     let policy = rci_policy_server::service(
-        rci_policy_server::PolicyStore::runs(cfg.data_dir.join("runs"), Some("run.json")),
+        rci_policy_server::PolicyStore::runs(
+            cfg.data_dir.join("runs"),
+            Some(rci_pipeline::RUN_FILE),
+        ),
         rci_policy_server::BatchOptions {
             max_rows: cfg.policy_batch_max_rows.max(1),
             max_wait: Duration::from_secs_f64(cfg.policy_batch_max_wait_ms.max(0.0) / 1e3),

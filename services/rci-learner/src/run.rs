@@ -18,16 +18,14 @@ use rci_bcql::{Bcql, BcqlAgent};
 use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate};
 use rci_pipeline::{
-    Checkpoints, DatasetRun, DatasetRunError, LearnerPreset, Outcome, StoredDataset,
-    train_checkpointed, train_stack_checkpointed,
+    Checkpoints, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome, RUN_FILE,
+    RunRecord, StoredDataset, train_checkpointed, train_stack_checkpointed,
 };
 use rci_proto::{FieldError, v1};
-use serde::{Deserialize, Serialize};
 
 use crate::LearnerConfig;
 
 pub use rci_service::spec::{MAX_EVAL_EPISODES, MAX_UPDATES};
-const RUN_FILE: &str = "run.json";
 const CHUNK_BYTES: usize = 1024 * 1024;
 
 #[derive(Debug, thiserror::Error)]
@@ -48,32 +46,6 @@ pub enum LearnError {
 
 fn internal(e: impl std::fmt::Display) -> LearnError {
     LearnError::Internal(e.to_string())
-}
-
-/// What a run folder records besides the checkpoint, for later evaluation.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct RunInfo {
-    dataset: String,
-    env: EnvConfig,
-    method: String,
-    budget_percentile: f64,
-    budget: f64,
-    preset: String,
-    updates: u64,
-    seed: u64,
-    /// The finished run's answer (absent in folders from before runs were resumable).
-    #[serde(default)]
-    lambda: Option<f64>,
-    #[serde(default)]
-    eval: Option<EvalRecord>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct EvalRecord {
-    episodes: u64,
-    violation_rate: f64,
-    mean_return: f64,
-    return_se: f64,
 }
 
 /// The XXH3 of a dataset file's bytes, the part of every run id that names the data.
@@ -390,7 +362,7 @@ fn finish(
     let (learner, budget, env) = (trained.learner, trained.budget, ds.env.clone());
     let dir = &p.dir;
     learner.save(dir).map_err(internal)?;
-    let info = RunInfo {
+    let info = RunRecord {
         dataset: path.display().to_string(),
         env: env.clone(),
         method: ds.method.to_string(),
@@ -404,7 +376,7 @@ fn finish(
     };
     let eval = (p.spec.eval_episodes > 0)
         .then(|| eval(&env, learner.agent(), p.spec.eval_episodes, p.spec.seed));
-    let info = RunInfo {
+    let info = RunRecord {
         eval: eval.as_ref().map(|e| EvalRecord {
             episodes: e.episodes,
             violation_rate: e.violation_rate,
@@ -413,11 +385,8 @@ fn finish(
         }),
         ..info
     };
-    // run.json last, through a rename: its presence means the run is finished
-    let tmp = dir.join(format!("{RUN_FILE}.tmp"));
-    std::fs::write(&tmp, serde_json::to_string_pretty(&info).map_err(internal)?)
-        .map_err(internal)?;
-    std::fs::rename(&tmp, dir.join(RUN_FILE)).map_err(internal)?;
+    // run.json last: its presence means the run is finished
+    info.write(dir).map_err(internal)?;
     let _ = std::fs::remove_dir_all(dir.join(PARTIAL_DIR));
     Ok(response(p.run_id.clone(), &info))
 }
@@ -425,7 +394,7 @@ fn finish(
 /// The partial checkpoint's folder inside a run's folder.
 const PARTIAL_DIR: &str = "partial";
 
-fn response(run_id: String, info: &RunInfo) -> v1::TrainResponse {
+fn response(run_id: String, info: &RunRecord) -> v1::TrainResponse {
     v1::TrainResponse {
         run_id,
         budget: info.budget,
@@ -442,10 +411,9 @@ fn response(run_id: String, info: &RunInfo) -> v1::TrainResponse {
 
 /// The answer of a run that finished in `dir`, if it did.
 fn finished(dir: &Path, run_id: &str) -> Result<Option<v1::TrainResponse>, LearnError> {
-    let Ok(json) = std::fs::read_to_string(dir.join(RUN_FILE)) else {
+    let Some(info) = RunRecord::read(dir).map_err(internal)? else {
         return Ok(None);
     };
-    let info: RunInfo = serde_json::from_str(&json).map_err(internal)?;
     Ok(info
         .lambda
         .is_some()
@@ -500,9 +468,9 @@ pub(crate) fn evaluate_run(
         )));
     }
     let dir = run_dir(cfg, run_id)?;
-    let info: RunInfo =
-        serde_json::from_str(&std::fs::read_to_string(dir.join(RUN_FILE)).map_err(internal)?)
-            .map_err(internal)?;
+    let info = RunRecord::read(&dir)
+        .map_err(internal)?
+        .ok_or_else(|| LearnError::NotFound(format!("run `{run_id}`")))?;
     let learner = Bcql::load(&dir, rci_nn::default_device()).map_err(internal)?;
     Ok(eval(&info.env, learner.agent(), episodes, seed))
 }

@@ -19,6 +19,57 @@ use rci_core::TrajectoryBatch;
 use rci_costs::{BudgetRule, CostMethod};
 use rci_envs::{EnvConfig, EnvKind};
 
+/// The file a finished run's folder holds beside its checkpoint ([`RunRecord`]).
+pub const RUN_FILE: &str = "run.json";
+
+/// What a run folder records besides the checkpoint: what it trained on and how, and its
+/// answer. The learner service writes it last, so its presence means the run is finished;
+/// `rci learn --save` writes the same, and `rci policy serve` reads `env` from it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunRecord {
+    pub dataset: String,
+    pub env: EnvConfig,
+    pub method: String,
+    pub budget_percentile: f64,
+    pub budget: f64,
+    pub preset: String,
+    pub updates: u64,
+    pub seed: u64,
+    /// The finished run's answer (absent in folders from before runs were resumable).
+    #[serde(default)]
+    pub lambda: Option<f64>,
+    #[serde(default)]
+    pub eval: Option<EvalRecord>,
+}
+
+/// A run's online evaluation, as recorded.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EvalRecord {
+    pub episodes: u64,
+    pub violation_rate: f64,
+    pub mean_return: f64,
+    pub return_se: f64,
+}
+
+impl RunRecord {
+    /// Write `dir/run.json` through a temp file and a rename: a reader sees the whole record
+    /// or none.
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        let tmp = dir.join(format!("{RUN_FILE}.tmp"));
+        std::fs::write(&tmp, serde_json::to_string_pretty(self)?)?;
+        std::fs::rename(&tmp, dir.join(RUN_FILE))
+    }
+
+    /// The record in `dir`, or `None` when it has none.
+    pub fn read(dir: &Path) -> std::io::Result<Option<Self>> {
+        match std::fs::read_to_string(dir.join(RUN_FILE)) {
+            Ok(json) => Ok(Some(serde_json::from_str(&json)?)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+}
+
 /// The BCQ-L hyperparameters a run on a stored dataset starts from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LearnerPreset {

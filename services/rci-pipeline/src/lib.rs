@@ -37,8 +37,9 @@ use serde::{Deserialize, Serialize};
 
 pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
 pub use dataset_run::{
-    Checkpoints, DatasetRun, DatasetRunError, LearnerPreset, Outcome, StoredDataset, Trained,
-    budget_for, learner_config, train_checkpointed, train_on_dataset, train_stack_checkpointed,
+    Checkpoints, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome, RUN_FILE,
+    RunRecord, StoredDataset, Trained, budget_for, learner_config, train_checkpointed,
+    train_on_dataset, train_stack_checkpointed,
 };
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,

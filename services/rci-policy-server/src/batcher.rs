@@ -101,7 +101,8 @@ impl PolicyBatcher {
         Self { tx, default_run }
     }
 
-    /// The run an `ActRequest.run_id` names (empty = the server's one policy).
+    /// The run an `ActRequest.run_id` names (empty = the server's one policy); the id's form
+    /// is checked at the door (`grpc.rs`).
     pub fn resolve(&self, run_id: &str) -> Result<String, ActError> {
         if run_id.is_empty() {
             return self.default_run.clone().ok_or_else(|| {
@@ -110,12 +111,6 @@ impl PolicyBatcher {
                     "is required (this server serves many runs)",
                 ))
             });
-        }
-        if !rci_service::is_file_safe_id(run_id, 64) {
-            return Err(ActError::Invalid(rci_proto::FieldError::new(
-                "run_id",
-                "must be 1..=64 characters of [A-Za-z0-9_-]",
-            )));
         }
         Ok(run_id.to_string())
     }

@@ -12,11 +12,21 @@ pub struct PolicyService {
     pub(crate) batcher: PolicyBatcher,
 }
 
+impl PolicyService {
+    /// The run a request names: a file-safe id, or empty for the server's one policy.
+    fn resolve(&self, run_id: &str) -> Result<String, Status> {
+        if !run_id.is_empty() {
+            rci_service::file_safe_id("run_id", run_id, 64)?;
+        }
+        Ok(self.batcher.resolve(run_id)?)
+    }
+}
+
 #[tonic::async_trait]
 impl Policy for PolicyService {
     async fn act(&self, req: Request<v1::ActRequest>) -> Result<Response<v1::ActResponse>, Status> {
         let r = req.into_inner();
-        let run = self.batcher.resolve(&r.run_id)?;
+        let run = self.resolve(&r.run_id)?;
         if r.rows == 0 || r.rows > MAX_ROWS {
             return Err(
                 FieldError::new("rows", format!("{} is outside 1..={MAX_ROWS}", r.rows)).into(),
@@ -47,7 +57,7 @@ impl Policy for PolicyService {
         &self,
         req: Request<v1::DescribeRequest>,
     ) -> Result<Response<v1::PolicyInfo>, Status> {
-        let run = self.batcher.resolve(&req.into_inner().run_id)?;
+        let run = self.resolve(&req.into_inner().run_id)?;
         Ok(Response::new(self.batcher.describe(run).await?))
     }
 }

@@ -8,7 +8,9 @@ use clap::{Args, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
 use rci_envs::EnvKind;
 use rci_eval::{EvalConfig, evaluate};
-use rci_pipeline::{DatasetRun, LearnerPreset, StoredDataset, train_on_dataset};
+use rci_pipeline::{
+    DatasetRun, EvalRecord, LearnerPreset, RunRecord, StoredDataset, train_on_dataset,
+};
 
 use crate::progress;
 
@@ -57,7 +59,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
     if let Some(dir) = &a.save {
         // checked before hours of training, not after
         anyhow::ensure!(
-            !dir.join("run.json").exists(),
+            !dir.join(rci_pipeline::RUN_FILE).exists(),
             "--save {}: already holds a run (run.json); choose another folder",
             dir.display()
         );
@@ -95,25 +97,25 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
     let (kind, method, budget, cfg) = (ds.kind, ds.method.to_string(), trained.budget, trained.cfg);
     if let Some(dir) = &a.save {
         trained.learner.save(dir)?;
-        // the learner's record (RunInfo) field for field; written last, as the learner does
-        let record = serde_json::json!({
-            "dataset": a.dataset.display().to_string(),
-            "env": ds.env,
-            "method": method,
-            "budget_percentile": a.budget_percentile,
-            "budget": budget,
-            "preset": format!("{:?}", a.preset).to_lowercase(),
-            "updates": cfg.updates,
-            "seed": a.seed,
-            "lambda": trained.learner.lambda(),
-            "eval": {
-                "episodes": a.eval_episodes,
-                "violation_rate": result.violation_rate,
-                "mean_return": result.mean_return,
-                "return_se": result.return_se,
-            },
-        });
-        std::fs::write(dir.join("run.json"), serde_json::to_string_pretty(&record)?)?;
+        // the learner service's record, written last as the learner does
+        RunRecord {
+            dataset: a.dataset.display().to_string(),
+            env: ds.env.clone(),
+            method: method.clone(),
+            budget_percentile: a.budget_percentile,
+            budget,
+            preset: run.preset.name().into(),
+            updates: cfg.updates as u64,
+            seed: a.seed,
+            lambda: Some(trained.learner.lambda()),
+            eval: Some(EvalRecord {
+                episodes: a.eval_episodes,
+                violation_rate: result.violation_rate,
+                mean_return: result.mean_return,
+                return_se: result.return_se,
+            }),
+        }
+        .write(dir)?;
         eprintln!(
             "run saved in {} (rci policy serve --checkpoint {0})",
             dir.display()
