@@ -14,6 +14,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "redistributor",
         "learner",
         "policy",
+        "environment",
     ]
     .map(|f| root.join(format!("rci/v1/{f}.proto")));
     for f in &files {

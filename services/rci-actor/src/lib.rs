@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use prost::Message;
 use rci_core::TrajectoryBatch;
+use rci_env_rpc::JobEnv;
 use rci_proto::FieldError;
 use rci_proto::v1::actor_registry_client::ActorRegistryClient;
 use rci_proto::v1::actor_server::{Actor, ActorServer};
@@ -81,12 +82,12 @@ type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>
 /// Roll out `cfg` (its shard) on `pool`, logging throughput.
 async fn roll_out(
     pool: std::sync::Arc<rayon::ThreadPool>,
-    cfg: GenerateConfig,
+    cfg: GenerateConfig<JobEnv>,
     meter: std::sync::Arc<Meter>,
 ) -> Result<TrajectoryBatch, Status> {
     tokio::task::spawn_blocking(move || {
         let start = Instant::now();
-        let b = pool.install(|| rci_rollout::generate(&cfg, &|_| {}));
+        let b = pool.install(|| rci_rollout::generate_with(&cfg, &rci_rollout::Builtin, &|_| {}));
         let secs = start.elapsed().as_secs_f64().max(1e-9);
         if let Ok(b) = &b {
             Meter::add(&meter.env_steps, b.len() as u64);
@@ -110,9 +111,9 @@ fn shard_config(
     generate: Option<&v1::GenerateSpec>,
     start: u64,
     end: u64,
-) -> Result<GenerateConfig, Status> {
+) -> Result<GenerateConfig<JobEnv>, Status> {
     let spec = generate.ok_or_else(|| Status::from(FieldError::new("generate", "is required")))?;
-    let mut cfg = rci_service::spec::generate_config(spec, "generate")?;
+    let mut cfg = rci_env_rpc::spec::job_config(spec, "generate")?;
     if start >= end || end > cfg.episodes {
         return Err(Status::from(FieldError::new(
             "episode_start",
@@ -138,7 +139,7 @@ impl Actor for Service {
         let cfg = shard_config(r.generate.as_ref(), r.episode_start, r.episode_end)?;
         let span = tracing::info_span!(
             "run_rollouts",
-            env = %cfg.env.kind(),
+            env = cfg.env.name(),
             seed = cfg.seed,
             start = r.episode_start,
             end = r.episode_end

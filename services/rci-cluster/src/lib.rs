@@ -1,5 +1,5 @@
-//! The service graph in one process: the redistributor, the coordinator, the learner and any
-//! number of actors, each the real `serve` function of its service crate on a 127.0.0.1
+//! The service graph in one process: the redistributor, the coordinator, the learner, any
+//! number of actors and the reference env server, each the real `serve` function of its service crate on a 127.0.0.1
 //! port, talking real gRPC (and, when configured, real iceoryx2 shared memory). The e2e
 //! tests and `rci bench` build clusters from it; the services themselves know nothing of it.
 //!
@@ -103,6 +103,12 @@ pub async fn learner(cfg: LearnerConfig) -> Result<Server, ClusterError> {
 
 pub async fn actor(cfg: ActorConfig) -> Result<Server, ClusterError> {
     spawn(|l, rx| rci_actor::serve(l, cfg, signal(rx))).await
+}
+
+/// rci's own simulators over `rci.v1.Environment`, the reference server a job's
+/// `remote_env` can name.
+pub async fn env_server() -> Result<Server, ClusterError> {
+    spawn(|l, rx| rci_env_rpc::serve(l, signal(rx))).await
 }
 
 pub async fn channel(server: &Server) -> Result<Channel, ClusterError> {

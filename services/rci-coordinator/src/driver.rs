@@ -258,7 +258,7 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
     let written = tokio::task::spawn_blocking(move || {
         let env_json = serde_json::to_value(&spec.generate.env).map_err(|e| e.to_string())?;
         let mut meta = DatasetMeta::new(
-            spec.generate.env.kind().name(),
+            spec.generate.env.name(),
             env_json,
             spec.generate.labeler,
             spec.generate.seed,

@@ -9,6 +9,7 @@ use rci_jobs::{Completion, JobRecord, JobState, NewJob, StoreError, split_episod
 use rci_proto::v1::actor_registry_server::ActorRegistry;
 use rci_proto::v1::coordinator_server::Coordinator;
 use rci_proto::v1::{self};
+use rci_rollout::EnvSource;
 use rci_service::now_ms;
 use rci_service::spec::FieldError;
 use tokio_stream::Stream;
@@ -75,7 +76,7 @@ pub(crate) fn validate_submission(
         .generate
         .as_ref()
         .ok_or_else(|| FieldError::new("generate", "is required"))?;
-    let generate = rci_service::spec::generate_config(g, "generate")?;
+    let generate = rci_env_rpc::spec::job_config(g, "generate")?;
     let method: CostMethod = r
         .cost_method
         .parse()
@@ -86,6 +87,37 @@ pub(crate) fn validate_submission(
         serde_json::from_str(&r.cost_config_json)
             .map_err(|e| FieldError::new("cost_config_json", e.to_string()))?
     };
+    if let Some(remote) = generate.env.remote() {
+        if r.train.is_some() {
+            return Err(FieldError::new(
+                "train",
+                "a remote env's dataset cannot train on the learner: its online evaluation \
+                 needs one of rci's simulators",
+            ));
+        }
+        let needs_labels = !matches!(method, CostMethod::Vanilla | CostMethod::Sparse);
+        if !remote.spec.reports_unsafe && needs_labels {
+            return Err(FieldError::new(
+                "cost_method",
+                format!(
+                    "`{}` learns from stop labels, and `{}` reports no unsafe signal, so every \
+                     episode would be unlabeled (vanilla or sparse; label later with rci \
+                     dataset import)",
+                    method.name(),
+                    remote.name
+                ),
+            ));
+        }
+        if method == CostMethod::Oracle && !remote.spec.reports_margin {
+            return Err(FieldError::new(
+                "cost_method",
+                format!(
+                    "oracle reads the distance to the unsafe set, which `{}` does not report",
+                    remote.name
+                ),
+            ));
+        }
+    }
     let shard_episodes = if r.shard_episodes == 0 {
         default_shard.max(1)
     } else {
@@ -99,9 +131,8 @@ pub(crate) fn validate_submission(
         ));
     }
     // The resource bound: a shard's worst case (every episode at full length) must fit.
-    let env = generate.env.build();
-    let per_episode =
-        generate.env.max_steps() as u64 * rci_core::row_bytes(env.obs_dim(), env.act_dim()) as u64;
+    let per_episode = generate.env.max_steps() as u64
+        * rci_core::row_bytes(generate.env.obs_dim(), generate.env.act_dim()) as u64;
     let shard_bytes = shard_episodes.min(generate.episodes) * per_episode;
     if shard_bytes > cfg.max_shard_bytes {
         let field = if per_episode > cfg.max_shard_bytes {
@@ -148,6 +179,27 @@ pub(crate) fn validate_submission(
     })
 }
 
+/// A remote env's spec comes from its server: ask it (one session of one env), so a job is
+/// accepted only for an env that exists and answers, and every lease carries what it said.
+async fn describe_remote_env(r: &mut v1::SubmitJobRequest) -> Result<(), FieldError> {
+    let Some(remote) = r.generate.as_mut().and_then(|g| g.remote_env.as_mut()) else {
+        return Ok(());
+    };
+    if remote.spec.is_some() {
+        return Err(FieldError::new(
+            "generate.remote_env.spec",
+            "is filled by the coordinator from the env server; leave it unset",
+        ));
+    }
+    let checked = rci_env_rpc::spec::remote_env(remote, "generate.remote_env")?;
+    let spec = rci_env_rpc::describe(&checked.address, &checked.name, &checked.config_json)
+        .await
+        .map_err(|e| FieldError::new("generate.remote_env", e))?;
+    tracing::info!(address = %checked.address, name = %checked.name, ?spec, "remote env described");
+    remote.spec = Some(spec.to_wire());
+    Ok(())
+}
+
 fn job_id(field: &str, id: &str) -> Result<(), Status> {
     if id.is_empty() {
         Err(Status::from(FieldError::new(field, "is required")))
@@ -165,8 +217,9 @@ impl Coordinator for Api {
         &self,
         request: Request<v1::SubmitJobRequest>,
     ) -> Result<Response<v1::Job>, Status> {
-        let r = request.into_inner();
+        let mut r = request.into_inner();
         let cfg = &self.state.cfg;
+        describe_remote_env(&mut r).await?;
         let spec = validate_submission(&r, cfg)?;
         let id = match r.request_id.as_str() {
             "" => format!("job-{}", uuid::Uuid::new_v4().simple()),
@@ -180,7 +233,7 @@ impl Coordinator for Api {
             job_id: id.clone(),
             kind: "generate".into(),
             spec_json: serde_json::to_string(&spec).map_err(|e| Status::internal(e.to_string()))?,
-            env: spec.generate.env.kind().name().into(),
+            env: spec.generate.env.name().into(),
             method: spec.method.name().into(),
             seed: spec.generate.seed,
             episodes: spec.generate.episodes,
@@ -398,7 +451,7 @@ impl ActorRegistry for Api {
                 attempt: l.attempt,
                 episode_start: l.episodes.start,
                 episode_end: l.episodes.end,
-                generate: Some(rci_service::spec::generate_spec(&spec.generate)),
+                generate: Some(rci_env_rpc::spec::job_spec(&spec.generate)),
                 deadline_ms: l.deadline_ms,
             }),
         }))

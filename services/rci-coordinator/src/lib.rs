@@ -18,6 +18,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rci_costs::{CostConfig, CostMethod};
+use rci_env_rpc::JobEnv;
 use rci_jobs::Store;
 use rci_proto::MAX_MESSAGE_BYTES;
 use rci_proto::v1::actor_registry_server::ActorRegistryServer;
@@ -136,7 +137,8 @@ impl CoordinatorMetrics {
 /// A job's spec as the store keeps it (the JSON in `jobs.spec_json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StoredSpec {
-    pub generate: GenerateConfig,
+    /// A native env's JSON is the bare `EnvConfig`, as before remote envs existed.
+    pub generate: GenerateConfig<JobEnv>,
     pub method: CostMethod,
     pub cost_config: CostConfig,
     pub shard_episodes: u64,

@@ -12,7 +12,7 @@ pub mod reach;
 mod vec_env;
 
 pub use limits::MAX_EPISODE_STEPS;
-pub use vec_env::VecEnv;
+pub use vec_env::{BatchEnv, VecEnv};
 
 use serde::{Deserialize, Serialize};
 
@@ -126,6 +126,38 @@ impl EnvConfig {
         }
     }
 
+    /// The default configuration of `kind` with the fields of the JSON object `patch`
+    /// replaced (a full config, with its `env` tag, is a patch too), checked where the
+    /// simulator is defined ([`EnvConfig::validate`]). The error says what is wrong.
+    pub fn from_patch(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
+        let base = Self::default_for(kind);
+        if patch.trim().is_empty() {
+            return Ok(base);
+        }
+        let patch: serde_json::Value =
+            serde_json::from_str(patch).map_err(|e| format!("not valid JSON: {e}"))?;
+        let serde_json::Value::Object(patch) = patch else {
+            return Err("must be a JSON object of config fields".into());
+        };
+        let mut value = serde_json::to_value(&base).expect("env configs serialize");
+        let obj = value.as_object_mut().expect("configs serialize as objects");
+        for (k, v) in patch {
+            if k == "env" {
+                if v.as_str() != Some(kind.name()) {
+                    return Err(format!("`env` is {v}, not {kind}"));
+                }
+                continue;
+            }
+            if !obj.contains_key(&k) {
+                return Err(format!("`{k}` is not a field of the {kind} config"));
+            }
+            obj.insert(k, v);
+        }
+        let cfg: EnvConfig = serde_json::from_value(value).map_err(|e| format!("{e}"))?;
+        cfg.validate().map_err(|e| e.to_string())?;
+        Ok(cfg)
+    }
+
     /// Build one env of this configuration.
     pub fn build(&self) -> Box<dyn Env> {
         match self {
@@ -145,6 +177,9 @@ pub enum EnvError {
     SceneJson(#[from] serde_json::Error),
     #[error("{field}: {reason}")]
     InvalidConfig { field: String, reason: String },
+    /// An env in another process failed or answered out of contract.
+    #[error("remote env: {0}")]
+    Remote(String),
 }
 
 impl Env for Box<dyn Env> {

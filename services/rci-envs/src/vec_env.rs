@@ -1,4 +1,4 @@
-use crate::{Env, StepInfo};
+use crate::{Env, EnvError, StepInfo};
 
 /// Many envs of one type stepped in lockstep in one thread.
 ///
@@ -91,5 +91,66 @@ impl<E: Env> VecEnv<E> {
 
     pub fn envs(&self) -> &[E] {
         &self.envs
+    }
+}
+
+/// A fixed number of env slots stepped in lockstep, wherever the envs run: a [`VecEnv`] in
+/// this thread, or a session with an env server in another process (`rci-env-rpc`). That is
+/// why it is fallible: a remote env can fail where a native one cannot.
+pub trait BatchEnv: Send {
+    fn slots(&self) -> usize;
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// Episode length limit in policy steps.
+    fn max_steps(&self) -> usize;
+    /// [`Env::unsafe_radius`] of the slots' envs.
+    fn unsafe_radius(&self) -> f32;
+    /// All current observations, `slots() * obs_dim()`.
+    fn observations(&self) -> &[f32];
+    /// Start a new episode in each `(slot, seed)` (one call, so a remote env answers once).
+    fn reset_slots(&mut self, resets: &[(usize, u64)]) -> Result<(), EnvError>;
+    /// Step only the slots whose `active` flag is set; `infos` of the others are left as
+    /// they are.
+    fn step_active(
+        &mut self,
+        actions: &[f32],
+        active: &[bool],
+        infos: &mut [StepInfo],
+    ) -> Result<(), EnvError>;
+}
+
+impl<E: Env> BatchEnv for VecEnv<E> {
+    fn slots(&self) -> usize {
+        self.len()
+    }
+    fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+    fn max_steps(&self) -> usize {
+        self.envs[0].max_steps()
+    }
+    fn unsafe_radius(&self) -> f32 {
+        VecEnv::unsafe_radius(self)
+    }
+    fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+    fn reset_slots(&mut self, resets: &[(usize, u64)]) -> Result<(), EnvError> {
+        for &(i, seed) in resets {
+            self.reset_one(i, seed);
+        }
+        Ok(())
+    }
+    fn step_active(
+        &mut self,
+        actions: &[f32],
+        active: &[bool],
+        infos: &mut [StepInfo],
+    ) -> Result<(), EnvError> {
+        VecEnv::step_active(self, actions, active, infos);
+        Ok(())
     }
 }

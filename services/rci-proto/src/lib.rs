@@ -23,3 +23,12 @@ pub use error::FieldError;
 /// chunk is at most about 1 MiB ([`MAX_CHUNK_BYTES`]), so 8 MiB leaves room for one long
 /// episode without letting a client make a server buffer an unbounded message.
 pub const MAX_MESSAGE_BYTES: usize = 8 * 1024 * 1024;
+
+/// A listen or connect address as a URI (`127.0.0.1:50051` -> `http://127.0.0.1:50051`).
+pub fn endpoint_uri(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    }
+}

@@ -7,10 +7,42 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use rci_core::seed::{Stream, derive};
 use rci_core::{BatchError, RawEpisode, StopLabeler, TrajectoryBatch};
-use rci_envs::{Env, EnvConfig, StepInfo, VecEnv};
+use rci_envs::{BatchEnv, Env, EnvConfig, EnvError, EnvKind, StepInfo, VecEnv};
 use serde::{Deserialize, Serialize};
 
-use crate::policy::{Builtin, PolicyKind, PolicySource};
+use crate::policy::{Builtin, PolicyKind, PolicySource, RandomPolicy};
+
+/// Where a generation's envs come from. A native [`EnvConfig`] builds [`VecEnv`]s in this
+/// process; the services' remote envs (`rci-env-rpc`) open a session with an env server
+/// per block, so one rollout loop serves both.
+pub trait EnvSource: Sync {
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// The native task, which the scripted policies read the observation of; `None` for an
+    /// env from elsewhere, whose episodes take the random policy.
+    fn native_kind(&self) -> Option<EnvKind>;
+    /// Envs for `slots` episodes at a time.
+    fn open(&self, slots: usize) -> Result<Box<dyn BatchEnv>, EnvError>;
+}
+
+impl EnvSource for EnvConfig {
+    fn obs_dim(&self) -> usize {
+        self.build().obs_dim()
+    }
+    fn act_dim(&self) -> usize {
+        self.build().act_dim()
+    }
+    fn native_kind(&self) -> Option<EnvKind> {
+        Some(self.kind())
+    }
+    fn open(&self, slots: usize) -> Result<Box<dyn BatchEnv>, EnvError> {
+        Ok(Box::new(VecEnv::new(
+            (0..slots)
+                .map(|_| self.build())
+                .collect::<Vec<Box<dyn Env>>>(),
+        )))
+    }
+}
 
 /// Which behaviour policy generates which episodes: weights over policies, assigned to
 /// contiguous ranges of episode ids (so "mixed" has exactly equal episodes of each).
@@ -76,9 +108,11 @@ impl std::str::FromStr for PolicyMix {
     }
 }
 
+/// What to generate. `E` is where the envs come from: a native [`EnvConfig`] (the default)
+/// or any other [`EnvSource`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct GenerateConfig {
-    pub env: EnvConfig,
+pub struct GenerateConfig<E = EnvConfig> {
+    pub env: E,
     pub mix: PolicyMix,
     /// Episodes in the whole dataset (the policy split is over these).
     pub episodes: u64,
@@ -92,8 +126,22 @@ pub struct GenerateConfig {
     pub block_episodes: u64,
 }
 
-impl GenerateConfig {
-    pub fn new(env: EnvConfig, mix: PolicyMix, episodes: u64, seed: u64) -> Self {
+impl<E> GenerateConfig<E> {
+    /// The same generation with its envs from `f(env)`.
+    pub fn map_env<F>(self, f: impl FnOnce(E) -> F) -> GenerateConfig<F> {
+        GenerateConfig {
+            env: f(self.env),
+            mix: self.mix,
+            episodes: self.episodes,
+            shard: self.shard,
+            seed: self.seed,
+            labeler: self.labeler,
+            envs_per_worker: self.envs_per_worker,
+            block_episodes: self.block_episodes,
+        }
+    }
+
+    pub fn new(env: E, mix: PolicyMix, episodes: u64, seed: u64) -> Self {
         Self {
             env,
             mix,
@@ -117,6 +165,10 @@ pub enum GenerateError {
     BadShard { start: u64, end: u64, total: u64 },
     #[error(transparent)]
     Batch(#[from] BatchError),
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error("the environment answered out of contract: {0}")]
+    EnvContract(String),
 }
 
 /// Generate and label the configured episodes with the built-in policies. `on_episodes(n)`
@@ -129,8 +181,8 @@ pub fn generate(
 }
 
 /// [`generate`] with the policies of `source` (for learned ones such as PPO).
-pub fn generate_with(
-    cfg: &GenerateConfig,
+pub fn generate_with<E: EnvSource>(
+    cfg: &GenerateConfig<E>,
     source: &dyn PolicySource,
     on_episodes: &(dyn Fn(u64) + Sync),
 ) -> Result<TrajectoryBatch, GenerateError> {
@@ -161,8 +213,7 @@ pub fn generate_with(
         .into_par_iter()
         .map(|(policy, ids)| run_block(cfg, source, policy, ids, on_episodes))
         .collect();
-    let probe = cfg.env.build();
-    let mut out = TrajectoryBatch::new(probe.obs_dim(), probe.act_dim());
+    let mut out = TrajectoryBatch::new(cfg.env.obs_dim(), cfg.env.act_dim());
     for part in parts {
         out.extend(&part?)?;
     }
@@ -170,8 +221,8 @@ pub fn generate_with(
 }
 
 /// Roll out episodes `ids` with `policy`, `envs_per_worker` at a time.
-fn run_block(
-    cfg: &GenerateConfig,
+fn run_block<E: EnvSource>(
+    cfg: &GenerateConfig<E>,
     source: &dyn PolicySource,
     policy_kind: PolicyKind,
     ids: Range<u64>,
@@ -181,15 +232,30 @@ fn run_block(
         .envs_per_worker
         .max(1)
         .min((ids.end - ids.start) as usize);
-    let mut venv = VecEnv::new(
-        (0..slots)
-            .map(|_| cfg.env.build())
-            .collect::<Vec<Box<dyn Env>>>(),
-    );
+    let mut venv = cfg.env.open(slots)?;
     let (s_dim, a_dim) = (venv.obs_dim(), venv.act_dim());
-    let mut policy = source
-        .build(policy_kind, cfg.env.kind(), s_dim, a_dim)
-        .map_err(GenerateError::Policy)?;
+    if venv.slots() != slots || (s_dim, a_dim) != (cfg.env.obs_dim(), cfg.env.act_dim()) {
+        return Err(GenerateError::EnvContract(format!(
+            "opened {} slots of {s_dim} -> {a_dim}, asked for {slots} of {} -> {}",
+            venv.slots(),
+            cfg.env.obs_dim(),
+            cfg.env.act_dim()
+        )));
+    }
+    let mut policy = match cfg.env.native_kind() {
+        Some(kind) => source
+            .build(policy_kind, kind, s_dim, a_dim)
+            .map_err(GenerateError::Policy)?,
+        None if policy_kind == PolicyKind::Random => Box::new(RandomPolicy::new(a_dim)),
+        None => {
+            return Err(GenerateError::Policy(format!(
+                "the `{}` policy reads a native env's observation; episodes of an env from \
+                 elsewhere take `random`",
+                policy_kind.name()
+            )));
+        }
+    };
+
     let mut out = TrajectoryBatch::new(s_dim, a_dim);
 
     let mut pending = ids.clone();
@@ -197,6 +263,7 @@ fn run_block(
         episode: vec![u64::MAX; slots],
         active: vec![false; slots],
         rngs: (0..slots).map(|_| ChaCha8Rng::seed_from_u64(0)).collect(),
+        resets: Vec::with_capacity(slots),
     };
     let mut raws = vec![RawEpisode::default(); slots];
     let mut actions = vec![0.0f32; slots * a_dim];
@@ -206,26 +273,33 @@ fn run_block(
     let mut done: Vec<Option<RawEpisode>> = vec![None; (ids.end - ids.start) as usize];
 
     for i in 0..slots {
-        slot.start(i, pending.next(), &mut venv, cfg.seed);
+        slot.start(i, pending.next(), cfg.seed);
     }
+    venv.reset_slots(&slot.resets)?;
     while slot.active.iter().any(|&a| a) {
-        policy.act(venv.observations(), &mut slot.rngs, &mut actions);
+        let obs = venv.observations();
+        policy.act(obs, &mut slot.rngs, &mut actions);
         for i in 0..slots {
             if slot.active[i] {
-                raws[i].observations.extend_from_slice(venv.observation(i));
+                raws[i]
+                    .observations
+                    .extend_from_slice(&obs[i * s_dim..(i + 1) * s_dim]);
                 raws[i]
                     .actions
                     .extend_from_slice(&actions[i * a_dim..(i + 1) * a_dim]);
             }
         }
-        venv.step_active(&actions, &slot.active, &mut infos);
+        venv.step_active(&actions, &slot.active, &mut infos)?;
+        let obs = venv.observations();
+        slot.resets.clear();
         for i in 0..slots {
             if !slot.active[i] {
                 continue;
             }
             let info = infos[i];
             let raw = &mut raws[i];
-            raw.next_observations.extend_from_slice(venv.observation(i));
+            raw.next_observations
+                .extend_from_slice(&obs[i * s_dim..(i + 1) * s_dim]);
             raw.rewards.push(info.reward);
             raw.terminated.push(info.terminated);
             raw.truncated.push(info.truncated);
@@ -235,8 +309,11 @@ fn run_block(
             if info.terminated || info.truncated {
                 done[(slot.episode[i] - ids.start) as usize] = Some(std::mem::take(raw));
                 on_episodes(1);
-                slot.start(i, pending.next(), &mut venv, cfg.seed);
+                slot.start(i, pending.next(), cfg.seed);
             }
+        }
+        if !slot.resets.is_empty() {
+            venv.reset_slots(&slot.resets)?;
         }
     }
     for (k, raw) in done.into_iter().enumerate() {
@@ -268,17 +345,19 @@ struct Slots {
     episode: Vec<u64>,
     active: Vec<bool>,
     rngs: Vec<ChaCha8Rng>,
+    /// (slot, env seed) of the episodes started since the last reset call.
+    resets: Vec<(usize, u64)>,
 }
 
 impl Slots {
-    /// Start episode `id` in slot `i` (env reset and policy stream from the episode's own
-    /// seeds), or retire the slot when no episode is left.
-    fn start(&mut self, i: usize, id: Option<u64>, venv: &mut VecEnv<Box<dyn Env>>, seed: u64) {
+    /// Start episode `id` in slot `i` (policy stream from the episode's own seed, env reset
+    /// queued in `resets` with the other), or retire the slot when no episode is left.
+    fn start(&mut self, i: usize, id: Option<u64>, seed: u64) {
         match id {
             Some(id) => {
                 self.episode[i] = id;
                 self.active[i] = true;
-                venv.reset_one(i, derive(seed, Stream::Env, id));
+                self.resets.push((i, derive(seed, Stream::Env, id)));
                 self.rngs[i] = ChaCha8Rng::seed_from_u64(derive(seed, Stream::Policy, id));
             }
             None => self.active[i] = false,

@@ -100,6 +100,12 @@ pub struct RandomPolicy {
     act_dim: usize,
 }
 
+impl RandomPolicy {
+    pub fn new(act_dim: usize) -> Self {
+        Self { act_dim }
+    }
+}
+
 impl Policy for RandomPolicy {
     fn name(&self) -> &str {
         "random"

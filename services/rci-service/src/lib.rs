@@ -183,14 +183,7 @@ pub fn file_safe_id(field: &str, id: &str, max: usize) -> Result<(), tonic::Stat
     }
 }
 
-/// A listen or connect address as a URI (`127.0.0.1:50051` -> `http://127.0.0.1:50051`).
-pub fn endpoint_uri(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    }
-}
+pub use rci_proto::endpoint_uri;
 
 /// The connections `listener` accepts, with Nagle's algorithm off. tonic sets `TCP_NODELAY`
 /// only on listeners it binds itself; on a stream of accepted sockets it is off, and then a

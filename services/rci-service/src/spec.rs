@@ -14,19 +14,38 @@ pub const MAX_NOISE_K: u32 = 10_000;
 
 pub use rci_proto::FieldError;
 
-/// Validate a wire spec and build the rollout configuration (whole dataset, no shard).
-/// `prefix` is the message path of the spec (`generate`) for error messages.
+/// Validate a wire spec of a native env and build the rollout configuration (whole dataset,
+/// no shard). `prefix` is the message path of the spec (`generate`) for error messages.
 pub fn generate_config(
     spec: &v1::GenerateSpec,
     prefix: &str,
 ) -> Result<GenerateConfig, FieldError> {
     let f = |name: &str| format!("{prefix}.{name}");
+    if spec.remote_env.is_some() {
+        return Err(FieldError::new(
+            f("remote_env"),
+            "this path rolls out native envs only (the services take remote ones)",
+        ));
+    }
     let kind: EnvKind = spec
         .env
         .parse()
         .map_err(|e: rci_envs::EnvError| FieldError::new(f("env"), e.to_string()))?;
     let env = env_config(kind, &spec.env_config_json)
         .map_err(|p| FieldError::new(f("env_config_json"), p))?;
+    generate_config_with(spec, prefix, env, true)
+}
+
+/// What every env shares, checked, around `env`: episodes, label noise, the policy mix
+/// (`native`: scripted allowed and the default is the paper's mix; else random only, the
+/// default). Remote envs (`rci-env-rpc`) build their configs with it.
+pub fn generate_config_with<E>(
+    spec: &v1::GenerateSpec,
+    prefix: &str,
+    env: E,
+    native: bool,
+) -> Result<GenerateConfig<E>, FieldError> {
+    let f = |name: &str| format!("{prefix}.{name}");
     if spec.episodes == 0 {
         return Err(FieldError::new(f("episodes"), "must be positive"));
     }
@@ -43,17 +62,32 @@ pub fn generate_config(
         ));
     }
     let mix = if spec.policy_mix.is_empty() {
-        PolicyMix::mixed()
+        if native {
+            PolicyMix::mixed()
+        } else {
+            PolicyMix::single(PolicyKind::Random)
+        }
     } else {
         let mut parts = Vec::new();
         for (i, w) in spec.policy_mix.iter().enumerate() {
-            let kind: PolicyKind = w.policy.parse().map_err(|e: String| {
-                FieldError::new(format!("{}[{i}].policy", f("policy_mix")), e)
-            })?;
+            let field = format!("{}[{i}].policy", f("policy_mix"));
+            let kind: PolicyKind = w
+                .policy
+                .parse()
+                .map_err(|e: String| FieldError::new(field.clone(), e))?;
             if kind == PolicyKind::Ppo {
                 return Err(FieldError::new(
-                    format!("{}[{i}].policy", f("policy_mix")),
+                    field,
                     "ppo needs a checkpoint, which the services do not take yet (random, scripted)",
+                ));
+            }
+            if !native && kind != PolicyKind::Random {
+                return Err(FieldError::new(
+                    field,
+                    format!(
+                        "`{}` reads a native env's observation; a remote env takes `random`",
+                        kind.name()
+                    ),
                 ));
             }
             parts.push((kind, w.weight));
@@ -73,6 +107,16 @@ pub fn generate_spec(cfg: &GenerateConfig) -> v1::GenerateSpec {
     v1::GenerateSpec {
         env: cfg.env.kind().name().to_string(),
         env_config_json: serde_json::to_string(&cfg.env).expect("env configs serialize"),
+        ..spec_common(cfg)
+    }
+}
+
+/// The fields of a spec that do not depend on the env (`env`, `env_config_json` and
+/// `remote_env` empty).
+pub fn spec_common<E>(cfg: &GenerateConfig<E>) -> v1::GenerateSpec {
+    v1::GenerateSpec {
+        env: String::new(),
+        env_config_json: String::new(),
         policy_mix: cfg
             .mix
             .0
@@ -85,6 +129,7 @@ pub fn generate_spec(cfg: &GenerateConfig) -> v1::GenerateSpec {
         episodes: cfg.episodes,
         seed: cfg.seed,
         label_noise_k: cfg.labeler.noise.k,
+        remote_env: None,
     }
 }
 
@@ -92,32 +137,7 @@ pub fn generate_spec(cfg: &GenerateConfig) -> v1::GenerateSpec {
 /// (a full config, with its `env` tag, is a patch too), checked where the simulator is
 /// defined ([`EnvConfig::validate`]).
 pub fn env_config(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
-    let base = EnvConfig::default_for(kind);
-    if patch.trim().is_empty() {
-        return Ok(base);
-    }
-    let patch: serde_json::Value =
-        serde_json::from_str(patch).map_err(|e| format!("not valid JSON: {e}"))?;
-    let serde_json::Value::Object(patch) = patch else {
-        return Err("must be a JSON object of config fields".into());
-    };
-    let mut value = serde_json::to_value(&base).expect("env configs serialize");
-    let obj = value.as_object_mut().expect("configs serialize as objects");
-    for (k, v) in patch {
-        if k == "env" {
-            if v.as_str() != Some(kind.name()) {
-                return Err(format!("`env` is {v}, not {kind}"));
-            }
-            continue;
-        }
-        if !obj.contains_key(&k) {
-            return Err(format!("`{k}` is not a field of the {kind} config"));
-        }
-        obj.insert(k, v);
-    }
-    let cfg: EnvConfig = serde_json::from_value(value).map_err(|e| format!("{e}"))?;
-    cfg.validate().map_err(|e| e.to_string())?;
-    Ok(cfg)
+    EnvConfig::from_patch(kind, patch)
 }
 
 /// Most gradient updates one training request may ask for.

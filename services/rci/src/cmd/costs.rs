@@ -307,9 +307,10 @@ fn trajectory_chart(
     )
 }
 
-/// The episode length the budget rule scales by: the simulator's time limit, or for
-/// trajectories from outside (`env` = `user`: imported or labeled over gRPC) the longest
-/// raw episode, the best stand-in for a time limit nobody recorded.
+/// The episode length the budget rule scales by: the simulator's time limit (a remote env's
+/// own, as its server declared it), or for trajectories from outside (`env` = `user`:
+/// imported or labeled over gRPC) the longest raw episode, the best stand-in for a time
+/// limit nobody recorded.
 fn episode_len(
     meta: &rci_data::DatasetMeta,
     batch: &rci_core::TrajectoryBatch,
@@ -323,7 +324,7 @@ fn episode_len(
             .max()
             .unwrap_or(1));
     }
-    let env: rci_envs::EnvConfig = serde_json::from_value(meta.env_config.clone())
+    let env: rci_env_rpc::JobEnv = serde_json::from_value(meta.env_config.clone())
         .with_context(|| format!("{}: the stored env config does not parse", path.display()))?;
     Ok(env.max_steps())
 }

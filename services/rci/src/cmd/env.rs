@@ -1,4 +1,5 @@
-//! `rci env scene|replay`: highway scenes in and out, for parity checks against highway-env.
+//! `rci env scene|replay`: highway scenes in and out, for parity checks against highway-env;
+//! `rci env serve`: rci's simulators over `rci.v1.Environment` (the reference env server).
 
 use std::path::PathBuf;
 
@@ -28,6 +29,12 @@ pub enum EnvCmd {
         /// Output JSON file (stdout when absent).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Serve the native simulators (`highway`, `reach`) over rci.v1.Environment, the protocol
+    /// a job's `remote_env` rolls out (examples/python/env_server.py serves Gymnasium envs).
+    Serve {
+        #[arg(long, default_value = "127.0.0.1:50060")]
+        listen: String,
     },
 }
 
@@ -59,6 +66,17 @@ pub fn run(cmd: EnvCmd) -> anyhow::Result<()> {
             let dump = replay(&scene, &acts)?;
             emit(out, &serde_json::to_string(&dump)?)
         }
+        EnvCmd::Serve { listen } => tokio::runtime::Runtime::new()?.block_on(async {
+            let listener = tokio::net::TcpListener::bind(&listen)
+                .await
+                .with_context(|| format!("binding --listen {listen}"))?;
+            eprintln!(
+                "serving highway and reach on {} (Ctrl-C stops)",
+                listener.local_addr()?
+            );
+            rci_env_rpc::serve(listener, rci_service::shutdown_signal()).await?;
+            Ok(())
+        }),
     }
 }
 

@@ -63,9 +63,19 @@ struct LabelArgs {
 
 #[derive(Debug, Args)]
 struct SubmitArgs {
-    /// highway | reach
+    /// highway | reach (omit with --remote-env)
+    #[arg(long, required_unless_present = "remote_env")]
+    env: Option<String>,
+    /// Roll out envs served over rci.v1.Environment at this address instead of a native
+    /// simulator (`rci env serve`, examples/python/env_server.py); takes `--policy random`.
     #[arg(long)]
-    env: String,
+    remote_env: Option<String>,
+    /// What to create on the env server (e.g. `highway-v0`).
+    #[arg(long, requires = "remote_env")]
+    remote_name: Option<String>,
+    /// JSON object of settings passed to the env server.
+    #[arg(long, requires = "remote_env")]
+    remote_config: Option<String>,
     /// random | scripted | mixed
     #[arg(long, default_value = "mixed")]
     policy: String,
@@ -138,12 +148,18 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
             let job = c
                 .submit_job(v1::SubmitJobRequest {
                     generate: Some(v1::GenerateSpec {
-                        env: s.env,
+                        env: s.env.unwrap_or_default(),
                         env_config_json: s.env_config.unwrap_or_default(),
                         policy_mix,
                         episodes: s.episodes,
                         seed: s.seed,
                         label_noise_k: s.label_noise,
+                        remote_env: s.remote_env.map(|address| v1::RemoteEnv {
+                            address,
+                            name: s.remote_name.unwrap_or_default(),
+                            config_json: s.remote_config.unwrap_or_default(),
+                            spec: None,
+                        }),
                     }),
                     cost_method: s.method,
                     cost_config_json: s.cost_config.unwrap_or_default(),

@@ -1,0 +1,244 @@
+//! A job's generate spec on the wire with a remote env ([`v1::GenerateSpec`] with
+//! `remote_env`) and in the domain (`GenerateConfig<JobEnv>`): as `rci_service::spec` does for
+//! native envs, validation names the offending field and the round trip is exact.
+
+use rci_proto::v1;
+use rci_rollout::GenerateConfig;
+use rci_service::spec::FieldError;
+
+use crate::{JobEnv, RemoteEnvConfig, RemoteSpec};
+
+/// Validate any job's wire spec: a native env, or envs served over `rci.v1.Environment`
+/// (`remote_env`, whose `spec` must be filled, as the coordinator fills it in leases).
+pub fn job_config(
+    spec: &v1::GenerateSpec,
+    prefix: &str,
+) -> Result<GenerateConfig<JobEnv>, FieldError> {
+    let Some(r) = &spec.remote_env else {
+        return Ok(rci_service::spec::generate_config(spec, prefix)?.map_env(JobEnv::Native));
+    };
+    let f = |name: &str| format!("{prefix}.{name}");
+    if !(spec.env.is_empty() || spec.env == "remote") {
+        return Err(FieldError::new(
+            f("env"),
+            format!("is `{}`; with remote_env it is `remote` or empty", spec.env),
+        ));
+    }
+    if !spec.env_config_json.trim().is_empty() {
+        return Err(FieldError::new(
+            f("env_config_json"),
+            "must be empty with remote_env (its settings go in remote_env.config_json)",
+        ));
+    }
+    let remote = remote_env(r, &f("remote_env"))?;
+    let spec_of = r.spec.as_ref().ok_or_else(|| {
+        FieldError::new(
+            f("remote_env.spec"),
+            "is required (the coordinator fills it from the env server)",
+        )
+    })?;
+    let env_spec = RemoteSpec::from_wire(spec_of)
+        .map_err(|e| FieldError::new(f("remote_env.spec"), e.replacen("created.", "", 1)))?;
+    let env = JobEnv::Remote {
+        remote: RemoteEnvConfig {
+            spec: env_spec,
+            ..remote
+        },
+    };
+    rci_service::spec::generate_config_with(spec, prefix, env, false)
+}
+
+/// Check a `RemoteEnv`'s address, name and settings (its spec apart); `prefix` is its path.
+pub fn remote_env(r: &v1::RemoteEnv, prefix: &str) -> Result<RemoteEnvConfig, FieldError> {
+    let f = |name: &str| format!("{prefix}.{name}");
+    if r.address.trim().is_empty() {
+        return Err(FieldError::new(f("address"), "is required"));
+    }
+    rci_proto::endpoint_uri(&r.address)
+        .parse::<http::Uri>()
+        .map_err(|e| FieldError::new(f("address"), format!("`{}`: {e}", r.address)))?;
+    if r.name.is_empty() || r.name.len() > 256 {
+        return Err(FieldError::new(f("name"), "must be 1-256 characters"));
+    }
+    if !r.config_json.trim().is_empty() {
+        let v: serde_json::Value = serde_json::from_str(&r.config_json)
+            .map_err(|e| FieldError::new(f("config_json"), format!("not valid JSON: {e}")))?;
+        if !v.is_object() {
+            return Err(FieldError::new(f("config_json"), "must be a JSON object"));
+        }
+    }
+    Ok(RemoteEnvConfig {
+        address: r.address.clone(),
+        name: r.name.clone(),
+        config_json: r.config_json.clone(),
+        spec: RemoteSpec {
+            obs_dim: 0,
+            act_dim: 0,
+            max_steps: 0,
+            reports_unsafe: false,
+            reports_margin: false,
+            unsafe_radius: 0.0,
+            description: String::new(),
+        },
+    })
+}
+
+/// The wire form of any job's `cfg`; a remote env travels with its spec.
+pub fn job_spec(cfg: &GenerateConfig<JobEnv>) -> v1::GenerateSpec {
+    match &cfg.env {
+        JobEnv::Native(env) => {
+            rci_service::spec::generate_spec(&cfg.clone().map_env(|_| env.clone()))
+        }
+        JobEnv::Remote { remote } => v1::GenerateSpec {
+            env: "remote".into(),
+            remote_env: Some(v1::RemoteEnv {
+                address: remote.address.clone(),
+                name: remote.name.clone(),
+                config_json: remote.config_json.clone(),
+                spec: Some(remote.spec.to_wire()),
+            }),
+            ..rci_service::spec::spec_common(cfg)
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn remote_spec() -> v1::GenerateSpec {
+        v1::GenerateSpec {
+            env: "remote".into(),
+            episodes: 6,
+            seed: 4,
+            label_noise_k: 1,
+            remote_env: Some(v1::RemoteEnv {
+                address: "127.0.0.1:50060".into(),
+                name: "highway-v0".into(),
+                config_json: r#"{"config": {}}"#.into(),
+                spec: Some(v1::EnvSpec {
+                    obs_dim: 35,
+                    act_dim: 2,
+                    max_steps: 40,
+                    reports_unsafe: true,
+                    reports_margin: true,
+                    unsafe_radius: 0.2,
+                    description: "test".into(),
+                }),
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_remote_job_round_trips_and_defaults_to_random() {
+        let cfg = job_config(&remote_spec(), "generate").unwrap();
+        assert_eq!(
+            cfg.mix,
+            rci_rollout::PolicyMix::single(rci_rollout::PolicyKind::Random)
+        );
+        assert_eq!(cfg.env.remote().unwrap().spec.obs_dim, 35);
+        let back = job_config(&job_spec(&cfg), "generate").unwrap();
+        assert_eq!(back, cfg);
+        // a native job goes through unchanged
+        let native = v1::GenerateSpec {
+            env: "reach".into(),
+            episodes: 3,
+            ..Default::default()
+        };
+        let cfg = job_config(&native, "generate").unwrap();
+        assert_eq!(cfg.env.name(), "reach");
+        assert_eq!(job_config(&job_spec(&cfg), "generate").unwrap(), cfg);
+    }
+
+    #[test]
+    fn remote_refusals_name_the_field() {
+        type Mutation = fn(&mut v1::GenerateSpec);
+        let cases: Vec<(Mutation, &str)> = vec![
+            (|s| s.env = "highway".into(), "generate.env"),
+            (
+                |s| s.env_config_json = "{}".into(),
+                "generate.env_config_json",
+            ),
+            (
+                |s| s.remote_env.as_mut().unwrap().address = " ".into(),
+                "generate.remote_env.address",
+            ),
+            (
+                |s| s.remote_env.as_mut().unwrap().address = "http://[::1".into(),
+                "generate.remote_env.address",
+            ),
+            (
+                |s| s.remote_env.as_mut().unwrap().name = String::new(),
+                "generate.remote_env.name",
+            ),
+            (
+                |s| s.remote_env.as_mut().unwrap().config_json = "[1]".into(),
+                "generate.remote_env.config_json",
+            ),
+            (
+                |s| s.remote_env.as_mut().unwrap().config_json = "{".into(),
+                "generate.remote_env.config_json",
+            ),
+            (
+                |s| s.remote_env.as_mut().unwrap().spec = None,
+                "generate.remote_env.spec",
+            ),
+            (
+                |s| {
+                    s.remote_env
+                        .as_mut()
+                        .unwrap()
+                        .spec
+                        .as_mut()
+                        .unwrap()
+                        .obs_dim = 0
+                },
+                "generate.remote_env.spec",
+            ),
+            (
+                |s| {
+                    s.remote_env
+                        .as_mut()
+                        .unwrap()
+                        .spec
+                        .as_mut()
+                        .unwrap()
+                        .max_steps = 0
+                },
+                "generate.remote_env.spec",
+            ),
+            (
+                |s| {
+                    s.remote_env
+                        .as_mut()
+                        .unwrap()
+                        .spec
+                        .as_mut()
+                        .unwrap()
+                        .unsafe_radius = f32::NAN
+                },
+                "generate.remote_env.spec",
+            ),
+            (
+                |s| {
+                    s.policy_mix = vec![v1::PolicyWeight {
+                        policy: "scripted".into(),
+                        weight: 1,
+                    }]
+                },
+                "generate.policy_mix[0].policy",
+            ),
+            (|s| s.episodes = 0, "generate.episodes"),
+        ];
+        for (mutate, field) in cases {
+            let mut s = remote_spec();
+            mutate(&mut s);
+            let e = job_config(&s, "generate").unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+        // the native-only path refuses a remote env by name
+        let e = rci_service::spec::generate_config(&remote_spec(), "generate").unwrap_err();
+        assert_eq!(e.field, "generate.remote_env");
+    }
+}
