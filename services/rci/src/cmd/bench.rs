@@ -35,6 +35,10 @@ pub struct BenchArgs {
     /// Only the policy-serving rows (in process and over gRPC, batch 1 and 256, merging).
     #[arg(long)]
     pub policy_only: bool,
+    /// Only the env-protocol rows (rollouts in process against over rci.v1.Environment, and
+    /// highway-env stepped in Python against served by env_server.py).
+    #[arg(long)]
+    pub env_rpc_only: bool,
     /// Where the Parquet round trip writes its scratch file.
     #[arg(long, default_value = "target/bench-scratch")]
     pub scratch: PathBuf,
@@ -56,9 +60,15 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         println!("{t}");
         return Ok(());
     }
+    if a.env_rpc_only {
+        super::bench_env::rows(&mut t, a.quick, !a.no_python);
+        println!("{t}");
+        return Ok(());
+    }
     if a.system_only {
         super::bench_system::rows(&mut t, a.quick);
         super::bench_policy::rows(&mut t, a.quick, !a.no_python);
+        super::bench_env::rows(&mut t, a.quick, !a.no_python);
         println!("{t}");
         return Ok(());
     }
@@ -191,6 +201,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     if !a.no_system {
         super::bench_system::rows(&mut t, a.quick);
         super::bench_policy::rows(&mut t, a.quick, !a.no_python);
+        super::bench_env::rows(&mut t, a.quick, !a.no_python);
     }
     println!("{t}");
     Ok(())

@@ -1,4 +1,5 @@
 pub mod bench;
+pub mod bench_env;
 pub mod bench_learners;
 pub mod bench_policy;
 pub mod bench_system;
