@@ -20,6 +20,8 @@ The unsafe signal (--unsafe), which the stop labeler reads:
   highway  rci's criterion on highway-env's Kinematics observation (paper A.2.1): an observed
            vehicle within normalized distance 0.2 (x / 200 m, y / 16 m), or a crash; the
            margin is that distance minus 0.2 (-1 when crashed), as in rci's own simulator
+           (the same flags and, below 0.8, the same margins: tested in rci-envs'
+           highway_parity test; beyond, the observation's clip at +-1 bounds it)
 
 The time limit is --max-steps, else the env's registered `max_episode_steps`, else
 highway-env's `duration * policy_frequency`.

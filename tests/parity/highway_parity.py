@@ -175,14 +175,29 @@ def dump_state(env, step: int, obs, terminated=False, truncated=False) -> dict:
     }
 
 
+def unsafe_rule(env):
+    """examples/python/env_server.py's `--unsafe highway` rule (the paper's criterion computed
+    on highway-env's observation), so the parity test also checks it against rci's own."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "python"))
+    import env_server
+
+    return env_server.unsafe_rule("highway", env)[3]
+
+
 def run(scene: dict, actions: list) -> dict:
     env = make_env(lanes_count=scene["road"]["lanes_count"])
     env.reset(seed=0)
     load_scene(env, scene)
+    rule = unsafe_rule(env)
     steps = [dump_state(env, 0, env.observation_type.observe())]
     for k, a in enumerate(actions):
-        obs, _reward, terminated, truncated, _info = env.step(np.asarray(a, dtype=np.float32))
-        steps.append(dump_state(env, k + 1, obs, terminated, truncated))
+        obs, _reward, terminated, truncated, info = env.step(np.asarray(a, dtype=np.float32))
+        dump = dump_state(env, k + 1, obs, terminated, truncated)
+        unsafe, margin = rule(np.asarray(obs, dtype=np.float32).ravel(), info)
+        dump["unsafe_event"] = bool(unsafe)
+        # rci's "no vehicle observed" is f32::MAX (JSON has no infinity)
+        dump["hazard_margin"] = float(margin) if np.isfinite(margin) else float(np.finfo(np.float32).max)
+        steps.append(dump)
     return {"steps": steps}
 
 

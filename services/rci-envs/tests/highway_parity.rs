@@ -1,5 +1,7 @@
 //! Parity against the real highway-env 1.12.1, on scenes it generates itself: with traffic and
-//! with the ego alone, random and constant actions, 10 steps. The full harness (36 runs of 40
+//! with the ego alone, random and constant actions, 10 steps. It also checks that
+//! `examples/python/env_server.py`'s `--unsafe highway` rule, computed on highway-env's
+//! observation, gives rci's unsafe flag and margin. The full harness (36 runs of 40
 //! steps, stress scenes) is `make parity`; this is the quick version CI runs every time.
 //!
 //! Needs the test-reference venv of scripts/setup.sh (found through `RCI_PYTHON`, which the
@@ -101,6 +103,24 @@ fn native_highway_matches_highway_env() {
                 assert_eq!(
                     a.crashed, b.crashed,
                     "{stem} step {} vehicle {k}: crashed",
+                    g.step
+                );
+            }
+            // env_server.py's `--unsafe highway` rule on highway-env's observation is rci's
+            // criterion: the same flag, and the margin to float rounding while the nearest
+            // observed vehicle is inside the observation's range (normalized distance < 1;
+            // beyond, the observation is clipped at +-1 and so is the rule's margin, while
+            // rci's is not: seen at step 2 of a traffic scene, 0.81 against 0.96).
+            if g.step > 0 {
+                assert_eq!(
+                    g.unsafe_event, w.unsafe_event,
+                    "{stem} step {}: the unsafe flag of env_server.py's highway rule",
+                    g.step
+                );
+                let (a, b) = (g.hazard_margin, w.hazard_margin);
+                assert!(
+                    a == b || (a - b).abs() <= 1e-5 || a.min(b) >= 0.8 - 1e-5,
+                    "{stem} step {}: margin {a} (rci) vs {b} (env_server.py)",
                     g.step
                 );
             }
