@@ -131,8 +131,9 @@ pub(crate) fn validate_submission(
         ));
     }
     // The resource bound: a shard's worst case (every episode at full length) must fit.
-    let per_episode = generate.env.max_steps() as u64
-        * rci_core::row_bytes(generate.env.obs_dim(), generate.env.act_dim()) as u64;
+    let (obs_dim, act_dim) = generate.env.dims();
+    let per_episode =
+        generate.env.max_steps() as u64 * rci_core::row_bytes(obs_dim, act_dim) as u64;
     let shard_bytes = shard_episodes.min(generate.episodes) * per_episode;
     if shard_bytes > cfg.max_shard_bytes {
         let field = if per_episode > cfg.max_shard_bytes {
@@ -191,11 +192,11 @@ async fn describe_remote_env(r: &mut v1::SubmitJobRequest) -> Result<(), FieldEr
             "is filled by the coordinator from the env server; leave it unset",
         ));
     }
-    let checked = rci_env_rpc::spec::remote_env(remote, "generate.remote_env")?;
-    let spec = rci_env_rpc::describe(&checked.address, &checked.name, &checked.config_json)
+    rci_env_rpc::spec::check_remote_env(remote, "generate.remote_env")?;
+    let spec = rci_env_rpc::describe(&remote.address, &remote.name, &remote.config_json)
         .await
         .map_err(|e| FieldError::new("generate.remote_env", e))?;
-    tracing::info!(address = %checked.address, name = %checked.name, ?spec, "remote env described");
+    tracing::info!(address = %remote.address, name = %remote.name, ?spec, "remote env described");
     remote.spec = Some(spec.to_wire());
     Ok(())
 }

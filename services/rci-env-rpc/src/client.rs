@@ -106,11 +106,9 @@ async fn answer(rx: &mut Streaming<v1::EnvResponse>) -> Result<env_response::Res
     }
 }
 
-pub(crate) async fn describe(
-    address: &str,
-    name: &str,
-    config_json: &str,
-) -> Result<RemoteSpec, String> {
+/// Ask the server at `address` what `name` with `config_json` is: one session of one env,
+/// created and closed. This is how a job's [`RemoteSpec`] is found at submission.
+pub async fn describe(address: &str, name: &str, config_json: &str) -> Result<RemoteSpec, String> {
     let (tx, mut rx, spec) = start(address, name, config_json, 1).await?;
     let spec = RemoteSpec::from_wire(&spec);
     drop(tx);
@@ -241,9 +239,6 @@ impl BatchEnv for Session {
     }
     fn act_dim(&self) -> usize {
         self.spec.act_dim
-    }
-    fn max_steps(&self) -> usize {
-        self.spec.max_steps
     }
     fn unsafe_radius(&self) -> f32 {
         self.spec.unsafe_radius

@@ -21,7 +21,7 @@ use rci_envs::{BatchEnv, EnvConfig, EnvError, EnvKind, MAX_EPISODE_STEPS};
 use rci_rollout::EnvSource;
 use serde::{Deserialize, Serialize};
 
-pub use client::Session;
+pub use client::{Session, describe};
 pub use server::NativeEnvs;
 
 /// Most envs one session may hold.
@@ -106,26 +106,15 @@ pub struct RemoteEnvConfig {
     pub spec: RemoteSpec,
 }
 
-impl RemoteEnvConfig {
-    /// Open a session of `slots` envs (blocking; it owns a small runtime, so it can be
-    /// called from any plain thread, such as a rollout worker).
-    pub fn open_session(&self, slots: usize) -> Result<Session, EnvError> {
-        Session::open(self, slots)
-    }
-}
-
 impl EnvSource for RemoteEnvConfig {
-    fn obs_dim(&self) -> usize {
-        self.spec.obs_dim
-    }
-    fn act_dim(&self) -> usize {
-        self.spec.act_dim
+    fn dims(&self) -> (usize, usize) {
+        (self.spec.obs_dim, self.spec.act_dim)
     }
     fn native_kind(&self) -> Option<EnvKind> {
         None
     }
     fn open(&self, slots: usize) -> Result<Box<dyn BatchEnv>, EnvError> {
-        Ok(Box::new(self.open_session(slots)?))
+        Ok(Box::new(Session::open(self, slots)?))
     }
 }
 
@@ -172,16 +161,10 @@ impl JobEnv {
 }
 
 impl EnvSource for JobEnv {
-    fn obs_dim(&self) -> usize {
+    fn dims(&self) -> (usize, usize) {
         match self {
-            JobEnv::Native(c) => c.obs_dim(),
-            JobEnv::Remote { remote } => remote.obs_dim(),
-        }
-    }
-    fn act_dim(&self) -> usize {
-        match self {
-            JobEnv::Native(c) => c.act_dim(),
-            JobEnv::Remote { remote } => remote.act_dim(),
+            JobEnv::Native(c) => c.dims(),
+            JobEnv::Remote { remote } => remote.dims(),
         }
     }
     fn native_kind(&self) -> Option<EnvKind> {
@@ -214,12 +197,6 @@ pub async fn serve(
         .add_service(reflection)
         .add_service(NativeEnvs.into_service());
     rci_service::serve_with_grace(listener, Duration::from_secs(2), shutdown, router).await
-}
-
-/// Ask the server at `address` what `name` with `config_json` is: one session of one env,
-/// created and closed. This is how a job's [`RemoteSpec`] is found at submission.
-pub async fn describe(address: &str, name: &str, config_json: &str) -> Result<RemoteSpec, String> {
-    client::describe(address, name, config_json).await
 }
 
 #[cfg(test)]

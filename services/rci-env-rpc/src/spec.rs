@@ -30,7 +30,7 @@ pub fn job_config(
             "must be empty with remote_env (its settings go in remote_env.config_json)",
         ));
     }
-    let remote = remote_env(r, &f("remote_env"))?;
+    check_remote_env(r, &f("remote_env"))?;
     let spec_of = r.spec.as_ref().ok_or_else(|| {
         FieldError::new(
             f("remote_env.spec"),
@@ -41,15 +41,17 @@ pub fn job_config(
         .map_err(|e| FieldError::new(f("remote_env.spec"), e.replacen("created.", "", 1)))?;
     let env = JobEnv::Remote {
         remote: RemoteEnvConfig {
+            address: r.address.clone(),
+            name: r.name.clone(),
+            config_json: r.config_json.clone(),
             spec: env_spec,
-            ..remote
         },
     };
     rci_service::spec::generate_config_with(spec, prefix, env, false)
 }
 
 /// Check a `RemoteEnv`'s address, name and settings (its spec apart); `prefix` is its path.
-pub fn remote_env(r: &v1::RemoteEnv, prefix: &str) -> Result<RemoteEnvConfig, FieldError> {
+pub fn check_remote_env(r: &v1::RemoteEnv, prefix: &str) -> Result<(), FieldError> {
     let f = |name: &str| format!("{prefix}.{name}");
     if r.address.trim().is_empty() {
         return Err(FieldError::new(f("address"), "is required"));
@@ -67,20 +69,7 @@ pub fn remote_env(r: &v1::RemoteEnv, prefix: &str) -> Result<RemoteEnvConfig, Fi
             return Err(FieldError::new(f("config_json"), "must be a JSON object"));
         }
     }
-    Ok(RemoteEnvConfig {
-        address: r.address.clone(),
-        name: r.name.clone(),
-        config_json: r.config_json.clone(),
-        spec: RemoteSpec {
-            obs_dim: 0,
-            act_dim: 0,
-            max_steps: 0,
-            reports_unsafe: false,
-            reports_margin: false,
-            unsafe_radius: 0.0,
-            description: String::new(),
-        },
-    })
+    Ok(())
 }
 
 /// The wire form of any job's `cfg`; a remote env travels with its spec.

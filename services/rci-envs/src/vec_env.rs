@@ -101,8 +101,6 @@ pub trait BatchEnv: Send {
     fn slots(&self) -> usize;
     fn obs_dim(&self) -> usize;
     fn act_dim(&self) -> usize;
-    /// Episode length limit in policy steps.
-    fn max_steps(&self) -> usize;
     /// [`Env::unsafe_radius`] of the slots' envs.
     fn unsafe_radius(&self) -> f32;
     /// All current observations, `slots() * obs_dim()`.
@@ -128,9 +126,6 @@ impl<E: Env> BatchEnv for VecEnv<E> {
     }
     fn act_dim(&self) -> usize {
         self.act_dim
-    }
-    fn max_steps(&self) -> usize {
-        self.envs[0].max_steps()
     }
     fn unsafe_radius(&self) -> f32 {
         VecEnv::unsafe_radius(self)

@@ -16,8 +16,8 @@ use crate::policy::{Builtin, PolicyKind, PolicySource, RandomPolicy};
 /// process; the services' remote envs (`rci-env-rpc`) open a session with an env server
 /// per block, so one rollout loop serves both.
 pub trait EnvSource: Sync {
-    fn obs_dim(&self) -> usize;
-    fn act_dim(&self) -> usize;
+    /// (observation, action) lengths.
+    fn dims(&self) -> (usize, usize);
     /// The native task, which the scripted policies read the observation of; `None` for an
     /// env from elsewhere, whose episodes take the random policy.
     fn native_kind(&self) -> Option<EnvKind>;
@@ -26,11 +26,9 @@ pub trait EnvSource: Sync {
 }
 
 impl EnvSource for EnvConfig {
-    fn obs_dim(&self) -> usize {
-        self.build().obs_dim()
-    }
-    fn act_dim(&self) -> usize {
-        self.build().act_dim()
+    fn dims(&self) -> (usize, usize) {
+        let env = self.build();
+        (env.obs_dim(), env.act_dim())
     }
     fn native_kind(&self) -> Option<EnvKind> {
         Some(self.kind())
@@ -213,7 +211,8 @@ pub fn generate_with<E: EnvSource>(
         .into_par_iter()
         .map(|(policy, ids)| run_block(cfg, source, policy, ids, on_episodes))
         .collect();
-    let mut out = TrajectoryBatch::new(cfg.env.obs_dim(), cfg.env.act_dim());
+    let (s_dim, a_dim) = cfg.env.dims();
+    let mut out = TrajectoryBatch::new(s_dim, a_dim);
     for part in parts {
         out.extend(&part?)?;
     }
@@ -234,12 +233,13 @@ fn run_block<E: EnvSource>(
         .min((ids.end - ids.start) as usize);
     let mut venv = cfg.env.open(slots)?;
     let (s_dim, a_dim) = (venv.obs_dim(), venv.act_dim());
-    if venv.slots() != slots || (s_dim, a_dim) != (cfg.env.obs_dim(), cfg.env.act_dim()) {
+    let want = cfg.env.dims();
+    if venv.slots() != slots || (s_dim, a_dim) != want {
         return Err(GenerateError::EnvContract(format!(
             "opened {} slots of {s_dim} -> {a_dim}, asked for {slots} of {} -> {}",
             venv.slots(),
-            cfg.env.obs_dim(),
-            cfg.env.act_dim()
+            want.0,
+            want.1
         )));
     }
     let mut policy = match cfg.env.native_kind() {

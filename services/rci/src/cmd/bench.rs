@@ -233,14 +233,18 @@ fn best_of(n: usize, mut f: impl FnMut() -> f64) -> f64 {
     (0..n).map(|_| f()).fold(0.0, f64::max)
 }
 
-/// Steps/s of the real highway-env on the same configuration, through the reference venv.
-fn python_highway_steps(steps: usize) -> anyhow::Result<f64> {
-    // The test-reference venv the build was configured with (scripts/setup.sh), so a bare
-    // `target/release/rci bench` finds highway-env too.
-    let py = std::env::var("RCI_PYTHON")
+/// The test-reference venv's Python: `RCI_PYTHON`, else the one the build was configured
+/// with (scripts/setup.sh), so a bare `target/release/rci bench` finds highway-env too.
+pub(crate) fn venv_python() -> String {
+    std::env::var("RCI_PYTHON")
         .ok()
         .or_else(|| option_env!("RCI_PYTHON").map(String::from))
-        .unwrap_or_else(|| "python3".into());
+        .unwrap_or_else(|| "python3".into())
+}
+
+/// Steps/s of the real highway-env on the same configuration, through the reference venv.
+fn python_highway_steps(steps: usize) -> anyhow::Result<f64> {
+    let py = venv_python();
     let script = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../../tests/parity/bench_highway_env.py"

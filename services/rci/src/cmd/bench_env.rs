@@ -120,13 +120,6 @@ fn native_rows(t: &mut Table, quick: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn python() -> String {
-    std::env::var("RCI_PYTHON")
-        .ok()
-        .or_else(|| option_env!("RCI_PYTHON").map(String::from))
-        .unwrap_or_else(|| "python3".into())
-}
-
 /// highway-env stepped alone in Python, then served by env_server.py and rolled out by the
 /// same generation loop with one session (one block), so both step one env at a time.
 fn python_rows(t: &mut Table, quick: bool) -> anyhow::Result<()> {
@@ -149,7 +142,7 @@ fn python_rows(t: &mut Table, quick: bool) -> anyhow::Result<()> {
         env!("CARGO_MANIFEST_DIR"),
         "/../../examples/python/env_server.py"
     );
-    let mut child = Command::new(python())
+    let mut child = Command::new(super::bench::venv_python())
         .arg(script)
         .args([
             "--listen",
