@@ -359,9 +359,9 @@ impl Coordinator for Api {
         &self,
         request: Request<tonic::Streaming<v1::LabelRequest>>,
     ) -> Result<Response<Self::LabelTrajectoriesStream>, Status> {
-        let out = crate::label::label(&self.state, request.into_inner()).await?;
+        let rx = crate::label::label(&self.state, request.into_inner()).await?;
         Ok(Response::new(
-            Box::pin(tokio_stream::iter(out.into_iter().map(Ok))) as LabelStream,
+            Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as LabelStream,
         ))
     }
 

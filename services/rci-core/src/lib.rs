@@ -20,4 +20,4 @@ pub use batch::{
 };
 pub use columns::{ColumnRef, ColumnSpec, ColumnType, Width};
 pub use labeler::{Label, LabelNoise, StopLabeler};
-pub use stats::DatasetStats;
+pub use stats::{DatasetStats, StatsBuilder};

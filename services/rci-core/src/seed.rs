@@ -21,6 +21,8 @@ pub enum Stream {
     LabelNoise = 3,
     /// Which behaviour policy a mixed dataset assigns.
     Mix = 4,
+    /// Which trajectories a bounded fit set keeps (a label request larger than it).
+    FitSubset = 5,
 }
 
 /// The seed of `stream` for episode `episode` of a run seeded with `run_seed`.

@@ -82,60 +82,95 @@ pub struct DatasetStats {
 
 impl DatasetStats {
     pub fn of(batch: &TrajectoryBatch) -> Self {
-        let all: Vec<usize> = (0..batch.num_episodes()).collect();
+        let mut b = StatsBuilder::default();
+        b.add(batch);
+        b.finish()
+    }
+}
+
+/// What the statistics need of one episode: a few numbers, not its steps.
+#[derive(Debug, Clone)]
+struct EpisodeFacts {
+    policy: String,
+    steps: usize,
+    raw_len: u32,
+    stop_index: Option<u32>,
+    truly_unsafe: bool,
+    terminated: bool,
+    reward_return: f64,
+}
+
+/// [`DatasetStats`] of batches seen one after another (a dataset written in windows): it
+/// keeps a few numbers per episode, so its memory grows with the episode count, not the
+/// steps. `add` in any split gives what [`DatasetStats::of`] gives on the whole batch.
+#[derive(Debug, Clone, Default)]
+pub struct StatsBuilder {
+    episodes: Vec<EpisodeFacts>,
+}
+
+impl StatsBuilder {
+    pub fn add(&mut self, batch: &TrajectoryBatch) {
+        self.episodes
+            .extend(batch.iter_episodes().map(|e| EpisodeFacts {
+                policy: e.meta.policy.clone(),
+                steps: e.len(),
+                raw_len: e.meta.raw_len,
+                stop_index: e.meta.stop_index,
+                truly_unsafe: e.meta.true_first_unsafe.is_some(),
+                terminated: e.rows.clone().any(|r| batch.terminated[r]),
+                reward_return: e.reward_return(),
+            }));
+    }
+
+    pub fn finish(&self) -> DatasetStats {
+        let eps = &self.episodes;
+        let all: Vec<usize> = (0..eps.len()).collect();
         let mut groups: BTreeMap<String, Vec<usize>> = BTreeMap::new();
-        for (i, e) in batch.episodes.iter().enumerate() {
+        for (i, e) in eps.iter().enumerate() {
             groups.entry(e.policy.clone()).or_default().push(i);
         }
-        let max_len = batch
-            .episodes
-            .iter()
-            .map(|e| e.raw_len as usize)
-            .max()
-            .unwrap_or(0);
+        let max_len = eps.iter().map(|e| e.raw_len as usize).max().unwrap_or(0);
         let mut stop_histogram = vec![0; max_len];
-        for e in &batch.episodes {
+        for e in eps {
             if let Some(s) = e.stop_index {
                 stop_histogram[s as usize] += 1;
             }
         }
-        Self {
-            all: group(batch, &all),
+        DatasetStats {
+            all: group(eps, &all),
             by_policy: groups
                 .into_iter()
-                .map(|(k, v)| (k, group(batch, &v)))
+                .map(|(k, v)| (k, group(eps, &v)))
                 .collect(),
             stop_histogram,
         }
     }
 }
 
-fn group(batch: &TrajectoryBatch, idx: &[usize]) -> GroupStats {
+fn group(eps: &[EpisodeFacts], idx: &[usize]) -> GroupStats {
     let n = idx.len().max(1) as f64;
-    let share = |pred: &dyn Fn(usize) -> bool| idx.iter().filter(|&&i| pred(i)).count() as f64 / n;
+    let share = |pred: &dyn Fn(&EpisodeFacts) -> bool| {
+        idx.iter().filter(|&&i| pred(&eps[i])).count() as f64 / n
+    };
     let stops: Vec<f64> = idx
         .iter()
-        .filter_map(|&i| batch.episodes[i].stop_index)
+        .filter_map(|&i| eps[i].stop_index)
         .map(f64::from)
         .collect();
     GroupStats {
         episodes: idx.len(),
-        steps: idx.iter().map(|&i| batch.episode(i).len()).sum(),
-        unsafe_share: share(&|i| batch.episodes[i].stop_index.is_some()),
-        true_unsafe_share: share(&|i| batch.episodes[i].true_first_unsafe.is_some()),
-        terminated_share: share(&|i| batch.episode(i).rows.clone().any(|r| batch.terminated[r])),
-        stop_at_step0_share: share(&|i| batch.episodes[i].stop_index == Some(0)),
+        steps: idx.iter().map(|&i| eps[i].steps).sum(),
+        unsafe_share: share(&|e| e.stop_index.is_some()),
+        true_unsafe_share: share(&|e| e.truly_unsafe),
+        terminated_share: share(&|e| e.terminated),
+        stop_at_step0_share: share(&|e| e.stop_index == Some(0)),
         stop_index: Summary::of(&stops),
         returns: Summary::of(
             &idx.iter()
-                .map(|&i| batch.episode(i).reward_return())
+                .map(|&i| eps[i].reward_return)
                 .collect::<Vec<_>>(),
         ),
-        lengths: Summary::of(
-            &idx.iter()
-                .map(|&i| batch.episode(i).len() as f64)
-                .collect::<Vec<_>>(),
-        ),
+        lengths: Summary::of(&idx.iter().map(|&i| eps[i].steps as f64).collect::<Vec<_>>()),
     }
 }
 
@@ -184,5 +219,11 @@ mod tests {
         assert_eq!(s.by_policy["a"].unsafe_share, 1.0);
         assert_eq!(s.by_policy["b"].returns.mean, 5.0);
         assert_eq!(s.all.steps, 1 + 4 + 5 + 5);
+        // the same statistics from the batch seen in two windows
+        let mut w = StatsBuilder::default();
+        w.add(&b.select(|i, _| i < 3));
+        w.add(&b.select(|i, _| i >= 3));
+        assert_eq!(w.finish(), s);
+        assert_eq!(b.select(|_, _| true), b);
     }
 }

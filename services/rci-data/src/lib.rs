@@ -77,7 +77,9 @@ pub use meta::{
     DatasetMeta, FORMAT_VERSION, META_KEY, PolicyWeight, STATS_KEY, created_by, versions,
 };
 pub use read::{read_dataset, read_meta};
-pub use write::{ROW_GROUP_ROWS, WriteOptions, WriteReport, write_dataset, write_dataset_with};
+pub use write::{
+    DatasetWriter, ROW_GROUP_ROWS, WriteOptions, WriteReport, write_dataset, write_dataset_with,
+};
 
 /// Re-exported so callers can pick a [`WriteOptions::compression`] without depending on
 /// parquet themselves.

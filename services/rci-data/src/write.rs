@@ -19,7 +19,7 @@ use parquet::basic::Compression;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
-use rci_core::{ColumnRef, ColumnSpec, DatasetStats, TrajectoryBatch};
+use rci_core::{ColumnRef, ColumnSpec, TrajectoryBatch};
 
 use crate::checksum::{ALGORITHM, CHECKSUMS_KEY, Checksums, Hashing};
 use crate::error::DataError;
@@ -74,10 +74,8 @@ pub fn write_dataset(
 /// Write `batch` with `meta` to `path`.
 ///
 /// The batch is validated (and its episode ids checked unique) and `meta` checked against
-/// it first; nothing touches the disk if either fails. The file is written to `.<name>.tmp-<pid>-<nanos>` in the same
-/// directory, fsynced, renamed over `path`, and the directory fsynced: a crash never
-/// leaves a partial file at `path`, and a dataset already there stays intact unless the
-/// write succeeds. The temporary file is removed on any error.
+/// it first; nothing touches the disk if either fails. Then it is one [`DatasetWriter`]
+/// given the whole batch: atomic, as that is.
 pub fn write_dataset_with(
     path: &Path,
     batch: &TrajectoryBatch,
@@ -89,142 +87,313 @@ pub fn write_dataset_with(
         source,
     })?;
     check_meta(path, batch, meta)?;
-    let meta_json = serde_json::to_string(meta).map_err(|e| DataError::BadMetadata {
-        path: path.to_path_buf(),
-        key: META_KEY,
-        reason: e.to_string(),
-    })?;
-    let stats_json =
-        serde_json::to_string(&DatasetStats::of(batch)).map_err(|e| DataError::BadMetadata {
-            path: path.to_path_buf(),
-            key: STATS_KEY,
-            reason: e.to_string(),
+    let mut w = DatasetWriter::create(path, batch.obs_dim, batch.act_dim, options)?;
+    w.append(batch)?;
+    w.finish(meta)
+}
+
+type FileWriter = parquet::file::writer::SerializedFileWriter<Hashing<BufWriter<File>>>;
+
+/// A dataset written in parts, for data that does not fit in memory at once: [`append`]
+/// batches (each validated, episode ids unique across all of them), then [`finish`] with
+/// the metadata. Memory is one appended batch plus a few numbers per episode (for the
+/// statistics and the id check).
+///
+/// The file is written to `.<name>.tmp-<pid>-<nanos>` in the same directory, fsynced,
+/// renamed over `path`, and the directory fsynced: a crash never leaves a partial file at
+/// `path`, and a dataset already there stays intact unless `finish` succeeds. The
+/// temporary file is removed on any error and when the writer is dropped unfinished.
+///
+/// The metadata and statistics are only known at the end, so the footer gets them then:
+/// the Parquet key-value pairs, and the Arrow schema (`ARROW:schema`) with them in its
+/// metadata, which is where pyarrow's `schema.metadata` reads them from.
+///
+/// [`append`]: DatasetWriter::append
+/// [`finish`]: DatasetWriter::finish
+pub struct DatasetWriter {
+    path: PathBuf,
+    dir: PathBuf,
+    tmp: PathBuf,
+    guard: TempGuard,
+    schema: Arc<Schema>,
+    dims: (usize, usize),
+    options: WriteOptions,
+    workers: usize,
+    file_writer: FileWriter,
+    factory: parquet::arrow::arrow_writer::ArrowRowGroupWriterFactory,
+    ranges: Vec<crate::checksum::ByteRange>,
+    row_groups: u64,
+    rows: u64,
+    ids: std::collections::HashSet<u64>,
+    stats: rci_core::StatsBuilder,
+}
+
+impl std::fmt::Debug for DatasetWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DatasetWriter")
+            .field("path", &self.path)
+            .field("rows", &self.rows)
+            .field("episodes", &self.ids.len())
+            .field("row_groups", &self.row_groups)
+            .finish_non_exhaustive()
+    }
+}
+
+impl DatasetWriter {
+    /// Start a dataset of these dimensions at `path` (nothing is at `path` until `finish`).
+    pub fn create(
+        path: &Path,
+        obs_dim: usize,
+        act_dim: usize,
+        options: &WriteOptions,
+    ) -> Result<Self, DataError> {
+        let file_name = path.file_name().ok_or_else(|| {
+            DataError::io(
+                path,
+                std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name"),
+            )
         })?;
-
-    let file_name = path.file_name().ok_or_else(|| {
-        DataError::io(
-            path,
-            std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name"),
+        let dir = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let nanos = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let tmp = dir.join(format!(
+            ".{}.tmp-{}-{}",
+            file_name.to_string_lossy(),
+            std::process::id(),
+            nanos
+        ));
+        let file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|e| DataError::io(&tmp, e))?;
+        let guard = TempGuard {
+            path: Some(tmp.clone()),
+        };
+        let schema = Arc::new(arrow_schema(obs_dim, act_dim));
+        let props = writer_properties(options, (obs_dim, act_dim));
+        let pq = |source| DataError::Parquet {
+            path: path.to_path_buf(),
+            source,
+        };
+        // ArrowWriter's lower-level halves let the columns of a row group be encoded and
+        // compressed on several threads; its `ARROW:schema` waits for `finish` (above).
+        let writer = ArrowWriter::try_new_with_options(
+            Hashing::new(BufWriter::with_capacity(1 << 20, file)),
+            schema.clone(),
+            parquet::arrow::arrow_writer::ArrowWriterOptions::new()
+                .with_properties(props)
+                .with_skip_arrow_metadata(true),
         )
-    })?;
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let nanos = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}-{}",
-        file_name.to_string_lossy(),
-        std::process::id(),
-        nanos
-    ));
-    let file = OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&tmp)
-        .map_err(|e| DataError::io(&tmp, e))?;
-    let mut guard = TempGuard {
-        path: Some(tmp.clone()),
-    };
+        .map_err(pq)?;
+        let (file_writer, factory) = writer.into_serialized_writer().map_err(pq)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            dir,
+            tmp,
+            guard,
+            schema,
+            dims: (obs_dim, act_dim),
+            options: *options,
+            workers: worker_count(options.threads),
+            file_writer,
+            factory,
+            ranges: Vec::new(),
+            row_groups: 0,
+            rows: 0,
+            ids: std::collections::HashSet::new(),
+            stats: rci_core::StatsBuilder::default(),
+        })
+    }
 
-    // the JSON goes in the Parquet key-value metadata (what every reader sees) and in the
-    // Arrow schema's metadata (what pyarrow's `table.schema.metadata` shows)
-    let schema = Arc::new(
-        arrow_schema(batch.obs_dim, batch.act_dim).with_metadata(
+    /// Append a batch's episodes (validated; same dimensions; ids not seen before).
+    pub fn append(&mut self, batch: &TrajectoryBatch) -> Result<(), DataError> {
+        batch.validate().map_err(|source| DataError::Invalid {
+            path: self.path.clone(),
+            source,
+        })?;
+        let dims = self.dims;
+        if (batch.obs_dim, batch.act_dim) != dims {
+            return Err(DataError::MetaMismatch {
+                path: self.path.clone(),
+                problem: format!(
+                    "the dataset has obs/act dims {}/{}, the batch {}/{}",
+                    dims.0, dims.1, batch.obs_dim, batch.act_dim
+                ),
+            });
+        }
+        if let Some(e) = batch
+            .episodes
+            .iter()
+            .find(|e| self.ids.contains(&e.episode_id))
+        {
+            return Err(DataError::DuplicateEpisode {
+                path: self.path.clone(),
+                episode_id: e.episode_id,
+            });
+        }
+        check_unique(&self.path, batch)?;
+        self.ids.extend(batch.episodes.iter().map(|e| e.episode_id));
+        self.stats.add(batch);
+        let path = self.path.clone();
+        let pq = |source| DataError::Parquet {
+            path: path.clone(),
+            source,
+        };
+        let policies = PolicyDict::new(batch);
+        let rows = batch.len();
+        let step = self.options.row_group_rows.max(1);
+        let mut start = 0;
+        while start < rows {
+            let end = (start + step).min(rows);
+            let columns = columns(batch, &policies, start, end);
+            let writers = self
+                .factory
+                .create_column_writers(self.row_groups as usize)
+                .map_err(pq)?;
+            let chunks =
+                encode_parallel(&self.schema, columns, writers, self.workers).map_err(pq)?;
+            let mut rg = self.file_writer.next_row_group().map_err(pq)?;
+            for chunk in chunks {
+                chunk.append_to_row_group(&mut rg).map_err(pq)?;
+            }
+            rg.close().map_err(pq)?;
+            // every byte of the row group down to the hashing writer, so the range ends with it
+            self.file_writer
+                .flush()
+                .map_err(|e| DataError::io(&self.tmp, e))?;
+            self.ranges.push(self.file_writer.inner_mut().cut());
+            self.row_groups += 1;
+            start = end;
+        }
+        self.rows += rows as u64;
+        Ok(())
+    }
+
+    /// Episodes appended so far.
+    pub fn episodes(&self) -> u64 {
+        self.ids.len() as u64
+    }
+
+    /// Write the footer with `meta` (checked against what was appended) and the statistics,
+    /// fsync, and rename the file into place.
+    pub fn finish(mut self, meta: &DatasetMeta) -> Result<WriteReport, DataError> {
+        let path = self.path.clone();
+        let mismatch = |problem: String| DataError::MetaMismatch {
+            path: path.clone(),
+            problem,
+        };
+        if meta.format_version != FORMAT_VERSION {
+            return Err(mismatch(format!(
+                "format_version is {}, this build writes {FORMAT_VERSION}",
+                meta.format_version
+            )));
+        }
+        let dims = self.dims;
+        if (meta.obs_dim, meta.act_dim) != dims {
+            return Err(mismatch(format!(
+                "meta says obs/act dims {}/{}, the dataset has {}/{}",
+                meta.obs_dim, meta.act_dim, dims.0, dims.1
+            )));
+        }
+        if meta.episodes != self.episodes() {
+            return Err(mismatch(format!(
+                "meta says {} episodes, the dataset has {}",
+                meta.episodes,
+                self.episodes()
+            )));
+        }
+        let bad = |key: &'static str, e: serde_json::Error| DataError::BadMetadata {
+            path: path.clone(),
+            key,
+            reason: e.to_string(),
+        };
+        let meta_json = serde_json::to_string(meta).map_err(|e| bad(META_KEY, e))?;
+        let stats_json =
+            serde_json::to_string(&self.stats.finish()).map_err(|e| bad(STATS_KEY, e))?;
+        self.file_writer
+            .flush()
+            .map_err(|e| DataError::io(&self.tmp, e))?;
+        if self.ranges.is_empty() {
+            // no row groups: the range holds the leading magic alone
+            self.ranges.push(self.file_writer.inner_mut().cut());
+        }
+        debug_assert_eq!(
+            self.file_writer.inner().position(),
+            self.file_writer.bytes_written() as u64
+        );
+        let sums = Checksums {
+            algorithm: ALGORITHM.to_string(),
+            ranges: std::mem::take(&mut self.ranges),
+        };
+        let sums_json = serde_json::to_string(&sums).map_err(|e| bad(CHECKSUMS_KEY, e))?;
+        // the JSON goes in the Parquet key-value metadata (what every reader sees) and in the
+        // Arrow schema's metadata (what pyarrow's `table.schema.metadata` shows)
+        let with_meta = self.schema.as_ref().clone().with_metadata(
             [
                 (META_KEY.to_string(), meta_json.clone()),
                 (STATS_KEY.to_string(), stats_json.clone()),
             ]
             .into(),
-        ),
-    );
-    let props = writer_properties(
-        options,
-        (batch.obs_dim, batch.act_dim),
-        meta_json,
-        stats_json,
-    );
-    let pq = |source| DataError::Parquet {
-        path: path.to_path_buf(),
-        source,
-    };
-    // ArrowWriter embeds the Arrow schema in the footer; its lower-level halves let the
-    // columns of a row group be encoded and compressed on several threads.
-    let writer = ArrowWriter::try_new(
-        Hashing::new(BufWriter::with_capacity(1 << 20, file)),
-        schema.clone(),
-        Some(props),
-    )
-    .map_err(pq)?;
-    let (mut file_writer, factory) = writer.into_serialized_writer().map_err(pq)?;
-    let policies = PolicyDict::new(batch);
-    let rows = batch.len();
-    let step = options.row_group_rows.max(1);
-    let workers = worker_count(options.threads);
-    let mut start = 0;
-    let mut row_groups = 0u64;
-    let mut ranges = Vec::new();
-    while start < rows {
-        let end = (start + step).min(rows);
-        let columns = columns(batch, &policies, start, end);
-        let writers = factory
-            .create_column_writers(row_groups as usize)
-            .map_err(pq)?;
-        let chunks = encode_parallel(&schema, columns, writers, workers).map_err(pq)?;
-        let mut rg = file_writer.next_row_group().map_err(pq)?;
-        for chunk in chunks {
-            chunk.append_to_row_group(&mut rg).map_err(pq)?;
+        );
+        for (k, v) in [
+            (META_KEY.to_string(), meta_json),
+            (STATS_KEY.to_string(), stats_json),
+            (
+                parquet::arrow::ARROW_SCHEMA_META_KEY.to_string(),
+                parquet::arrow::encode_arrow_schema(&with_meta),
+            ),
+            (CHECKSUMS_KEY.to_string(), sums_json),
+        ] {
+            self.file_writer
+                .append_key_value_metadata(KeyValue::new(k, v));
         }
-        rg.close().map_err(pq)?;
-        // every byte of the row group down to the hashing writer, so the range ends with it
-        file_writer.flush().map_err(|e| DataError::io(&tmp, e))?;
-        ranges.push(file_writer.inner_mut().cut());
-        row_groups += 1;
-        start = end;
-    }
-    file_writer.flush().map_err(|e| DataError::io(&tmp, e))?;
-    if ranges.is_empty() {
-        // no row groups: the range holds the leading magic alone
-        ranges.push(file_writer.inner_mut().cut());
-    }
-    debug_assert_eq!(
-        file_writer.inner().position(),
-        file_writer.bytes_written() as u64
-    );
-    let sums = Checksums {
-        algorithm: ALGORITHM.to_string(),
-        ranges,
-    };
-    let sums_json = serde_json::to_string(&sums).map_err(|e| DataError::BadMetadata {
-        path: path.to_path_buf(),
-        key: CHECKSUMS_KEY,
-        reason: e.to_string(),
-    })?;
-    file_writer.append_key_value_metadata(KeyValue::new(CHECKSUMS_KEY.to_string(), sums_json));
-    let buf = file_writer.into_inner().map_err(pq)?.into_inner();
-    let file = buf
-        .into_inner()
-        .map_err(|e| DataError::io(&tmp, e.into_error()))?;
-    file.sync_all().map_err(|e| DataError::io(&tmp, e))?;
-    let bytes = file.metadata().map_err(|e| DataError::io(&tmp, e))?.len();
-    drop(file);
+        let tmp = self.tmp.clone();
+        let buf = self
+            .file_writer
+            .into_inner()
+            .map_err(|source| DataError::Parquet {
+                path: path.clone(),
+                source,
+            })?
+            .into_inner();
+        let file = buf
+            .into_inner()
+            .map_err(|e| DataError::io(&tmp, e.into_error()))?;
+        file.sync_all().map_err(|e| DataError::io(&tmp, e))?;
+        let bytes = file.metadata().map_err(|e| DataError::io(&tmp, e))?.len();
+        drop(file);
 
-    fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))?;
-    guard.path = None;
-    // Make the rename durable. Some platforms cannot open or fsync a directory; the data is
-    // already safe in that case, so only a real failure of the fsync itself is reported.
-    if let Ok(d) = File::open(&dir) {
-        d.sync_all().map_err(|e| DataError::io(&dir, e))?;
+        fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))?;
+        self.guard.path = None;
+        // Make the rename durable. Some platforms cannot open or fsync a directory; the data
+        // is already safe in that case, so only a real failure of the fsync itself is reported.
+        if let Ok(d) = File::open(&self.dir) {
+            d.sync_all().map_err(|e| DataError::io(&self.dir, e))?;
+        }
+        Ok(WriteReport {
+            bytes,
+            rows: self.rows,
+            episodes: self.ids.len() as u64,
+            row_groups: self.row_groups,
+        })
     }
-    Ok(WriteReport {
-        bytes,
-        rows: rows as u64,
-        episodes: batch.num_episodes() as u64,
-        row_groups,
-    })
+}
+
+fn check_unique(path: &Path, batch: &TrajectoryBatch) -> Result<(), DataError> {
+    let mut seen = std::collections::HashSet::with_capacity(batch.num_episodes());
+    match batch.episodes.iter().find(|e| !seen.insert(e.episode_id)) {
+        Some(e) => Err(DataError::DuplicateEpisode {
+            path: path.to_path_buf(),
+            episode_id: e.episode_id,
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Removes the temporary file unless disarmed.
@@ -259,13 +428,7 @@ fn check_meta(path: &Path, batch: &TrajectoryBatch, meta: &DatasetMeta) -> Resul
             meta.obs_dim, meta.act_dim, batch.obs_dim, batch.act_dim
         ));
     }
-    let mut seen = std::collections::HashSet::with_capacity(batch.num_episodes());
-    if let Some(e) = batch.episodes.iter().find(|e| !seen.insert(e.episode_id)) {
-        return Err(DataError::DuplicateEpisode {
-            path: path.to_path_buf(),
-            episode_id: e.episode_id,
-        });
-    }
+    check_unique(path, batch)?;
     if meta.episodes != batch.num_episodes() as u64 {
         return mismatch(format!(
             "meta says {} episodes, the batch has {}",
@@ -279,8 +442,6 @@ fn check_meta(path: &Path, batch: &TrajectoryBatch, meta: &DatasetMeta) -> Resul
 fn writer_properties(
     options: &WriteOptions,
     (obs_dim, act_dim): (usize, usize),
-    meta_json: String,
-    stats_json: String,
 ) -> WriterProperties {
     let mut b = WriterProperties::builder()
         .set_compression(options.compression)
@@ -292,11 +453,7 @@ fn writer_properties(
             "{} ({})",
             crate::meta::created_by(),
             parquet::file::properties::DEFAULT_CREATED_BY
-        ))
-        .set_key_value_metadata(Some(vec![
-            KeyValue::new(META_KEY.to_string(), meta_json),
-            KeyValue::new(STATS_KEY.to_string(), stats_json),
-        ]));
+        ));
     // few distinct values per row group: dictionary + RLE makes them nearly free
     for col in [
         schema::EPISODE_ID,

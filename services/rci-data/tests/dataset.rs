@@ -12,8 +12,9 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use rci_core::{DatasetStats, RawEpisode, StopLabeler, TrajectoryBatch};
 use rci_data::{
-    CHECKSUMS_KEY, Checksums, Compression, DataError, DatasetMeta, FORMAT_VERSION, PolicyWeight,
-    WriteOptions, read_dataset, read_meta, synthetic_batch, write_dataset, write_dataset_with,
+    CHECKSUMS_KEY, Checksums, Compression, DataError, DatasetMeta, DatasetWriter, FORMAT_VERSION,
+    PolicyWeight, WriteOptions, read_dataset, read_meta, synthetic_batch, write_dataset,
+    write_dataset_with,
 };
 use serde_json::json;
 
@@ -783,4 +784,56 @@ fn a_file_from_before_checksums_still_reads() {
     write_raw_with(&older, &batches, props);
     let (b2, m2) = read_dataset(&older).unwrap();
     assert_eq!((b2, m2), (b, m));
+}
+
+/// A dataset written in windows reads back as the whole batch written at once, with the
+/// same metadata and statistics; ids must stay unique across windows; an unfinished writer
+/// leaves nothing behind.
+#[test]
+fn windowed_writes_equal_one_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let batch = small_batch();
+    let meta = meta_for(&batch);
+    let whole = dir.path().join("whole.parquet");
+    write_dataset(&whole, &batch, &meta).unwrap();
+    let parts = dir.path().join("parts.parquet");
+    let mut w = DatasetWriter::create(
+        &parts,
+        batch.obs_dim,
+        batch.act_dim,
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    let n = batch.num_episodes();
+    for range in [0..1, 1..n / 2, n / 2..n] {
+        w.append(&batch.select(|i, _| range.contains(&i))).unwrap();
+    }
+    assert!(!parts.exists(), "nothing at the path before finish");
+    let report = w.finish(&meta).unwrap();
+    assert_eq!(report.episodes, n as u64);
+    assert!(report.row_groups >= 3);
+    let (a, ma) = read_dataset(&whole).unwrap();
+    let (b, mb) = read_dataset(&parts).unwrap();
+    assert!(a == b);
+    assert_eq!(ma, mb);
+    assert_eq!(read_meta(&whole).unwrap().1, read_meta(&parts).unwrap().1);
+
+    let again = dir.path().join("again.parquet");
+    let mut w = DatasetWriter::create(
+        &again,
+        batch.obs_dim,
+        batch.act_dim,
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    w.append(&batch.select(|i, _| i < 2)).unwrap();
+    let e = w.append(&batch.select(|i, _| i == 1)).unwrap_err();
+    assert!(matches!(e, DataError::DuplicateEpisode { .. }), "{e}");
+    let e = DatasetWriter::create(&again, 1, 1, &WriteOptions::default())
+        .unwrap()
+        .append(&batch)
+        .unwrap_err();
+    assert!(matches!(e, DataError::MetaMismatch { .. }), "{e}");
+    drop(w);
+    assert_eq!(files_in(dir.path()), ["parts.parquet", "whole.parquet"]);
 }

@@ -1,53 +1,18 @@
-//! The shard spool on disk: one length-delimited protobuf file per shard under
-//! `<spool>/<job_id>/`, written atomically, read back whole, released with the job.
+//! The shard spool on disk: one chunk file ([`rci_proto::chunk::write_chunk_file`]) per shard
+//! under `<spool>/<job_id>/`, written atomically, read back whole, released with the job.
 
 use std::path::{Path, PathBuf};
 
-use prost::Message;
 use rci_core::TrajectoryBatch;
 use rci_proto::FieldError;
 use rci_proto::chunk::Assembler;
-use rci_proto::v1;
 use tonic::Status;
 
 pub(crate) fn shard_path(spool: &Path, job_id: &str, shard_id: u32) -> PathBuf {
     spool.join(job_id).join(format!("shard-{shard_id:06}.pb"))
 }
 
-/// Write the chunks length-delimited to a temp file, fsync, rename: a spool file is
-/// complete or absent.
-pub(crate) fn write_spool(path: &Path, chunks: &[v1::TrajectoryChunk]) -> std::io::Result<u64> {
-    use std::io::Write;
-    let dir = path.parent().expect("spool files live in a job dir");
-    std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("shard"),
-        std::process::id()
-    ));
-    let mut buf = Vec::new();
-    for c in chunks {
-        c.encode_length_delimited(&mut buf)
-            .expect("a Vec grows as needed");
-    }
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(&buf)?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)?;
-    Ok(buf.len() as u64)
-}
-
-pub(crate) fn read_spool(path: &Path) -> std::io::Result<Vec<v1::TrajectoryChunk>> {
-    let data = std::fs::read(path)?;
-    let mut rest = &data[..];
-    let mut out = Vec::new();
-    while !rest.is_empty() {
-        let c = v1::TrajectoryChunk::decode_length_delimited(&mut rest)
-            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e))?;
-        out.push(c);
-    }
-    Ok(out)
-}
+pub(crate) use rci_proto::chunk::{read_chunk_file as read_spool, write_chunk_file as write_spool};
 
 /// Remove a job's spool directory; (shard files, bytes) it held. A missing one is nothing.
 pub(crate) fn release(dir: &Path) -> std::io::Result<(u32, u64)> {

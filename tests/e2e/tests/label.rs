@@ -76,9 +76,14 @@ fn embedded(ts: &[v1::UserTrajectory], h: &v1::LabelHeader) -> TrajectoryBatch {
         let label = labeler.label(&raw.gt_unsafe, seed);
         b.push_labeled(&raw, &label, i as u64, "user").unwrap();
     }
+    let base: rci_costs::CostConfig = if h.cost_config_json.is_empty() {
+        Default::default()
+    } else {
+        serde_json::from_str(&h.cost_config_json).unwrap()
+    };
     let cfg = rci_costs::CostConfig {
         seed: h.seed,
-        ..Default::default()
+        ..base
     };
     let r = rci_costs::dense_costs(h.cost_method.parse().unwrap(), &b, &cfg, &mut |_, _, _| {})
         .unwrap();
@@ -237,5 +242,109 @@ async fn user_trajectories_are_labeled_and_costed() {
         .jobs;
     assert_eq!(after.len(), 2, "a refused request stored a job");
     coord.stop().await;
+    red.stop().await;
+}
+
+async fn label_all(
+    c: &mut v1::coordinator_client::CoordinatorClient<tonic::transport::Channel>,
+    h: v1::LabelHeader,
+    ts: Vec<v1::UserTrajectory>,
+) -> Result<(TrajectoryBatch, v1::LabelSummary), tonic::Status> {
+    let mut stream = c.label_trajectories(request(h, ts)).await?.into_inner();
+    let mut asm = Assembler::new();
+    let mut summary = None;
+    while let Some(m) = stream.message().await? {
+        match m.msg {
+            Some(label_response::Msg::Chunk(ch)) => asm.push(ch).unwrap(),
+            Some(label_response::Msg::Summary(s)) => summary = Some(s),
+            None => panic!("empty response"),
+        }
+    }
+    Ok((asm.finish().unwrap().unwrap(), summary.expect("a summary")))
+}
+
+/// A request labeled in windows (here one trajectory each) gets the costs of the whole
+/// request: bit for bit for the per-trajectory methods and Hazard (one pass), and for RCI
+/// up to the rounding of a different inference minibatch (one fit, then window by window).
+/// Past `label_fit_max_bytes`, RCI fits on a seeded subset and Hazard is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn windows_give_the_whole_requests_costs_and_bound_the_fit() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let row = rci_core::row_bytes(OBS, ACT) as u64;
+    let ts = trajectories();
+    let steps: u64 = embedded(&ts, &header("sparse")).len() as u64;
+    let coord = |fit_steps: u64, sub: &str| {
+        rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
+            data_dir: dir.path().join(sub),
+            redistributor: red.uri(),
+            poll_ms: 50,
+            grace_s: 5.0,
+            label_window_bytes: 1,
+            label_fit_max_bytes: fit_steps * row,
+            ..Default::default()
+        })
+    };
+    let whole = coord(steps, "whole").await.unwrap();
+    let mut c = coordinator_client(&whole).await;
+    let tiny = r#"{"decomp": {"hidden": 8, "epochs": 2, "batch_size": 8}, "hazard": {"hidden": 8, "epochs": 2, "batch_size": 8}}"#;
+    for method in ["uniform", "hazard", "rci"] {
+        let mut h = header(method);
+        h.cost_config_json = tiny.into();
+        let (got, summary) = label_all(&mut c, h.clone(), ts.clone()).await.unwrap();
+        let mut want = embedded(&ts, &h);
+        if method == "rci" {
+            for (a, b) in got.costs.iter().zip(&want.costs) {
+                assert!((a - b).abs() < 1e-5, "rci: {a} vs {b}");
+            }
+            want.costs = got.costs.clone();
+        }
+        assert!(got == want, "{method}");
+        let path = std::path::Path::new(&summary.output_path);
+        let (on_disk, meta) = rci_data::read_dataset(path).unwrap();
+        assert!(on_disk == got, "{method}");
+        assert_eq!(meta.episodes, ts.len() as u64);
+        assert!(meta.extra.get("fit_episodes").is_none());
+        let (_, stats) = rci_data::read_meta(path).unwrap();
+        assert_eq!(stats.unwrap(), rci_core::DatasetStats::of(&got), "{method}");
+        // the redistributions are return-equivalent; Hazard's probabilities are not meant to be
+        for ep in got.iter_episodes().filter(|_| method != "hazard") {
+            let sum: f64 = ep.costs().iter().map(|&x| f64::from(x)).sum();
+            assert!((sum - f64::from(ep.meta.label())).abs() < 1e-5, "{method}");
+        }
+    }
+    whole.stop().await;
+
+    // Half the steps: RCI fits on some of the trajectories, and still costs them all.
+    let half = coord(steps / 2, "half").await.unwrap();
+    let mut c = coordinator_client(&half).await;
+    let mut h = header("rci");
+    h.cost_config_json = tiny.into();
+    let (got, summary) = label_all(&mut c, h, ts.clone()).await.unwrap();
+    assert_eq!(got.num_episodes(), ts.len());
+    let (_, meta) = rci_data::read_dataset(std::path::Path::new(&summary.output_path)).unwrap();
+    let fitted = meta.extra["fit_episodes"].as_u64().unwrap();
+    assert!(fitted > 0 && fitted < ts.len() as u64, "{fitted}");
+    for ep in got.iter_episodes() {
+        let sum: f64 = ep.costs().iter().map(|&x| f64::from(x)).sum();
+        assert!((sum - f64::from(ep.meta.label())).abs() < 1e-5);
+    }
+    let mut h = header("hazard");
+    h.cost_config_json = tiny.into();
+    let e = label_all(&mut c, h, ts.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().starts_with("trajectory: "), "{}", e.message());
+    let jobs = c
+        .list_jobs(v1::ListJobsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    assert_eq!(jobs.len(), 1, "the refused request stored a job");
+    // nothing is left on the spool, neither by the labeled request nor by the refused one
+    let spool = dir.path().join("half").join("label-spool");
+    let left = std::fs::read_dir(&spool).map(|d| d.count()).unwrap_or(0);
+    assert_eq!(left, 0, "{}", spool.display());
+    half.stop().await;
     red.stop().await;
 }
