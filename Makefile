@@ -3,7 +3,7 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity image cluster-up cluster-down
+.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz
 
 image: setup
 	bash deploy/build-image.sh
@@ -41,3 +41,9 @@ lint: setup
 
 parity: setup
 	bash tests/parity/run.sh
+
+# Coverage-guided fuzzing of every parser of untrusted input (cargo-fuzz on nightly; says so
+# and stops without one). FUZZ_SECONDS per target; CI runs a short smoke of each.
+FUZZ_SECONDS ?= 60
+fuzz:
+	bash scripts/fuzz.sh $(FUZZ_SECONDS)

@@ -402,6 +402,26 @@ impl TrajectoryBatch {
         Ok(())
     }
 
+    /// The episodes `keep` accepts (by index and meta), in order, as a new batch.
+    pub fn select(&self, mut keep: impl FnMut(usize, &EpisodeMeta) -> bool) -> TrajectoryBatch {
+        let mut out = TrajectoryBatch::new(self.obs_dim, self.act_dim);
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        for (i, meta) in self.episodes.iter().enumerate() {
+            if !keep(i, meta) {
+                continue;
+            }
+            let rows = self.episode_starts[i]..self.episode_starts[i + 1];
+            for ((spec, mut dst), (_, src)) in out.columns_mut().into_iter().zip(self.columns()) {
+                let w = spec.width.of(od, ad);
+                dst.extend_from(src.slice(rows.start * w..rows.end * w))
+                    .expect("same struct, same types");
+            }
+            out.episode_starts.push(out.len());
+            out.episodes.push(meta.clone());
+        }
+        out
+    }
+
     /// Check every invariant of the module docs; readers call this on untrusted data.
     pub fn validate(&self) -> Result<(), BatchError> {
         let n = self.len();
@@ -435,6 +455,14 @@ impl TrajectoryBatch {
                 "must run from 0 to {n}, got {:?}..{:?}",
                 self.episode_starts.first(),
                 self.episode_starts.last()
+            )));
+        }
+        // before any episode's rows are sliced: out-of-order starts would index past the end
+        if let Some(i) = self.episode_starts.windows(2).position(|w| w[0] >= w[1]) {
+            return Err(BatchError::EpisodeStarts(format!(
+                "must increase strictly: episode {i} starts at {} and ends at {}",
+                self.episode_starts[i],
+                self.episode_starts[i + 1]
             )));
         }
         for ep in self.iter_episodes() {
@@ -499,6 +527,23 @@ mod tests {
             r.gt_unsafe.push(unsafe_at.contains(&t));
         }
         r
+    }
+
+    /// Found by the fuzzer: starts that run from 0 to the end but not in order used to slice
+    /// past the end of a column instead of being refused.
+    #[test]
+    fn out_of_order_episode_starts_are_refused() {
+        let mut b = TrajectoryBatch::new(2, 1);
+        for id in 0..2 {
+            let r = raw(5, &[]);
+            let label = StopLabeler::default().label(&r.gt_unsafe, 0);
+            b.push_labeled(&r, &label, id, "random").unwrap();
+        }
+        b.validate().unwrap();
+        b.episode_starts = vec![0, 12, 10];
+        assert!(matches!(b.validate(), Err(BatchError::EpisodeStarts(_))));
+        b.episode_starts = vec![0, 5, 5, 10];
+        assert!(b.validate().is_err());
     }
 
     #[test]

@@ -62,7 +62,7 @@ pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataE
         .is_some_and(|c| c.starts_with(checksum::WRITER));
     // (files from before checksums have none, and read as they always did)
     if let Some(json) = kv(&pq_meta, CHECKSUMS_KEY).filter(|_| ours) {
-        checksum::verify(path, &file, json, row_groups_end(&pq_meta))?;
+        checksum::verify(path, &file, json, row_groups_end(path, &pq_meta)?)?;
     }
     let group_rows: Vec<usize> = pq_meta
         .row_groups()
@@ -240,18 +240,27 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
 }
 
 /// Where the last row group's bytes end (the leading magic's end when there are none): the
-/// page indexes and the footer follow.
-fn row_groups_end(pq_meta: &ParquetMetaData) -> u64 {
-    pq_meta
-        .row_groups()
-        .iter()
-        .flat_map(|g| g.columns())
-        .map(|c| {
-            let (start, len) = c.byte_range();
-            start + len
-        })
-        .max()
-        .unwrap_or(MAGIC.len() as u64)
+/// page indexes and the footer follow. A footer whose column chunks have negative or
+/// overflowing offsets is corrupt (parquet's own `byte_range` would panic on it).
+fn row_groups_end(path: &Path, pq_meta: &ParquetMetaData) -> Result<u64, DataError> {
+    let mut end = MAGIC.len() as u64;
+    for c in pq_meta.row_groups().iter().flat_map(|g| g.columns()) {
+        let start = c.dictionary_page_offset().unwrap_or(c.data_page_offset());
+        let chunk_end = u64::try_from(start)
+            .ok()
+            .zip(u64::try_from(c.compressed_size()).ok())
+            .and_then(|(s, l)| s.checked_add(l))
+            .ok_or_else(|| DataError::Corrupt {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "a column chunk of `{}` starts at {start} with {} bytes",
+                    c.column_path(),
+                    c.compressed_size()
+                ),
+            })?;
+        end = end.max(chunk_end);
+    }
+    Ok(end)
 }
 
 fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {

@@ -77,6 +77,49 @@ fn spec(name: &str) -> &'static ColumnSpec {
         .expect("chunk columns are table columns (tested)")
 }
 
+/// Write chunks length-delimited to `path` through a temp file, fsynced and renamed: the
+/// file is complete or absent. The bytes written. The format of every on-disk spool.
+pub fn write_chunk_file(
+    path: &std::path::Path,
+    chunks: &[v1::TrajectoryChunk],
+) -> std::io::Result<u64> {
+    use prost::Message;
+    use std::io::Write;
+    let dir = path.parent().unwrap_or(std::path::Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("chunks"),
+        std::process::id()
+    ));
+    let mut buf = Vec::new();
+    for c in chunks {
+        c.encode_length_delimited(&mut buf)
+            .expect("a Vec grows as needed");
+    }
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(&buf)?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    Ok(buf.len() as u64)
+}
+
+/// Read back a [`write_chunk_file`] file.
+pub fn read_chunk_file(path: &std::path::Path) -> std::io::Result<Vec<v1::TrajectoryChunk>> {
+    use prost::Message;
+    let data = std::fs::read(path)?;
+    let mut rest = &data[..];
+    let mut out = Vec::new();
+    while !rest.is_empty() {
+        let c = v1::TrajectoryChunk::decode_length_delimited(&mut rest)
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e))?;
+        out.push(c);
+    }
+    Ok(out)
+}
+
 /// Split `batch` into chunks of whole episodes, each within [`MAX_CHUNK_ROWS`] and
 /// [`MAX_CHUNK_BYTES`] (an episode larger than that alone travels alone). An empty batch
 /// gives no chunk.
@@ -200,11 +243,16 @@ impl Assembler {
                 "is zero",
             )));
         }
+        // declared sizes are checked against the data before anything is allocated from them
         let n: usize = c.episode_lengths.iter().map(|&l| l as usize).sum();
-        let unknown = vec![f32::NAN; n];
         for (name, col) in chunk_columns(&c) {
             let spec = spec(name);
-            let want = n * spec.width.of(s, a);
+            let Some(want) = n.checked_mul(spec.width.of(s, a)) else {
+                return Err(ChunkError::from(FieldError::new(
+                    f(name),
+                    format!("{n} rows of this width overflow"),
+                )));
+            };
             let got = col.len();
             // an optional ground-truth column may be left out whole (unknown)
             if got == 0 && spec.check == Check::Any && want > 0 {
@@ -226,6 +274,11 @@ impl Assembler {
             }
         }
         let chunk_cols = chunk_columns(&c);
+        let unknown = if c.gt_margin.is_empty() {
+            vec![f32::NAN; n]
+        } else {
+            Vec::new()
+        };
         for (spec, mut dst) in batch.columns_mut() {
             if spec.name == "step" {
                 continue;
@@ -361,6 +414,19 @@ mod tests {
             (
                 Box::new(|c: &mut v1::TrajectoryChunk| c.episodes.clear()),
                 "chunk[0].episodes",
+            ),
+            // declared lengths far beyond the data: refused before anything is sized from
+            // them (found by the fuzzer: a 27-byte chunk asked for a 16 GiB allocation)
+            (
+                Box::new(|c: &mut v1::TrajectoryChunk| c.episode_lengths[0] = u32::MAX),
+                "chunk[0].observations",
+            ),
+            (
+                Box::new(|c: &mut v1::TrajectoryChunk| {
+                    c.obs_dim = u32::MAX;
+                    c.episode_lengths = vec![u32::MAX; 2];
+                }),
+                "chunk[0].observations",
             ),
         ];
         for (mutate, field) in cases {
