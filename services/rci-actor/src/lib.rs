@@ -22,11 +22,11 @@ use rci_proto::v1::{self, put_shard_request};
 use rci_proto::{MAX_MESSAGE_BYTES, batch_to_chunks};
 use rci_rollout::GenerateConfig;
 pub use rci_service::BulkPath;
-use rci_service::{Meter, endpoint_uri};
+use rci_service::Meter;
+use rci_service::{Audience, AuthChannel};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::Stream;
-use tonic::transport::Channel;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
@@ -69,6 +69,8 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("security: {0}")]
+    Security(#[from] rci_service::SecurityError),
 }
 
 #[derive(Debug)]
@@ -154,12 +156,19 @@ impl Actor for Service {
     }
 }
 
-async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
-    Channel::from_shared(endpoint_uri(addr))
-        .expect("checked at start-up")
+/// A channel to the coordinator or the redistributor as configured: TLS when `tls_ca` is
+/// set, the internal token on every call.
+async fn connect(
+    cfg: &ActorConfig,
+    addr: &str,
+) -> Result<AuthChannel, Box<dyn std::error::Error + Send + Sync>> {
+    let sec = cfg.security();
+    let channel = sec
+        .endpoint(addr)?
         .connect_timeout(Duration::from_secs(2))
         .connect()
-        .await
+        .await?;
+    Ok(sec.authorize(channel, Audience::Internal)?)
 }
 
 /// Serve `rci.v1.Actor` on `listener` and, if configured, pull work until `shutdown`.
@@ -168,8 +177,10 @@ pub async fn serve(
     cfg: ActorConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let mut server = cfg.security().server()?;
     for a in [&cfg.coordinator, &cfg.redistributor] {
-        Channel::from_shared(endpoint_uri(a))
+        cfg.security()
+            .endpoint(a)
             .map_err(|e| ServeError::Address(a.clone(), e.to_string()))?;
     }
     let pool = std::sync::Arc::new(
@@ -218,7 +229,7 @@ pub async fn serve(
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let router = rci_service::server()
+    let router = server
         .add_service(health)
         .add_service(reflection)
         .add_service(svc);
@@ -357,7 +368,7 @@ async fn work_loop(
             }
         })
     };
-    let mut redistributor: Option<RedistributorClient<Channel>> = None;
+    let mut redistributor: Option<RedistributorClient<AuthChannel>> = None;
     loop {
         if *stop.borrow() {
             break;
@@ -448,10 +459,10 @@ async fn work_loop(
 async fn register(
     cfg: &ActorConfig,
 ) -> Result<
-    (ActorRegistryClient<Channel>, String, Duration),
+    (ActorRegistryClient<AuthChannel>, String, Duration),
     Box<dyn std::error::Error + Send + Sync>,
 > {
-    let channel = connect(&cfg.coordinator).await?;
+    let channel = connect(cfg, &cfg.coordinator).await?;
     let mut client = ActorRegistryClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -469,8 +480,8 @@ async fn register(
 async fn run_shard(
     cfg: &ActorConfig,
     worker: &Worker,
-    redistributor: &mut Option<RedistributorClient<Channel>>,
-    registry: &mut ActorRegistryClient<Channel>,
+    redistributor: &mut Option<RedistributorClient<AuthChannel>>,
+    registry: &mut ActorRegistryClient<AuthChannel>,
     actor_id: &str,
     lease: &v1::ShardLease,
 ) -> Result<(), Status> {
@@ -544,12 +555,12 @@ const UPLOAD_RETRY_MAX: Duration = Duration::from_secs(2);
 async fn upload(
     cfg: &ActorConfig,
     bulk: &Bulk,
-    redistributor: &mut Option<RedistributorClient<Channel>>,
+    redistributor: &mut Option<RedistributorClient<AuthChannel>>,
     lease: &v1::ShardLease,
     batch: TrajectoryBatch,
 ) -> Result<(TrajectoryBatch, Result<(u64, u64), Status>), Status> {
     if redistributor.is_none() {
-        match connect(&cfg.redistributor).await {
+        match connect(cfg, &cfg.redistributor).await {
             Ok(ch) => {
                 *redistributor = Some(
                     RedistributorClient::new(ch)

@@ -13,11 +13,11 @@ use rci_proto::MAX_MESSAGE_BYTES;
 use rci_proto::chunk::Assembler;
 use rci_proto::v1::redistributor_client::RedistributorClient;
 use rci_proto::v1::{self, redistribute_request};
-use rci_service::{endpoint_uri, now_ms};
+use rci_service::now_ms;
 use tokio::sync::watch;
 use tracing::Instrument;
 
-use crate::{State, StoredSpec};
+use crate::{Dial, State, StoredSpec};
 
 pub(crate) async fn run(state: Arc<State>, mut stop: watch::Receiver<bool>) {
     let poll = Duration::from_millis(state.cfg.poll_ms.max(10));
@@ -145,13 +145,10 @@ async fn finalize(state: &State, job: JobRecord) {
 /// and the files stay.
 pub(crate) async fn release_spool(state: &State, id: &str) {
     let released = async {
-        let channel =
-            tonic::transport::Channel::from_shared(endpoint_uri(&state.cfg.redistributor))
-                .map_err(|e| e.to_string())?
-                .connect_timeout(Duration::from_secs(2))
-                .connect()
-                .await
-                .map_err(|e| e.to_string())?;
+        let channel = state
+            .dial(&state.cfg.redistributor)
+            .await
+            .map_err(|e| format!("{e:?}"))?;
         RedistributorClient::new(channel)
             .release_job(v1::ReleaseJobRequest {
                 job_id: id.to_string(),
@@ -180,14 +177,10 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
     let id = &job.job_id;
     let _ = state.store.set_stage(id, "redistribute", now_ms());
     let t0 = Instant::now();
-    let channel =
-        match tonic::transport::Channel::from_shared(endpoint_uri(&state.cfg.redistributor)) {
-            Ok(c) => c.connect_timeout(Duration::from_secs(2)),
-            Err(e) => return Outcome::Fail(format!("redistributor address: {e}")),
-        };
-    let channel = match channel.connect().await {
+    let channel = match state.dial(&state.cfg.redistributor).await {
         Ok(c) => c,
-        Err(e) => return Outcome::Retry(format!("redistributor unreachable: {e}")),
+        Err(Dial::Config(e)) => return Outcome::Fail(format!("redistributor: {e}")),
+        Err(Dial::Down(e)) => return Outcome::Retry(format!("redistributor unreachable: {e}")),
     };
     let mut client = RedistributorClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -314,13 +307,10 @@ async fn train_on_learner(
         Ok(p) => p.display().to_string(),
         Err(e) => return Some(Outcome::Fail(format!("dataset path: {e}"))),
     };
-    let channel = match tonic::transport::Channel::from_shared(endpoint_uri(addr)) {
-        Ok(c) => c.connect_timeout(Duration::from_secs(2)),
-        Err(e) => return Some(Outcome::Fail(format!("learner address: {e}"))),
-    };
-    let channel = match channel.connect().await {
+    let channel = match state.dial(addr).await {
         Ok(c) => c,
-        Err(e) => return Some(Outcome::Retry(format!("learner unreachable: {e}"))),
+        Err(Dial::Config(e)) => return Some(Outcome::Fail(format!("learner: {e}"))),
+        Err(Dial::Down(e)) => return Some(Outcome::Retry(format!("learner unreachable: {e}"))),
     };
     let t0 = Instant::now();
     let mut client = rci_proto::v1::learner_client::LearnerClient::new(channel);

@@ -53,6 +53,16 @@ rci_service::service_config! {
         /// Lease attempts a shard gets (failed by its actor, or its lease expired) before its
         /// job fails with the last error: a job that makes every actor fail ends.
         max_attempts: u32 = rci_jobs::DEFAULT_MAX_ATTEMPTS,
+        /// Bytes of steps (`rci_core::row_bytes` each) a label request holds in memory at
+        /// once: it is read, labeled and costed in windows of this size, so a request of any
+        /// size costs the coordinator about this much (and one trajectory, if larger).
+        label_window_bytes: u64 = 16 << 20,
+        /// Bytes of steps a learned cost method fits on, what the redistributor holds while
+        /// fitting. RCI fits on a seeded random subset of a larger request's trajectories;
+        /// Hazard, applied in the same pass, refuses a larger request.
+        label_fit_max_bytes: u64 = 1 << 30,
+        /// Bytes of steps one label request may spool to disk in all.
+        label_max_bytes: u64 = 64 << 30,
         /// Milliseconds between the driver's scans (and job watchers' polls).
         poll_ms: u64 = 200,
         /// Seconds in-flight work may run on after a shutdown signal.
@@ -72,6 +82,8 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("security: {0}")]
+    Security(#[from] rci_service::SecurityError),
 }
 
 /// The coordinator's own metrics (the job store's gauges are read at scrape time).
@@ -228,7 +240,32 @@ pub(crate) struct State {
     pub metrics: CoordinatorMetrics,
 }
 
+/// Why a connection to another service was not made.
+#[derive(Debug)]
+pub(crate) enum Dial {
+    /// The address or the TLS files are wrong: retrying will not help.
+    Config(String),
+    /// The service did not answer.
+    Down(String),
+}
+
 impl State {
+    /// A channel to `addr` (the redistributor or the learner) as configured: TLS when
+    /// `tls_ca` is set, the internal token on every call, 2 s to connect.
+    pub async fn dial(&self, addr: &str) -> Result<rci_service::AuthChannel, Dial> {
+        let sec = self.cfg.security();
+        let endpoint = sec
+            .endpoint(addr)
+            .map_err(|e| Dial::Config(e.to_string()))?
+            .connect_timeout(Duration::from_secs(2));
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|e| Dial::Down(e.to_string()))?;
+        sec.authorize(channel, rci_service::Audience::Internal)
+            .map_err(|e| Dial::Config(e.to_string()))
+    }
+
     pub fn ttl_ms(&self) -> i64 {
         (self.cfg.lease_ttl_s * 1000.0) as i64
     }
@@ -250,8 +287,15 @@ pub async fn serve(
     cfg: CoordinatorConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    // TLS files and tokens are checked before anything else happens
+    let mut server = cfg.security().server()?;
     std::fs::create_dir_all(&cfg.data_dir)
         .map_err(|e| ServeError::DataDir(cfg.data_dir.clone(), e))?;
+    // A label request's spool dies with the call that made it: one left by a crash is garbage.
+    let stale = cfg.data_dir.join(label::SPOOL_DIR);
+    if stale.exists() {
+        std::fs::remove_dir_all(&stale).map_err(|e| ServeError::DataDir(stale.clone(), e))?;
+    }
     let store = Store::open(&cfg.data_dir.join("jobs.sqlite"))?.with_max_attempts(cfg.max_attempts);
     let resumed = store.jobs_in_state(rci_jobs::JobState::Running)?;
     for j in &resumed {
@@ -282,7 +326,7 @@ pub async fn serve(
     let api = grpc::Api {
         state: state.clone(),
     };
-    let router = rci_service::server()
+    let router = server
         .add_service(health)
         .add_service(reflection)
         .add_service(

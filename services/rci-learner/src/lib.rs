@@ -52,6 +52,8 @@ pub enum ServeError {
     Dir(PathBuf, std::io::Error),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("security: {0}")]
+    Security(#[from] rci_service::SecurityError),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
     #[error("policy service: {0}")]
@@ -238,6 +240,8 @@ pub async fn serve(
     cfg: LearnerConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    // TLS files and tokens are checked before anything else happens
+    let mut server = cfg.security().server()?;
     std::fs::create_dir_all(cfg.data_dir.join("runs"))
         .map_err(|e| ServeError::Dir(cfg.data_dir.clone(), e))?;
     let grace = Duration::from_secs_f64(cfg.grace_s.max(0.0));
@@ -282,7 +286,7 @@ pub async fn serve(
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let router = rci_service::server()
+    let router = server
         .add_service(health)
         .add_service(reflection)
         .add_service(svc)

@@ -3,6 +3,9 @@
 //! with the reason on stderr. What the compose health checks run: unlike `rci health` it
 //! links neither libtorch nor the algorithms, so a probe every few seconds costs little.
 //!
+//! With `RCI_TLS_CA` set (as in a service's container that serves TLS), it connects with TLS
+//! and verifies the server against that CA bundle. Health needs no token.
+//!
 //! `rci-probe --hold` does nothing until SIGTERM or SIGINT: the compose cluster's namespace
 //! owner (Kubernetes' pause container), which holds the IPC and PID namespaces the services
 //! share, so that no service's crash takes the namespaces, and the others, with it.
@@ -15,9 +18,24 @@ use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus,
 /// Connect and answer within this, or the probe fails (compose's own timeout is 3 s).
 const TIMEOUT: Duration = Duration::from_secs(2);
 
-async fn check(addr: &str, service: &str) -> Result<(), String> {
-    let channel = tonic::transport::Endpoint::from_shared(addr.to_string())
+/// The endpoint for `addr`: with TLS, verified against the PEM CA bundle at `RCI_TLS_CA`
+/// (the variable the services read their `tls_ca` from), when that is set.
+fn endpoint(addr: &str) -> Result<tonic::transport::Endpoint, String> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+    let Ok(ca) = std::env::var("RCI_TLS_CA") else {
+        return Endpoint::from_shared(addr.to_string())
+            .map_err(|e| format!("bad address `{addr}`: {e}"));
+    };
+    let pem = std::fs::read(&ca).map_err(|e| format!("RCI_TLS_CA {ca}: {e}"))?;
+    let https = addr.replacen("http://", "https://", 1);
+    Endpoint::from_shared(https)
         .map_err(|e| format!("bad address `{addr}`: {e}"))?
+        .tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)))
+        .map_err(|e| format!("RCI_TLS_CA {ca}: {e}"))
+}
+
+async fn check(addr: &str, service: &str) -> Result<(), String> {
+    let channel = endpoint(addr)?
         .connect_timeout(TIMEOUT)
         .timeout(TIMEOUT)
         .connect()

@@ -264,7 +264,12 @@ impl Redistributor for Service {
                 "names the model store, not a job",
             )));
         }
-        let dir = self.spool.join(&job_id);
+        // a fitted model is released like a job's spool (the label path fits one per request)
+        let dir = if job_id.starts_with("model-") {
+            self.spool.join(MODELS).join(&job_id)
+        } else {
+            self.spool.join(&job_id)
+        };
         let (shards, bytes) = tokio::task::spawn_blocking(move || release(&dir))
             .await
             .map_err(|e| Status::internal(e.to_string()))?

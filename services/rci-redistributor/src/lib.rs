@@ -35,6 +35,8 @@ pub enum ServeError {
     Shm(String),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("security: {0}")]
+    Security(#[from] rci_service::SecurityError),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
 }
@@ -46,6 +48,8 @@ pub async fn serve(
     cfg: RedistributorConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    // TLS files and tokens are checked before anything else happens
+    let mut server = cfg.security().server()?;
     std::fs::create_dir_all(&cfg.spool_dir)
         .map_err(|e| ServeError::Spool(cfg.spool_dir.clone(), e))?;
     let addr: Option<SocketAddr> = listener.local_addr().ok();
@@ -106,7 +110,7 @@ pub async fn serve(
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
     reporter.set_serving::<RedistributorServer<Service>>().await;
     tracing::info!(?addr, spool = %cfg.spool_dir.display(), bulk_path = %cfg.bulk_path, "redistributor serving");
-    let router = rci_service::server()
+    let router = server
         .add_service(health)
         .add_service(reflection)
         .add_service(svc);

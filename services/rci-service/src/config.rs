@@ -196,7 +196,8 @@ fn check<T: DeserializeOwned>(fields: &Map<String, Value>, key: &str) -> Result<
 /// ```
 ///
 /// gives `ThingConfig` (serde, every key optional, unknown keys refused, `Default` from the
-/// list) and `ThingFlags` (clap `Args`, `--wait-s`, every flag optional) for
+/// list; every service config also gets the TLS and token fields of [`crate::Security`],
+/// and `security()` to read them) and `ThingFlags` (clap `Args`, `--wait-s`, every flag optional) for
 /// [`ServiceArgs::load`]. The calling crate needs `clap` (its derive names it directly).
 #[macro_export]
 macro_rules! service_config {
@@ -217,11 +218,43 @@ macro_rules! service_config {
         #[serde(crate = "rci_service::__private::serde", default, deny_unknown_fields)]
         pub struct $name {
             $( $(#[$fmeta])* pub $field: $ty, )*
+            /// PEM certificate chain this service serves TLS with (with `tls_key`); unset =
+            /// plaintext.
+            pub tls_cert: Option<std::path::PathBuf>,
+            /// PEM private key of `tls_cert`.
+            pub tls_key: Option<std::path::PathBuf>,
+            /// PEM CA bundle the services this one calls are verified against; set = its
+            /// clients speak TLS.
+            pub tls_ca: Option<std::path::PathBuf>,
+            /// Bearer token the client-facing APIs (Coordinator, Policy) require; unset = none.
+            pub api_token: Option<String>,
+            /// Bearer token the internal calls between the services require and carry.
+            pub internal_token: Option<String>,
         }
 
         impl Default for $name {
             fn default() -> Self {
-                Self { $( $field: $default, )* }
+                Self {
+                    $( $field: $default, )*
+                    tls_cert: None,
+                    tls_key: None,
+                    tls_ca: None,
+                    api_token: None,
+                    internal_token: None,
+                }
+            }
+        }
+
+        impl $name {
+            /// The TLS files and tokens of this config ([`rci_service::Security`]).
+            pub fn security(&self) -> $crate::Security {
+                $crate::Security {
+                    tls_cert: self.tls_cert.clone(),
+                    tls_key: self.tls_key.clone(),
+                    tls_ca: self.tls_ca.clone(),
+                    api_token: self.api_token.clone(),
+                    internal_token: self.internal_token.clone(),
+                }
             }
         }
 
@@ -233,6 +266,22 @@ macro_rules! service_config {
         #[serde(crate = "rci_service::__private::serde")]
         pub struct $flags {
             $( $(#[$fmeta])* #[arg(long)] pub $field: Option<$ty>, )*
+            /// PEM certificate chain to serve TLS with (with --tls-key).
+            #[arg(long)]
+            pub tls_cert: Option<std::path::PathBuf>,
+            /// PEM private key of --tls-cert.
+            #[arg(long)]
+            pub tls_key: Option<std::path::PathBuf>,
+            /// PEM CA bundle to verify the called services against (their clients use TLS).
+            #[arg(long)]
+            pub tls_ca: Option<std::path::PathBuf>,
+            /// Bearer token the client-facing APIs require (prefer RCI_API_TOKEN: flags show
+            /// in `ps`).
+            #[arg(long)]
+            pub api_token: Option<String>,
+            /// Bearer token of the internal calls (prefer RCI_INTERNAL_TOKEN).
+            #[arg(long)]
+            pub internal_token: Option<String>,
         }
     };
 }

@@ -3,7 +3,8 @@
 //! ([`shutdown_signal`]), one layered configuration loader (defaults, TOML file, `RCI_*`, flags: [`load_layered`]), standard gRPC health
 //! and reflection ([`health_and_reflection`]), the job spec's wire form ([`spec`]), and the
 //! throughput counters every data-moving service logs ([`Meter`]). Every server is built
-//! with [`server`], so over-size messages answer RESOURCE_EXHAUSTED ([`oversize`]).
+//! with [`server`] (or [`Security::server`]), so over-size messages answer RESOURCE_EXHAUSTED
+//! ([`oversize`]) and configured tokens are checked ([`security`]).
 
 pub mod batch;
 pub mod config;
@@ -11,6 +12,7 @@ pub mod meter;
 pub mod metrics;
 pub mod otlp;
 pub mod oversize;
+pub mod security;
 pub mod spec;
 
 pub use config::{
@@ -19,14 +21,22 @@ pub use config::{
 pub use meter::Meter;
 pub use metrics::Metrics;
 pub use oversize::{OversizeLayer, oversize_is_resource_exhausted};
+pub use security::{Audience, AuthChannel, Security, SecurityError};
 
-/// The layers every service's server carries.
-pub type ServerLayers = tower_layer::Stack<OversizeLayer, tower_layer::Identity>;
+/// The layers every service's server carries: the token check outside, then the
+/// over-size remap.
+pub type ServerLayers = tower_layer::Stack<
+    OversizeLayer,
+    tower_layer::Stack<security::AuthLayer, tower_layer::Identity>,
+>;
 
-/// The server builder every service starts from: tonic's, with [`ServerLayers`].
-/// [`serve_with_grace`] takes only routers built from it, so no service can leave a layer out.
+/// The server builder of a service with no TLS and no tokens: tonic's, with
+/// [`ServerLayers`]. [`serve_with_grace`] takes only routers built from it or from
+/// [`Security::server`], so no service can leave a layer out.
 pub fn server() -> tonic::transport::Server<ServerLayers> {
-    tonic::transport::Server::builder().layer(OversizeLayer)
+    tonic::transport::Server::builder()
+        .layer(security::AuthLayer::default())
+        .layer(OversizeLayer)
 }
 
 /// How bulk trajectory batches travel between services. Chosen in configuration, never by

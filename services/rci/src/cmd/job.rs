@@ -5,7 +5,6 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use rci_proto::v1::{self, coordinator_client::CoordinatorClient};
-use tonic::transport::Channel;
 
 #[derive(Debug, Args)]
 pub struct JobArgs {
@@ -17,6 +16,12 @@ pub struct JobArgs {
         default_value = "http://127.0.0.1:50051"
     )]
     addr: String,
+    /// The coordinator's API token, sent as `authorization: Bearer <token>`.
+    #[arg(long, global = true, env = "RCI_API_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// PEM CA bundle to verify a TLS coordinator against (connects with TLS).
+    #[arg(long, global = true, env = "RCI_TLS_CA")]
+    tls_ca: Option<std::path::PathBuf>,
     #[command(subcommand)]
     cmd: JobCmd,
 }
@@ -127,14 +132,19 @@ pub fn run(a: JobArgs) -> anyhow::Result<()> {
 }
 
 async fn run_async(a: JobArgs) -> anyhow::Result<()> {
-    let uri = rci_service::endpoint_uri(&a.addr);
-    let channel = Channel::from_shared(uri.clone())
-        .with_context(|| format!("bad --addr {}", a.addr))?
+    let sec = rci_service::Security {
+        tls_ca: a.tls_ca.clone(),
+        api_token: a.token.clone(),
+        ..Default::default()
+    };
+    let channel = sec
+        .endpoint(&a.addr)
+        .with_context(|| format!("--addr {} / --tls-ca", a.addr))?
         .connect_timeout(Duration::from_secs(5))
         .connect()
         .await
-        .with_context(|| format!("connecting to the coordinator at {uri}"))?;
-    let mut c = CoordinatorClient::new(channel);
+        .with_context(|| format!("connecting to the coordinator at {}", a.addr))?;
+    let mut c = CoordinatorClient::new(sec.authorize(channel, rci_service::Audience::Api)?);
     match a.cmd {
         JobCmd::Submit(s) => {
             let s = *s;
@@ -228,7 +238,10 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn watch(c: &mut CoordinatorClient<Channel>, job_id: String) -> anyhow::Result<()> {
+async fn watch(
+    c: &mut CoordinatorClient<rci_service::AuthChannel>,
+    job_id: String,
+) -> anyhow::Result<()> {
     let mut stream = c
         .watch_job(v1::GetJobRequest { job_id })
         .await
@@ -288,7 +301,10 @@ fn print_job(j: &v1::Job) {
 
 /// Stream a DSRL file through LabelTrajectories; print the summary, keep the costed batch
 /// with `--out`.
-async fn label(c: &mut CoordinatorClient<Channel>, l: LabelArgs) -> anyhow::Result<()> {
+async fn label(
+    c: &mut CoordinatorClient<rci_service::AuthChannel>,
+    l: LabelArgs,
+) -> anyhow::Result<()> {
     use v1::label_response::Msg;
     let file = rci_interop::dsrl::read(&l.input)?;
     let header = v1::LabelHeader {
