@@ -9,6 +9,10 @@ use crate::reach::ReachConfig;
 /// Longest episode any config may ask for, in policy steps (Highway's default is 40,
 /// Safe-reach's 50): bounds the bytes of one trajectory.
 pub const MAX_EPISODE_STEPS: usize = 10_000;
+/// Most lanes a highway road may have (configs and scenes alike).
+pub const MAX_LANES: usize = 16;
+/// Most other vehicles on a highway road (configs and scenes alike).
+pub const MAX_VEHICLES: usize = 500;
 
 fn bad(field: &str, reason: impl Into<String>) -> EnvError {
     EnvError::InvalidConfig {
@@ -62,8 +66,8 @@ impl ReachConfig {
 impl HighwayConfig {
     /// Every field where the simulator is defined.
     pub fn validate(&self) -> Result<(), EnvError> {
-        count("lanes_count", self.lanes_count, 1, 16)?;
-        count("vehicles_count", self.vehicles_count, 0, 500)?;
+        count("lanes_count", self.lanes_count, 1, MAX_LANES)?;
+        count("vehicles_count", self.vehicles_count, 0, MAX_VEHICLES)?;
         count(
             "simulation_frequency",
             self.simulation_frequency as usize,

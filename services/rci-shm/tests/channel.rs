@@ -187,19 +187,21 @@ async fn killed_publisher_is_cleaned_up_and_a_new_one_reconnects() {
     assert_eq!((header.sequence, got), (1, batch));
 }
 
-/// KNOWN ISSUE (ignored): with more batches in flight than `queue_depth`, a batch is
-/// sometimes lost (seen in and across processes with iceoryx2 0.10.0). What is known: the
-/// peer's output shows every `send` returned Ok, so the publisher is not stuck; a subscriber
-/// that re-polled its queue every 100 ms still never saw the batch, so it is not a lost
-/// wake-up either. Reading iceoryx2-cal 0.10's `blocking_send`: only when the queue is full
-/// does it wait, and it gives up if it sees the receiver as disconnected or the channel as
-/// closed, an error the publisher's `send` then swallows ("causes no problem"). Our guess is
-/// that this path drops the sample. Until that is understood, producers keep fewer than
-/// `queue_depth` batches unconsumed (credit-based flow control: the services have one in flight
-/// per publisher, `rci-shm-bench` has `queue_depth - 1`), so the full-queue path never runs.
-/// Run with `--ignored` to reproduce.
+/// KNOWN ISSUE (ignored), cause found: iceoryx2 0.10 drops a sample, with `send` returning
+/// Ok, when the queue is full and the subscriber's side of the connection is not made yet. A
+/// subscriber makes its side of a connection to a new publisher only when it next looks at
+/// its queue (`receive`); until then `blocking_send` sees a full queue with "no connected
+/// receiver", gives up (`NoConnectedReceiverAndBufferIsFull`, to avoid a deadlock) and the
+/// publisher swallows that error ("causes no problem"). So a publisher that sends more than
+/// `queue_depth` samples before the subscriber first polls loses all but `queue_depth` of
+/// them, whatever its backpressure strategy. `examples/full_queue.rs` reproduces it with plain
+/// iceoryx2 (2 of 12 arrive in every trial; 12 of 12 once the subscriber has polled once
+/// first); `UPSTREAM.md` is the report. The services never reach that path: a publisher has
+/// one batch in flight and waits for its credit (the PutShard answer), and `rci-shm-bench`
+/// keeps `queue_depth - 1`; `backpressure_holds_once_the_subscriber_is_connected` shows the
+/// full-queue path itself delivers everything once both sides are connected.
 #[tokio::test]
-#[ignore = "known stall of iceoryx2 backpressure on a full queue, see doc comment"]
+#[ignore = "iceoryx2 0.10 drops samples sent to a full queue before the subscriber connects (UPSTREAM.md)"]
 async fn backpressure_on_a_full_queue() {
     if skip() {
         return;
@@ -257,4 +259,38 @@ fn bad_configuration_is_refused() {
         assert!(err.contains("invalid channel configuration"), "{err}");
     }
     assert_eq!(ChannelConfig::new(3, "dense").data_service(), "rci/3/dense");
+}
+
+/// More batches than `queue_depth` in flight: the publisher blocks on the full queue and
+/// every batch arrives, in order, once the subscriber's side is connected (it has polled once
+/// after the publisher appeared). See `backpressure_on_a_full_queue` for the case before.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn backpressure_holds_once_the_subscriber_is_connected() {
+    if skip() {
+        return;
+    }
+    let config = ChannelConfig::new(13, "trajectories").with_prefix(&prefix("full-connected"));
+    let subscriber = BulkSubscriber::create(&config).unwrap();
+    let publisher = BulkPublisher::create(&config).unwrap();
+    assert!(subscriber.try_recv().unwrap().is_none());
+    let n = 4 * config.queue_depth as u64;
+    let producer = tokio::task::spawn_blocking(move || {
+        for i in 0..n {
+            publisher
+                .send(&synthetic_batch(3, 2, 4, 6, i), ids(i))
+                .unwrap();
+        }
+        publisher
+    });
+    for i in 0..n {
+        let (header, batch) = timeout(WAIT, subscriber.recv_batch())
+            .await
+            .unwrap_or_else(|_| panic!("batch {i} of {n} within 20 s"))
+            .unwrap();
+        assert_eq!(header.sequence, i);
+        assert_eq!(batch, synthetic_batch(3, 2, 4, 6, i));
+        // a slow consumer: the queue is full while the publisher waits
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    drop(producer.await.unwrap());
 }

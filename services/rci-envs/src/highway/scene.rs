@@ -149,8 +149,21 @@ impl Scene {
             ));
         }
         let r = &self.road;
-        if r.lanes_count == 0 {
-            return bad("road.lanes_count must be >= 1".into());
+        // the bounds of a config's, so that a scene file cannot size the road (found by the
+        // fuzzer: 466,666,666 lanes asked for an 11 GB allocation)
+        if !(1..=crate::limits::MAX_LANES).contains(&r.lanes_count) {
+            return bad(format!(
+                "road.lanes_count {} is outside 1..={}",
+                r.lanes_count,
+                crate::limits::MAX_LANES
+            ));
+        }
+        if self.vehicles.len() > crate::limits::MAX_VEHICLES + 1 {
+            return bad(format!(
+                "{} vehicles exceed the limit of {} and the ego",
+                self.vehicles.len(),
+                crate::limits::MAX_VEHICLES
+            ));
         }
         if !(r.lane_width.is_finite() && r.lane_width > 0.0) {
             return bad(format!(

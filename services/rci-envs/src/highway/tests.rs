@@ -213,6 +213,10 @@ fn bad_scenes_are_rejected() {
     let mut s = good.clone();
     s.vehicles.push(ego(0.0, 0.0, 1.0, 0));
     assert!(s.validate().is_err());
+    // a scene cannot size the road beyond a config's bounds (the fuzzer's 466,666,666 lanes)
+    let mut s = good.clone();
+    s.road.lanes_count = 466_666_666;
+    assert!(matches!(s.validate(), Err(EnvError::InvalidScene(m)) if m.contains("lanes_count")));
     // Non-finite numbers cannot be written as JSON; check them on the struct and on text.
     let mut s = good.clone();
     s.vehicles[0].speed = f64::NAN;
