@@ -290,6 +290,9 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
     Outcome::Done(path.display().to_string())
 }
 
+/// How long to wait before asking again a learner that is still training the job's run.
+const TRAIN_BUSY_WAIT: Duration = Duration::from_secs(2);
+
 /// Train on the learner; `None` when the result is stored, else what to do with the job.
 async fn train_on_learner(
     state: &State,
@@ -314,12 +317,25 @@ async fn train_on_learner(
     };
     let t0 = Instant::now();
     let mut client = rci_proto::v1::learner_client::LearnerClient::new(channel);
-    let r = client
-        .train(v1::TrainRequest {
-            dataset_path: dataset,
-            spec: Some(t.to_wire()),
-        })
-        .await;
+    let r = loop {
+        let r = client
+            .train(v1::TrainRequest {
+                dataset_path: dataset.clone(),
+                spec: Some(t.to_wire()),
+            })
+            .await;
+        match r {
+            // ABORTED: the learner is still training this run for an earlier call, one whose
+            // caller went away (this coordinator restarted under it). Not a failed attempt:
+            // wait for it; the learner keeps its result under the same run id, so a later
+            // call returns it.
+            Err(s) if s.code() == tonic::Code::Aborted => {
+                tracing::info!(reason = %s.message(), "the learner is still training this run; waiting");
+                tokio::time::sleep(TRAIN_BUSY_WAIT).await;
+            }
+            other => break other,
+        }
+    };
     let r = match r {
         Ok(r) => r.into_inner(),
         Err(s) if learner_went_away(&s) => {
@@ -371,7 +387,7 @@ async fn train_on_learner(
 fn learner_went_away(s: &tonic::Status) -> bool {
     use tonic::Code;
     match s.code() {
-        Code::Unavailable | Code::Cancelled | Code::Aborted => true,
+        Code::Unavailable | Code::Cancelled => true,
         Code::Unknown | Code::Internal => {
             let m = s.message().to_ascii_lowercase();
             [

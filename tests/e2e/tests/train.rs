@@ -357,3 +357,61 @@ async fn train_many_answers_what_train_answers_for_each_spec() {
     );
     second.stop().await;
 }
+
+/// A coordinator that crashes while its job trains on the learner comes back to a learner
+/// still training that run (ABORTED, "already training"): it waits for that training rather
+/// than spending the job's attempts (it used to fail the job within a second), and the job
+/// ends with the training's result. Found by the compose crash test.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_coordinator_restarted_during_training_waits_for_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let lrn = learner(dir.path().join("learner"), dir.path().to_path_buf()).await;
+    let coord = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
+    let act = actor("a", &coord, &red).await;
+    let mut c = coordinator_client(&coord).await;
+    let job = c
+        .submit_job(v1::SubmitJobRequest {
+            generate: Some(reach_spec(64, 5, 0)),
+            cost_method: "uniform".into(),
+            train: Some(v1::TrainSpec {
+                updates: 400,
+                ..train_spec(30.0)
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let j = c
+            .get_job(v1::GetJobRequest {
+                job_id: job.job_id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        if j.stage == "train" {
+            break;
+        }
+        assert!(
+            j.state() == JobState::Running || j.state() == JobState::Queued,
+            "{j:?}"
+        );
+        assert!(std::time::Instant::now() < deadline, "never trained: {j:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // the Train call is on its way; the coordinator dies under it
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    act.stop().await;
+    coord.kill().await;
+    let again = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
+    let mut c = coordinator_client(&again).await;
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(300)).await;
+    assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
+    assert!(done.train.is_some(), "{done:?}");
+    again.stop().await;
+    lrn.stop().await;
+    red.stop().await;
+}
