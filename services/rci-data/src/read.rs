@@ -230,12 +230,19 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
     }
     file.seek(SeekFrom::Start(0))
         .map_err(|e| DataError::io(path, e))?;
-    let pq_meta = ParquetMetaDataReader::new()
-        .parse_and_finish(&file)
-        .map_err(|e| DataError::Corrupt {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+    // parquet 57.3's footer decoder can panic on malformed thrift (found by the fuzzer: an
+    // `unwrap` on a missing Statistics field); a corrupt file must be an error, not a crash
+    let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        ParquetMetaDataReader::new().parse_and_finish(&file)
+    }))
+    .map_err(|_| DataError::Corrupt {
+        path: path.to_path_buf(),
+        reason: "the Parquet footer is malformed (its decoder panicked)".into(),
+    })?;
+    let pq_meta = parsed.map_err(|e| DataError::Corrupt {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
     Ok((file, pq_meta))
 }
 

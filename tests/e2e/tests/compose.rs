@@ -430,14 +430,23 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
     let ctr = |s: &str| format!("{}_{s}_1", project.name);
     let port = project.port;
 
+    // when each kill happened and what the job had done then, for the report printed at
+    // the end (`--nocapture` shows it)
+    let t0 = Instant::now();
+    let mut kills: Vec<(String, f64, v1::Job)> = Vec::new();
+    let mut kill = async |service: &str, binary: &str| {
+        let j = job_now(port, &id, deadline).await;
+        crash(&ctr(service), binary);
+        kills.push((service.to_string(), t0.elapsed().as_secs_f64(), j));
+    };
     wait_until(port, &id, deadline, "a first shard", |j| j.shards_done >= 1).await;
-    crash(&ctr("actor-1"), "rci-actor");
+    kill("actor-1", "rci-actor").await;
     wait_until(port, &id, deadline, "8 shards", |j| j.shards_done >= 8).await;
-    crash(&ctr("redistributor"), "rci-redistributor");
+    kill("redistributor", "rci-redistributor").await;
     wait_until(port, &id, deadline, "16 shards", |j| j.shards_done >= 16).await;
-    crash(&ctr("coordinator"), "rci-coordinator");
+    kill("coordinator", "rci-coordinator").await;
     wait_until(port, &id, deadline, "24 shards", |j| j.shards_done >= 24).await;
-    crash(&ctr("actor-2"), "rci-actor");
+    kill("actor-2", "rci-actor").await;
     wait_until(port, &id, deadline, "the train stage", |j| {
         j.stage == "train"
     })
@@ -452,7 +461,7 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-    crash(&ctr("learner"), "rci-learner");
+    kill("learner", "rci-learner").await;
 
     let done = loop {
         let j = job_now(port, &id, deadline).await;
@@ -469,6 +478,17 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         );
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
+    let end = t0.elapsed().as_secs_f64();
+    for (service, at, j) in &kills {
+        println!(
+            "killed {service} at {at:.1} s (stage {}, {} of {} shards): the job ended {:.1} s later",
+            j.stage,
+            j.shards_done,
+            j.shards_total,
+            end - at
+        );
+    }
+    println!("job {:?} at {end:.1} s", done.state());
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
     assert_eq!(done.episodes_done, 3072);
     assert!(done.train.is_some(), "no training result: {done:?}");
