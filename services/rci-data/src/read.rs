@@ -33,6 +33,31 @@ const READ_BATCH_ROWS: usize = 64 * 1024;
 /// Read the metadata and statistics of a dataset from its footer only (cheap: the data
 /// pages are not read). Statistics are `None` when the file has no `rci.stats` key.
 pub fn read_meta(path: &Path) -> Result<(DatasetMeta, Option<DatasetStats>), DataError> {
+    undecodable_is_corrupt(path, || read_meta_unguarded(path))
+}
+
+/// A malformed file must be an error, not a crash: the parquet and arrow crates (57.3) can
+/// panic on some (found by the fuzzer: an `unwrap` in the thrift footer decoder, an
+/// unsupported integer width in the embedded Arrow schema), so a panic while decoding is
+/// [`DataError::Corrupt`] with its message.
+fn undecodable_is_corrupt<T>(
+    path: &Path,
+    f: impl FnOnce() -> Result<T, DataError>,
+) -> Result<T, DataError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|payload| {
+        let why = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(DataError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("the file could not be decoded (its decoder panicked: {why})"),
+        })
+    })
+}
+
+fn read_meta_unguarded(path: &Path) -> Result<(DatasetMeta, Option<DatasetStats>), DataError> {
     let (_, pq_meta) = open(path)?;
     let meta = dataset_meta(path, &pq_meta)?;
     let stats = match kv(&pq_meta, STATS_KEY) {
@@ -51,6 +76,10 @@ pub fn read_meta(path: &Path) -> Result<(DatasetMeta, Option<DatasetStats>), Dat
 /// Read a whole dataset: the batch (validated, episodes rebuilt from the rows) and its
 /// metadata. Row groups are decoded on several threads.
 pub fn read_dataset(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataError> {
+    undecodable_is_corrupt(path, || read_dataset_unguarded(path))
+}
+
+fn read_dataset_unguarded(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta), DataError> {
     let (file, pq_meta) = open(path)?;
     let meta = dataset_meta(path, &pq_meta)?;
     let file_len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
@@ -230,19 +259,12 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
     }
     file.seek(SeekFrom::Start(0))
         .map_err(|e| DataError::io(path, e))?;
-    // parquet 57.3's footer decoder can panic on malformed thrift (found by the fuzzer: an
-    // `unwrap` on a missing Statistics field); a corrupt file must be an error, not a crash
-    let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        ParquetMetaDataReader::new().parse_and_finish(&file)
-    }))
-    .map_err(|_| DataError::Corrupt {
-        path: path.to_path_buf(),
-        reason: "the Parquet footer is malformed (its decoder panicked)".into(),
-    })?;
-    let pq_meta = parsed.map_err(|e| DataError::Corrupt {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
+    let pq_meta = ParquetMetaDataReader::new()
+        .parse_and_finish(&file)
+        .map_err(|e| DataError::Corrupt {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
     Ok((file, pq_meta))
 }
 

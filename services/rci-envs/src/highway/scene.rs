@@ -9,6 +9,9 @@ use crate::EnvError;
 /// Current scene format version.
 pub const SCENE_VERSION: u32 = 1;
 
+/// Largest magnitude of any vehicle number in a scene (metres, m/s, radians, seconds).
+const MAX_SCENE_MAGNITUDE: f64 = 1e6;
+
 fn scene_version() -> u32 {
     SCENE_VERSION
 }
@@ -138,8 +141,8 @@ impl Scene {
             .position(|v| v.kind == VehicleKind::Ego)
     }
 
-    /// Check that the scene can be simulated: finite numbers, lane indices in range, exactly
-    /// one ego.
+    /// Check that the scene can be simulated: finite numbers of plausible magnitude, lane
+    /// indices in range, exactly one ego.
     pub fn validate(&self) -> Result<(), EnvError> {
         let bad = |m: String| Err(EnvError::InvalidScene(m));
         if self.version != SCENE_VERSION {
@@ -165,26 +168,23 @@ impl Scene {
                 crate::limits::MAX_VEHICLES
             ));
         }
-        if !(r.lane_width.is_finite() && r.lane_width > 0.0) {
+        if !(r.lane_width > 0.0 && r.lane_width <= 100.0) {
             return bad(format!(
-                "road.lane_width must be finite and > 0, got {}",
+                "road.lane_width must be in (0, 100], got {}",
                 r.lane_width
             ));
         }
-        if !(r.length.is_finite() && r.length > 0.0) {
-            return bad(format!(
-                "road.length must be finite and > 0, got {}",
-                r.length
-            ));
+        if !(r.length > 0.0 && r.length <= MAX_SCENE_MAGNITUDE) {
+            return bad(format!("road.length must be in (0, 1e6], got {}", r.length));
         }
-        if !(r.speed_limit.is_finite() && r.speed_limit >= 0.0) {
+        if !(r.speed_limit >= 0.0 && r.speed_limit <= 1000.0) {
             return bad(format!(
-                "road.speed_limit must be finite and >= 0, got {}",
+                "road.speed_limit must be in [0, 1000], got {}",
                 r.speed_limit
             ));
         }
-        if !(self.time.is_finite() && self.time >= 0.0) {
-            return bad(format!("time must be finite and >= 0, got {}", self.time));
+        if !(self.time >= 0.0 && self.time <= MAX_SCENE_MAGNITUDE) {
+            return bad(format!("time must be in [0, 1e6], got {}", self.time));
         }
         let egos = self
             .vehicles
@@ -219,6 +219,13 @@ impl Scene {
             for (name, x) in nums {
                 if !x.is_finite() {
                     return bad(format!("vehicle {i}: {name} is not finite ({x})"));
+                }
+                // finite is not enough: a speed of 2e45 m/s overflows the kinematics to NaN
+                // (found by the fuzzer); nothing on a highway comes near this
+                if x.abs() > MAX_SCENE_MAGNITUDE {
+                    return bad(format!(
+                        "vehicle {i}: {name} is {x}, beyond +-{MAX_SCENE_MAGNITUDE:e}"
+                    ));
                 }
             }
             if v.lane_index >= r.lanes_count {

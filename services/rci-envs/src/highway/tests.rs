@@ -217,6 +217,10 @@ fn bad_scenes_are_rejected() {
     let mut s = good.clone();
     s.road.lanes_count = 466_666_666;
     assert!(matches!(s.validate(), Err(EnvError::InvalidScene(m)) if m.contains("lanes_count")));
+    // nor drive at 2e45 m/s, which overflowed the kinematics to NaN (the fuzzer again)
+    let mut s = good.clone();
+    s.vehicles[0].speed = 2.2e45;
+    assert!(matches!(s.validate(), Err(EnvError::InvalidScene(m)) if m.contains("speed")));
     // Non-finite numbers cannot be written as JSON; check them on the struct and on text.
     let mut s = good.clone();
     s.vehicles[0].speed = f64::NAN;
