@@ -338,7 +338,7 @@ async fn train_on_learner(
     };
     let r = match r {
         Ok(r) => r.into_inner(),
-        Err(s) if learner_went_away(&s) => {
+        Err(s) if went_away(&s) => {
             // The learner crashed or restarted under the request: the dataset is complete,
             // so train again, a bounded number of times.
             let mut m = state
@@ -381,10 +381,10 @@ async fn train_on_learner(
     None
 }
 
-/// Whether a failed Train call says the learner went away (unreachable, or the connection
-/// dropped mid-request: tonic reports a reset stream as Unknown "transport error"), not that
-/// the request was wrong.
-fn learner_went_away(s: &tonic::Status) -> bool {
+/// Whether a failed call says the service went away (unreachable, or the connection dropped
+/// mid-request: tonic reports a reset stream as Unknown "transport error" or Internal "h2
+/// protocol error"), not that the request was wrong.
+fn went_away(s: &tonic::Status) -> bool {
     use tonic::Code;
     match s.code() {
         Code::Unavailable | Code::Cancelled => true,
@@ -408,17 +408,17 @@ fn status_outcome(s: tonic::Status) -> Outcome {
     if let Some(shards) = rci_service::missing_shards(&s) {
         return Outcome::Reissue(shards);
     }
-    match s.code() {
-        tonic::Code::Unavailable | tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => {
-            Outcome::Retry(s.to_string())
-        }
-        _ => Outcome::Fail(format!("redistributor: {}", s.message())),
+    // a redistributor that died mid-stream (the connection reset under the answer) is one
+    // that went away, like an unreachable one: the shards are spooled, assemble again
+    if went_away(&s) || s.code() == tonic::Code::DeadlineExceeded {
+        return Outcome::Retry(s.to_string());
     }
+    Outcome::Fail(format!("redistributor: {}", s.message()))
 }
 
 #[cfg(test)]
 mod tests {
-    use super::learner_went_away;
+    use super::{Outcome, status_outcome, went_away};
     use tonic::{Code, Status};
 
     #[test]
@@ -429,14 +429,34 @@ mod tests {
             Status::internal("h2 protocol error: error reading a body from connection"),
             Status::cancelled("request cancelled"),
         ] {
-            assert!(learner_went_away(&s), "{s:?}");
+            assert!(went_away(&s), "{s:?}");
         }
         for s in [
             Status::invalid_argument("spec.updates: too many"),
             Status::internal("BCQ-L: non-finite loss"),
             Status::new(Code::NotFound, "dataset"),
         ] {
-            assert!(!learner_went_away(&s), "{s:?}");
+            assert!(!went_away(&s), "{s:?}");
         }
+    }
+
+    /// A redistributor killed while it streams a job's costs (seen in the compose crash test:
+    /// "h2 protocol error: error reading a body from connection") is retried, not a failed
+    /// job; a refusal is still final.
+    #[test]
+    fn a_redistributor_dying_mid_stream_is_retried() {
+        for s in [
+            Status::internal("h2 protocol error: error reading a body from connection"),
+            Status::unknown("transport error"),
+            Status::unavailable("connection refused"),
+            Status::deadline_exceeded("slow"),
+        ] {
+            assert!(
+                matches!(status_outcome(s.clone()), Outcome::Retry(_)),
+                "{s:?}"
+            );
+        }
+        let s = Status::invalid_argument("header.cost_method: unknown");
+        assert!(matches!(status_outcome(s), Outcome::Fail(_)));
     }
 }
