@@ -98,7 +98,10 @@ fn read_dataset_unguarded(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta),
         .iter()
         .map(|g| usize::try_from(g.num_rows()).unwrap_or(0))
         .collect();
-    let total_rows: usize = group_rows.iter().sum();
+    let total_rows: usize = group_rows
+        .iter()
+        .try_fold(0usize, |a, &n| a.checked_add(n))
+        .unwrap_or(usize::MAX);
     let footer_rows = usize::try_from(pq_meta.file_metadata().num_rows()).unwrap_or(0);
     if footer_rows != total_rows {
         return Err(DataError::Corrupt {
@@ -113,6 +116,23 @@ fn read_dataset_unguarded(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta),
         })?;
     let layout = Layout::check(path, arrow_meta.schema(), &meta)?;
     let (od, ad) = (meta.obs_dim, meta.act_dim);
+    // The vectors below are sized from the footer before any page is read: a footer may not
+    // declare more rows than its file could hold (found by the fuzzer: a 9.5 KB file that
+    // asked for gigabytes). MAX_EXPANSION is far beyond any codec on real data (rci's own
+    // files are 1-2x).
+    const MAX_EXPANSION: u64 = 1024;
+    let declared = (total_rows as u64)
+        .checked_mul(rci_core::row_bytes(od, ad) as u64)
+        .unwrap_or(u64::MAX);
+    if declared > file_len.saturating_mul(MAX_EXPANSION) {
+        return Err(DataError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!(
+                "the footer declares {total_rows} rows ({declared} bytes), more than a \
+                 {file_len}-byte file can hold"
+            ),
+        });
+    }
     let reader = PosFile::new(file, file_len);
 
     let workers = worker_count(0).min(group_rows.len()).max(1);
