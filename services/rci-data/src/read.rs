@@ -121,9 +121,7 @@ fn read_dataset_unguarded(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta),
     // asked for gigabytes). MAX_EXPANSION is far beyond any codec on real data (rci's own
     // files are 1-2x).
     const MAX_EXPANSION: u64 = 1024;
-    let declared = (total_rows as u64)
-        .checked_mul(rci_core::row_bytes(od, ad) as u64)
-        .unwrap_or(u64::MAX);
+    let declared = (total_rows as u64).saturating_mul(rci_core::row_bytes(od, ad) as u64);
     if declared > file_len.saturating_mul(MAX_EXPANSION) {
         return Err(DataError::Corrupt {
             path: path.to_path_buf(),
