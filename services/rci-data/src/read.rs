@@ -117,9 +117,8 @@ fn read_dataset_unguarded(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta),
     let layout = Layout::check(path, arrow_meta.schema(), &meta)?;
     let (od, ad) = (meta.obs_dim, meta.act_dim);
     // The vectors below are sized from the footer before any page is read: a footer may not
-    // declare more rows than its file could hold (found by the fuzzer: a 9.5 KB file that
-    // asked for gigabytes). MAX_EXPANSION is far beyond any codec on real data (rci's own
-    // files are 1-2x).
+    // declare more rows than its file could hold, or a few KB could ask for gigabytes.
+    // MAX_EXPANSION is far beyond any codec on real data (rci's own files are 1-2x).
     const MAX_EXPANSION: u64 = 1024;
     let declared = (total_rows as u64).saturating_mul(rci_core::row_bytes(od, ad) as u64);
     if declared > file_len.saturating_mul(MAX_EXPANSION) {
