@@ -100,22 +100,9 @@ async fn user_trajectories_are_labeled_and_costed() {
 
     for method in ["uniform", "sparse"] {
         let ts = trajectories();
-        let mut stream = c
-            .label_trajectories(request(header(method), ts.clone()))
+        let (got, summary) = label_all(&mut c, header(method), ts.clone())
             .await
-            .expect("label")
-            .into_inner();
-        let mut asm = Assembler::new();
-        let mut summary = None;
-        while let Some(m) = stream.message().await.unwrap() {
-            match m.msg {
-                Some(label_response::Msg::Chunk(ch)) => asm.push(ch).unwrap(),
-                Some(label_response::Msg::Summary(s)) => summary = Some(s),
-                None => panic!("empty response"),
-            }
-        }
-        let got = asm.finish().unwrap().unwrap();
-        let summary = summary.expect("a summary");
+            .expect("label");
         assert_eq!(summary.episodes, ts.len() as u64);
         assert!(got == embedded(&ts, &header(method)), "{method}");
         let (on_disk, _) =
