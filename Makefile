@@ -3,7 +3,7 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz
+.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke
 
 image: setup
 	bash deploy/build-image.sh
@@ -43,7 +43,13 @@ parity: setup
 	bash tests/parity/run.sh
 
 # Coverage-guided fuzzing of every parser of untrusted input (cargo-fuzz on nightly; says so
-# and stops without one). FUZZ_SECONDS per target; CI runs a short smoke of each.
+# and stops without one). `fuzz` explores for FUZZ_SECONDS per target from a random seed;
+# `fuzz-smoke`, what CI runs, tries FUZZ_RUNS inputs per target from seed 1, the same
+# inputs on every machine, so its verdict repeats.
 FUZZ_SECONDS ?= 60
+FUZZ_RUNS ?= 300000
 fuzz:
 	bash scripts/fuzz.sh $(FUZZ_SECONDS)
+
+fuzz-smoke:
+	FUZZ_RUNS=$(FUZZ_RUNS) bash scripts/fuzz.sh

@@ -2,6 +2,11 @@
 # Coverage-guided fuzzing of rci-fuzz's targets with cargo-fuzz (libFuzzer), on nightly.
 #
 #   scripts/fuzz.sh [SECONDS_PER_TARGET] [TARGET...]      # default: 60 s each, every target
+#   FUZZ_RUNS=N scripts/fuzz.sh [TARGET...]               # N inputs each, seed 1: repeatable
+#
+# FUZZ_RUNS is what CI runs: the same binary from the same seeds then tries the same inputs
+# every time, so a CI failure reproduces here and a pass does not depend on luck or on how
+# fast the machine is. The time-bounded form explores (a random seed each run).
 #
 # Installs cargo-fuzz into ~/.cache/rci/tools once; builds into ~/.cache/rci/fuzz-target.
 # The corpus grows in fuzz/corpus/<target>/ (seeded by rci-fuzz-seeds), crashes land in
@@ -9,8 +14,14 @@
 # stops: the stable test suite replays every target anyway (services/rci-fuzz/tests).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-secs="${1:-60}"
-shift || true
+runs="${FUZZ_RUNS:-}"
+if [ -z "$runs" ]; then
+    secs="${1:-60}"
+    shift || true
+    budget=(-max_total_time="$secs")
+else
+    budget=(-runs="$runs" -seed=1)
+fi
 targets=("$@")
 [ ${#targets[@]} -gt 0 ] || targets=(chunks wire parquet env_config scene)
 
@@ -30,11 +41,19 @@ cp Cargo.lock fuzz/Cargo.lock
 cargo run -q -p rci-fuzz --bin rci-fuzz-seeds -- fuzz/corpus
 found=0
 for t in "${targets[@]}"; do
-    echo "fuzz: $t for ${secs}s"
-    # -rss_limit_mb: the Parquet reader may allocate what a hostile footer asks for, up to
-    # its own limits; more than this is a finding
+    limit=("${budget[@]}")
+    if [ -n "$runs" ] && [ "$t" = parquet ]; then
+        # each input is a whole file read (about 740 inputs/s here, against 5,000-33,000 for
+        # the others): a tenth as many keeps it near a minute (the same seed's first inputs)
+        limit=(-runs="$((runs / 10))" -seed=1)
+    fi
+    echo "fuzz: $t (${limit[*]})"
+    # the corpus, then every input once found (read only: a fixed bug stays fixed);
+    # -rss_limit_mb: more than this for one input is a finding
+    corpora=("fuzz/corpus/$t")
+    [ -d "fuzz/regressions/$t" ] && corpora+=("fuzz/regressions/$t")
     if ! cargo +nightly fuzz run --fuzz-dir fuzz --target-dir "$cache/fuzz-target" \
-        "$t" "fuzz/corpus/$t" -- -max_total_time="$secs" -rss_limit_mb=4096 -timeout=10 \
+        "$t" "${corpora[@]}" -- "${limit[@]}" -rss_limit_mb=4096 -timeout=10 \
         -print_final_stats=1 2>&1 | tail -n 25; then
         found=1
     fi

@@ -62,6 +62,7 @@
 mod bench;
 mod checksum;
 mod error;
+mod footer_guard;
 mod meta;
 mod posfile;
 mod read;

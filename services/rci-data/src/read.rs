@@ -20,6 +20,7 @@ use rci_core::{DatasetStats, EpisodeMeta, TrajectoryBatch, Width};
 
 use crate::checksum::{self, CHECKSUMS_KEY};
 use crate::error::DataError;
+use crate::footer_guard;
 use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, OLDEST_READABLE_VERSION, STATS_KEY};
 use crate::posfile::PosFile;
 use crate::schema;
@@ -274,6 +275,7 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
             ),
         });
     }
+    check_footer_thrift(path, &mut file, len)?;
     file.seek(SeekFrom::Start(0))
         .map_err(|e| DataError::io(path, e))?;
     let pq_meta = ParquetMetaDataReader::new()
@@ -283,6 +285,32 @@ fn open(path: &Path) -> Result<(File, ParquetMetaData), DataError> {
             reason: e.to_string(),
         })?;
     Ok((file, pq_meta))
+}
+
+/// Walk the footer's Thrift before the parquet crate decodes it (see [`footer_guard`]): a
+/// declared list or string larger than the footer is corrupt, not an allocation request.
+fn check_footer_thrift(path: &Path, file: &mut File, len: u64) -> Result<(), DataError> {
+    let corrupt = |reason: String| DataError::Corrupt {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mut footer_len = [0u8; 4];
+    file.seek(SeekFrom::End(-8))
+        .map_err(|e| DataError::io(path, e))?;
+    read_up_to(file, &mut footer_len).map_err(|e| DataError::io(path, e))?;
+    let footer_len = u64::from(u32::from_le_bytes(footer_len));
+    // leading magic, footer, its length, trailing magic
+    if footer_len + 12 > len {
+        return Err(corrupt(format!(
+            "its footer says it is {footer_len} bytes long, more than the file's {len} bytes hold"
+        )));
+    }
+    let mut footer = vec![0u8; footer_len as usize];
+    file.seek(SeekFrom::End(-8 - footer_len as i64))
+        .map_err(|e| DataError::io(path, e))?;
+    file.read_exact(&mut footer)
+        .map_err(|e| DataError::io(path, e))?;
+    footer_guard::check(&footer).map_err(corrupt)
 }
 
 /// Where the last row group's bytes end (the leading magic's end when there are none): the

@@ -837,3 +837,52 @@ fn windowed_writes_equal_one_write() {
     drop(w);
     assert_eq!(files_in(dir.path()), ["parts.parquet", "whole.parquet"]);
 }
+
+/// The fuzzer's two footers that made the parquet crate's Thrift decoder ask for 4.8 GB
+/// (`Vec::with_capacity` of a declared list length) are refused before it decodes them, by
+/// name, and reading them allocates nothing of that size.
+#[test]
+fn footers_declaring_more_than_they_hold_are_refused_before_decoding() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/regressions/parquet");
+    let mut seen = 0;
+    for e in fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        if !path
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .starts_with("oom-")
+        {
+            continue;
+        }
+        seen += 1;
+        for err in [
+            read_meta(&path).unwrap_err(),
+            read_dataset(&path).unwrap_err(),
+        ] {
+            let msg = err.to_string();
+            assert!(
+                matches!(err, DataError::Corrupt { .. })
+                    && msg.contains("footer's Thrift declares"),
+                "{}: {msg}",
+                path.display()
+            );
+        }
+    }
+    assert_eq!(seen, 2, "the two OOM inputs in {}", dir.display());
+}
+
+/// Every dataset this crate writes passes the footer walk (it knows no schema, so this is
+/// the check that it reads valid Thrift as valid): small, empty and many-row-group files.
+#[test]
+fn written_footers_pass_the_walk() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, b, _) = written(dir.path());
+    assert_eq!(read_dataset(&path).unwrap().0, b);
+    // three row groups of highway-sized rows
+    let big = synthetic_batch(140_000, 35, 2, 50, 7);
+    let meta = meta_for(&big);
+    let p = dir.path().join("big.parquet");
+    write_dataset(&p, &big, &meta).unwrap();
+    assert_eq!(read_dataset(&p).unwrap().0, big);
+}
