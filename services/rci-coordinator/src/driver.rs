@@ -247,7 +247,7 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
     let _ = state.store.set_stage(id, "write", now_ms());
     let path = state.output_path(id);
     let job_id = id.clone();
-    let train = spec.train.clone();
+    let train = (spec.train.clone(), spec.train_many.clone());
     let written = tokio::task::spawn_blocking(move || {
         let env_json = serde_json::to_value(&spec.generate.env).map_err(|e| e.to_string())?;
         let mut meta = DatasetMeta::new(
@@ -282,7 +282,12 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         Ok(Err(e)) => return Outcome::Fail(format!("writing the dataset: {e}")),
         Err(e) => return Outcome::Fail(format!("writer task: {e}")),
     };
-    if let Some(t) = &train
+    let training = match &train {
+        (Some(t), _) => Some(crate::Training::One(t)),
+        (None, many) if !many.is_empty() => Some(crate::Training::Many(many)),
+        _ => None,
+    };
+    if let Some(t) = training
         && let Some(o) = train_on_learner(state, id, &path, t).await
     {
         return o;
@@ -298,7 +303,7 @@ async fn train_on_learner(
     state: &State,
     id: &str,
     path: &std::path::Path,
-    t: &crate::TrainStored,
+    t: crate::Training<'_>,
 ) -> Option<Outcome> {
     let _ = state.store.set_stage(id, "train", now_ms());
     let Some(addr) = state.cfg.learner.as_deref() else {
@@ -318,12 +323,22 @@ async fn train_on_learner(
     let t0 = Instant::now();
     let mut client = rci_proto::v1::learner_client::LearnerClient::new(channel);
     let r = loop {
-        let r = client
-            .train(v1::TrainRequest {
-                dataset_path: dataset.clone(),
-                spec: Some(t.to_wire()),
-            })
-            .await;
+        let r = match t {
+            crate::Training::One(t) => client
+                .train(v1::TrainRequest {
+                    dataset_path: dataset.clone(),
+                    spec: Some(t.to_wire()),
+                })
+                .await
+                .map(|r| vec![r.into_inner()]),
+            crate::Training::Many(specs) => client
+                .train_many(v1::TrainManyRequest {
+                    dataset_path: dataset.clone(),
+                    specs: specs.iter().map(crate::TrainStored::to_wire).collect(),
+                })
+                .await
+                .map(|r| r.into_inner().runs),
+        };
         match r {
             // ABORTED: the learner is still training this run for an earlier call, one whose
             // caller went away (this coordinator restarted under it). Not a failed attempt:
@@ -336,8 +351,8 @@ async fn train_on_learner(
             other => break other,
         }
     };
-    let r = match r {
-        Ok(r) => r.into_inner(),
+    let runs = match r {
+        Ok(runs) => runs,
         Err(s) if went_away(&s) => {
             // The learner crashed or restarted under the request: the dataset is complete,
             // so train again, a bounded number of times.
@@ -367,14 +382,30 @@ async fn train_on_learner(
         .lock()
         .unwrap_or_else(|e| e.into_inner())
         .remove(id);
-    tracing::info!(
-        run_id = %r.run_id,
-        budget = r.budget,
-        seconds = t0.elapsed().as_secs_f64(),
-        violation_rate = r.eval.as_ref().map(|e| e.violation_rate),
-        "trained on the learner"
-    );
-    let json = serde_json::to_string(&crate::TrainResult::from_wire(&r)).unwrap_or_default();
+    for r in &runs {
+        tracing::info!(
+            run_id = %r.run_id,
+            budget = r.budget,
+            seconds = t0.elapsed().as_secs_f64(),
+            violation_rate = r.eval.as_ref().map(|e| e.violation_rate),
+            runs = runs.len(),
+            "trained on the learner"
+        );
+    }
+    let results: Vec<crate::TrainResult> = runs.iter().map(crate::TrainResult::from_wire).collect();
+    let json = match (t, results.as_slice()) {
+        (crate::Training::One(_), [one]) => serde_json::to_string(one),
+        (crate::Training::Many(specs), all) if all.len() == specs.len() => {
+            serde_json::to_string(all)
+        }
+        _ => {
+            return Some(Outcome::Fail(format!(
+                "the learner answered {} runs, not one per spec",
+                results.len()
+            )));
+        }
+    }
+    .unwrap_or_default();
     if let Err(e) = state.store.set_result(id, &json, now_ms()) {
         return Some(Outcome::Fail(format!("storing the training result: {e}")));
     }

@@ -62,6 +62,12 @@ pub(crate) fn job_to_wire(j: &JobRecord) -> v1::Job {
             .as_deref()
             .and_then(|r| serde_json::from_str::<crate::TrainResult>(r).ok())
             .map(|r| r.to_wire()),
+        train_many: j
+            .result_json
+            .as_deref()
+            .and_then(|r| serde_json::from_str::<Vec<crate::TrainResult>>(r).ok())
+            .map(|rs| rs.iter().map(crate::TrainResult::to_wire).collect())
+            .unwrap_or_default(),
     }
 }
 
@@ -162,14 +168,29 @@ pub(crate) fn validate_submission(
                     "this coordinator has no learner configured (--learner)",
                 ));
             }
-            Some(crate::TrainStored {
-                budget_percentile: t.budget_percentile,
-                preset: preset.into(),
-                updates: t.updates,
-                eval_episodes: t.eval_episodes,
-                seed: t.seed,
-            })
+            Some(crate::TrainStored::from_wire(t, preset))
         }
+    };
+    let train_many = if r.train_many.is_empty() {
+        Vec::new()
+    } else {
+        if r.train.is_some() {
+            return Err(FieldError::new(
+                "train_many",
+                "give `train` or `train_many`, not both",
+            ));
+        }
+        let preset = rci_service::spec::check_train_many(&r.train_many, "train_many")?;
+        if !has_learner {
+            return Err(FieldError::new(
+                "train_many",
+                "this coordinator has no learner configured (--learner)",
+            ));
+        }
+        r.train_many
+            .iter()
+            .map(|t| crate::TrainStored::from_wire(t, preset))
+            .collect()
     };
     Ok(StoredSpec {
         generate,
@@ -177,6 +198,7 @@ pub(crate) fn validate_submission(
         cost_config,
         shard_episodes,
         train,
+        train_many,
     })
 }
 

@@ -157,6 +157,17 @@ pub struct StoredSpec {
     /// Train on the learner after the dataset is written.
     #[serde(default)]
     pub train: Option<TrainStored>,
+    /// Or several trainings, one stacked model on the learner (TrainMany); at most one of
+    /// `train` and `train_many` is set.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub train_many: Vec<TrainStored>,
+}
+
+/// A job's training: one Train, or one TrainMany of several specs.
+#[derive(Debug, Clone, Copy)]
+pub enum Training<'a> {
+    One(&'a TrainStored),
+    Many(&'a [TrainStored]),
 }
 
 /// The training part of a job (rci.v1.TrainSpec).
@@ -170,6 +181,17 @@ pub struct TrainStored {
 }
 
 impl TrainStored {
+    /// The spec as checked at submission (`preset` is the checked name).
+    pub fn from_wire(t: &rci_proto::v1::TrainSpec, preset: &str) -> Self {
+        Self {
+            budget_percentile: t.budget_percentile,
+            preset: preset.into(),
+            updates: t.updates,
+            eval_episodes: t.eval_episodes,
+            seed: t.seed,
+        }
+    }
+
     pub fn to_wire(&self) -> rci_proto::v1::TrainSpec {
         rci_proto::v1::TrainSpec {
             budget_percentile: self.budget_percentile,
@@ -181,7 +203,8 @@ impl TrainStored {
     }
 }
 
-/// The learner's report as the store keeps it (`jobs.result_json`).
+/// The learner's report as the store keeps it (`jobs.result_json`): a [`TrainResult`] for a
+/// job's `train`, a JSON array of them, in spec order, for its `train_many`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainResult {
     pub run_id: String,

@@ -230,9 +230,6 @@ pub(crate) fn train(
     }
 }
 
-/// Most specs one TrainMany request may carry.
-pub const MAX_STACK_SPECS: usize = 64;
-
 /// TrainMany: every spec's Train answer, the runs not yet finished trained as one stack.
 pub(crate) fn train_many(
     cfg: &LearnerConfig,
@@ -240,35 +237,7 @@ pub(crate) fn train_many(
     specs: &[v1::TrainSpec],
     stop: &dyn Fn() -> bool,
 ) -> Result<Vec<v1::TrainResponse>, LearnError> {
-    if specs.is_empty() || specs.len() > MAX_STACK_SPECS {
-        return Err(LearnError::from(FieldError::new(
-            "specs",
-            format!("{} specs: 1..={MAX_STACK_SPECS} expected", specs.len()),
-        )));
-    }
-    let presets = specs
-        .iter()
-        .enumerate()
-        .map(|(i, s)| rci_service::spec::check_train(s, &format!("specs[{i}]")))
-        .collect::<Result<Vec<_>, _>>()?;
-    let preset0 = presets[0];
-    for (i, s) in specs.iter().enumerate().skip(1) {
-        if presets[i] != preset0 {
-            return Err(LearnError::from(FieldError::new(
-                format!("specs[{i}].preset"),
-                format!("must equal specs[0]'s (`{preset0}`): one stack trains one configuration"),
-            )));
-        }
-        if s.updates != specs[0].updates {
-            return Err(LearnError::from(FieldError::new(
-                format!("specs[{i}].updates"),
-                format!(
-                    "{} must equal specs[0]'s ({}): one stack trains one configuration",
-                    s.updates, specs[0].updates
-                ),
-            )));
-        }
-    }
+    rci_service::spec::check_train_many(specs, "specs")?;
     let path = dataset_path(cfg, dataset)?;
     let ds = read_stored(&path)?;
     let hash = dataset_hash(&path)?;

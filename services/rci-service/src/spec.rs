@@ -181,6 +181,48 @@ pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, F
     Ok(preset)
 }
 
+/// Most specs one stacked training (TrainMany, or a job's `train_many`) may carry.
+pub const MAX_STACK_SPECS: usize = 64;
+
+/// Check the specs of one stacked training (the coordinator at submission, the learner on
+/// TrainMany): 1 to [`MAX_STACK_SPECS`] of them, each valid, all of one preset and update
+/// count (one stack trains one configuration; budgets, seeds and evaluations may differ).
+/// Fields are named `{prefix}[i].…`; returns the preset.
+pub fn check_train_many(specs: &[v1::TrainSpec], prefix: &str) -> Result<&'static str, FieldError> {
+    if specs.is_empty() || specs.len() > MAX_STACK_SPECS {
+        return Err(FieldError::new(
+            prefix,
+            format!("{} specs: 1..={MAX_STACK_SPECS} expected", specs.len()),
+        ));
+    }
+    let presets = specs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| check_train(s, &format!("{prefix}[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let preset0 = presets[0];
+    for (i, s) in specs.iter().enumerate().skip(1) {
+        if presets[i] != preset0 {
+            return Err(FieldError::new(
+                format!("{prefix}[{i}].preset"),
+                format!(
+                    "must equal {prefix}[0]'s (`{preset0}`): one stack trains one configuration"
+                ),
+            ));
+        }
+        if s.updates != specs[0].updates {
+            return Err(FieldError::new(
+                format!("{prefix}[{i}].updates"),
+                format!(
+                    "{} must equal {prefix}[0]'s ({}): one stack trains one configuration",
+                    s.updates, specs[0].updates
+                ),
+            ));
+        }
+    }
+    Ok(preset0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -415,3 +415,95 @@ async fn a_coordinator_restarted_during_training_waits_for_it() {
     lrn.stop().await;
     red.stop().await;
 }
+
+/// A job with `train_many` trains its specs on the learner as one stack (TrainMany) and
+/// reports one run per spec, in order; each is the run a Train of its spec names (the
+/// learner answers it from its cache). Submission checks the stack by field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_job_trains_several_budgets_and_seeds_as_one_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let lrn = learner(dir.path().join("learner"), dir.path().to_path_buf()).await;
+    let coord = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
+    let act = actor("a", &coord, &red).await;
+    let mut c = coordinator_client(&coord).await;
+    let spec = |q: f64, seed: u64| v1::TrainSpec {
+        seed,
+        ..train_spec(q)
+    };
+
+    for (train, many, field) in [
+        (Some(spec(30.0, 1)), vec![spec(30.0, 1)], "train_many"),
+        (
+            None,
+            vec![
+                spec(30.0, 1),
+                v1::TrainSpec {
+                    updates: 21,
+                    ..spec(50.0, 1)
+                },
+            ],
+            "train_many[1].updates",
+        ),
+        (
+            None,
+            vec![spec(30.0, 1), spec(150.0, 1)],
+            "train_many[1].budget_percentile",
+        ),
+        (None, vec![spec(30.0, 1); 65], "train_many"),
+    ] {
+        let e = c
+            .submit_job(v1::SubmitJobRequest {
+                generate: Some(reach_spec(32, 2, 0)),
+                cost_method: "uniform".into(),
+                train,
+                train_many: many,
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().starts_with(field), "{field}: {}", e.message());
+    }
+
+    let specs = vec![spec(30.0, 1), spec(50.0, 1), spec(30.0, 2)];
+    let job = c
+        .submit_job(v1::SubmitJobRequest {
+            generate: Some(reach_spec(32, 2, 0)),
+            cost_method: "uniform".into(),
+            train_many: specs.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let done = wait_job(&mut c, &job.job_id, Duration::from_secs(180)).await;
+    assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
+    assert!(done.train.is_none(), "{done:?}");
+    assert_eq!(done.train_many.len(), specs.len(), "{done:?}");
+    let ids: std::collections::BTreeSet<_> = done.train_many.iter().map(|t| &t.run_id).collect();
+    assert_eq!(ids.len(), specs.len(), "three distinct runs: {done:?}");
+    for t in &done.train_many {
+        assert_eq!(t.updates, 20);
+        assert_eq!(t.eval.as_ref().map(|e| e.episodes), Some(4));
+    }
+
+    // each is the run Train names for its spec: answered from the learner's cache, equal
+    let mut l = LearnerClient::new(channel(&lrn).await);
+    for (s, want) in specs.iter().zip(&done.train_many) {
+        let t = std::time::Instant::now();
+        let got = l
+            .train(v1::TrainRequest {
+                dataset_path: done.output_path.clone(),
+                spec: Some(s.clone()),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(&got, want);
+        assert!(t.elapsed() < Duration::from_secs(5), "it trained again");
+    }
+    for s in [act, coord, lrn, red] {
+        s.stop().await;
+    }
+}

@@ -104,9 +104,13 @@ struct SubmitArgs {
     #[arg(long)]
     cost_config: Option<String>,
     /// Train BCQ-Lagrangian on the dataset (on the cluster's learner) at this budget
-    /// percentile (0-100), then evaluate it online.
-    #[arg(long)]
-    train_budget_percentile: Option<f64>,
+    /// percentile (0-100), then evaluate it online. Several (`10,30,50`), or `--train-seeds`
+    /// above 1, train every budget x seed as one stacked model (a `train_many` job).
+    #[arg(long, value_delimiter = ',')]
+    train_budget_percentile: Vec<f64>,
+    /// Training seeds per budget: `--seed`, `--seed`+1, ...
+    #[arg(long, default_value_t = 1)]
+    train_seeds: u64,
     /// quick | paper
     #[arg(long, default_value = "quick")]
     train_preset: String,
@@ -155,6 +159,20 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                     weight: 1,
                 }],
             };
+            // every budget x seed; the coordinator checks them (one stack: one preset and
+            // update count, at most 64 runs)
+            let specs: Vec<v1::TrainSpec> = s
+                .train_budget_percentile
+                .iter()
+                .flat_map(|&q| (0..s.train_seeds).map(move |k| (q, k)))
+                .map(|(q, k)| v1::TrainSpec {
+                    budget_percentile: q,
+                    preset: s.train_preset.clone(),
+                    updates: s.train_updates,
+                    eval_episodes: s.eval_episodes,
+                    seed: s.seed.wrapping_add(k),
+                })
+                .collect();
             let job = c
                 .submit_job(v1::SubmitJobRequest {
                     generate: Some(v1::GenerateSpec {
@@ -174,13 +192,8 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                     cost_method: s.method,
                     cost_config_json: s.cost_config.unwrap_or_default(),
                     shard_episodes: s.shard_episodes,
-                    train: s.train_budget_percentile.map(|q| v1::TrainSpec {
-                        budget_percentile: q,
-                        preset: s.train_preset.clone(),
-                        updates: s.train_updates,
-                        eval_episodes: s.eval_episodes,
-                        seed: s.seed,
-                    }),
+                    train: (specs.len() == 1).then(|| specs[0].clone()),
+                    train_many: if specs.len() > 1 { specs } else { Vec::new() },
                     request_id: s.request_id.unwrap_or_default(),
                 })
                 .await
@@ -282,21 +295,30 @@ fn print_job(j: &v1::Job) {
         line += &format!(" output={}", j.output_path);
     }
     if let Some(t) = &j.train {
-        line += &format!(
-            " run={} budget={:.4} updates={}",
-            t.run_id, t.budget, t.updates
-        );
-        if let Some(e) = &t.eval {
-            line += &format!(
-                " violation_rate={:.3} return={:.2}±{:.2}",
-                e.violation_rate, e.mean_return, e.return_se
-            );
-        }
+        line += &train_line(t);
     }
     if !j.error.is_empty() {
         line += &format!(" error={:?}", j.error);
     }
     println!("{line}");
+    // a train_many job: one line per run, in spec order
+    for t in &j.train_many {
+        println!("  {}", train_line(t).trim_start());
+    }
+}
+
+fn train_line(t: &v1::TrainResponse) -> String {
+    let mut line = format!(
+        " run={} budget={:.4} updates={} lambda={:.3}",
+        t.run_id, t.budget, t.updates, t.lambda
+    );
+    if let Some(e) = &t.eval {
+        line += &format!(
+            " violation_rate={:.3} return={:.2}±{:.2}",
+            e.violation_rate, e.mean_return, e.return_se
+        );
+    }
+    line
 }
 
 /// Stream a DSRL file through LabelTrajectories; print the summary, keep the costed batch
