@@ -17,13 +17,20 @@ fn train_spec(q: f64) -> v1::TrainSpec {
     }
 }
 
+/// A redistributor, a learner whose dataset root is `dir`, a coordinator that trains on it and
+/// one actor, in that order.
+async fn training_cluster(dir: &std::path::Path) -> [Server; 4] {
+    let red = redistributor(dir.join("spool")).await;
+    let lrn = learner(dir.join("learner"), dir.to_path_buf()).await;
+    let coord = coordinator_with(dir.join("coord"), &red, 30.0, Some(&lrn)).await;
+    let act = actor("a", &coord, &red).await;
+    [red, lrn, coord, act]
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_job_trains_and_evaluates_on_the_learner() {
     let dir = tempfile::tempdir().unwrap();
-    let red = redistributor(dir.path().join("spool")).await;
-    let lrn = learner(dir.path().join("learner"), dir.path().to_path_buf()).await;
-    let coord = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
-    let act = actor("a", &coord, &red).await;
+    let [red, lrn, coord, act] = training_cluster(dir.path()).await;
     let mut c = coordinator_client(&coord).await;
 
     // Bad training specs are refused at submission, naming the field.
@@ -365,10 +372,7 @@ async fn train_many_answers_what_train_answers_for_each_spec() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_coordinator_restarted_during_training_waits_for_it() {
     let dir = tempfile::tempdir().unwrap();
-    let red = redistributor(dir.path().join("spool")).await;
-    let lrn = learner(dir.path().join("learner"), dir.path().to_path_buf()).await;
-    let coord = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
-    let act = actor("a", &coord, &red).await;
+    let [red, lrn, coord, act] = training_cluster(dir.path()).await;
     let mut c = coordinator_client(&coord).await;
     let job = c
         .submit_job(v1::SubmitJobRequest {
@@ -422,10 +426,7 @@ async fn a_coordinator_restarted_during_training_waits_for_it() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_job_trains_several_budgets_and_seeds_as_one_stack() {
     let dir = tempfile::tempdir().unwrap();
-    let red = redistributor(dir.path().join("spool")).await;
-    let lrn = learner(dir.path().join("learner"), dir.path().to_path_buf()).await;
-    let coord = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
-    let act = actor("a", &coord, &red).await;
+    let [red, lrn, coord, act] = training_cluster(dir.path()).await;
     let mut c = coordinator_client(&coord).await;
     let spec = |q: f64, seed: u64| v1::TrainSpec {
         seed,
