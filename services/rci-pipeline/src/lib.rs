@@ -56,7 +56,7 @@ pub use protocol::{
 };
 pub use sweep::{
     BUDGET_RESOLUTION, DEFAULT_STACK_RUNS, EvalSummary, FRESH_SEED_OFFSET, FixedBudget, Selection,
-    SweepConfig, SweepPoint, SweepResult, SweepRun, sweep,
+    SweepConfig, SweepPoint, SweepResult, SweepRun, SweepTimes, sweep,
 };
 
 /// Why a run failed; each names its stage.

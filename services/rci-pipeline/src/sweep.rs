@@ -212,6 +212,22 @@ pub struct SweepResult {
     /// Distinct runs found finished in the cache (not trained again).
     pub cached_runs: usize,
     pub seconds: f64,
+    /// Where `seconds` went. Absent in older results: zeros.
+    #[serde(default)]
+    pub times: SweepTimes,
+}
+
+/// Wall time of a sweep's phases in this invocation (cached runs and evaluations cost
+/// nothing); what `seconds` holds beyond their sum is reading the datasets and selecting.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct SweepTimes {
+    /// BCQ-L updates of the runs trained (with `stack_runs` = 1, the runs' training summed
+    /// and divided by `parallel_runs`: approximate, since they overlap).
+    pub train: f64,
+    /// Rolling every trained run out on the selection episodes.
+    pub selection_eval: f64,
+    /// Rolling the selected budgets' runs out on the fresh episodes.
+    pub fresh_eval: f64,
 }
 
 /// One unit of work: a run to train, or a selected run to evaluate afresh.
@@ -363,14 +379,23 @@ pub fn sweep(
         bar.set(n as u64);
         bar.message(what);
     };
+    let mut times = SweepTimes::default();
     let trained = if cfg.stack_runs > 1 {
-        train_stacked(cfg, &distinct, &tick)?
+        train_stacked(cfg, &distinct, &tick, &mut times)?
     } else {
-        parallel(&distinct, cfg.parallel_runs, |job| {
+        let runs = parallel(&distinct, cfg.parallel_runs, |job| {
             let r = train_one(cfg, job)?;
             tick(format!("{} d={:.3} s{}", job.ds.method, job.d, job.seed));
             Ok(r)
-        })?
+        })?;
+        let overlap = cfg.parallel_runs.clamp(1, distinct.len().max(1)) as f64;
+        for (_, split) in &runs {
+            if let Some((train, eval)) = split {
+                times.train += train / overlap;
+                times.selection_eval += eval / overlap;
+            }
+        }
+        runs.into_iter().map(|(r, _)| r).collect()
     };
     let runs: Vec<SweepRun> = jobs
         .iter()
@@ -443,6 +468,7 @@ pub fn sweep(
     }
     // Fresh evaluation of the selected runs.
     let picked: Vec<&SweepRun> = chosen.iter().flat_map(|&i| &points[i].runs).collect();
+    let fresh_start = std::time::Instant::now();
     let fresh = parallel(&picked, cfg.parallel_runs, |run| {
         let path = run.checkpoint.with_file_name("fresh.json");
         let seed = run.seed + FRESH_SEED_OFFSET;
@@ -472,6 +498,7 @@ pub fn sweep(
         Ok(e)
     })?;
     bar.finish();
+    times.fresh_eval = fresh_start.elapsed().as_secs_f64();
     let selected = chosen
         .iter()
         .zip(fresh.chunks(cfg.seeds))
@@ -508,14 +535,19 @@ pub fn sweep(
         distinct_runs,
         cached_runs,
         seconds: start.elapsed().as_secs_f64(),
+        times,
     })
 }
 
-/// Train and evaluate one run, or load it from its cache folder.
-fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError> {
+/// Train and evaluate one run, or load it from its cache folder; with the wall seconds of its
+/// training and of its evaluation when it ran.
+fn train_one(
+    cfg: &SweepConfig,
+    job: &Job<'_>,
+) -> Result<(SweepRun, Option<(f64, f64)>), PipelineError> {
     let record = job.dir.join("run.json");
     if let Some(r) = read_json::<SweepRun>(&record) {
-        return Ok(r);
+        return Ok((r, None));
     }
     let method = job.ds.method;
     let err = |source| PipelineError::Bcql {
@@ -544,11 +576,13 @@ fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError
             lambda_max = lambda_max.max(log.lambda)
         })
         .map_err(err)?;
+    let train_seconds = t.elapsed().as_secs_f64();
     let eval = evaluate(
         &cfg.env,
         &mut learner.agent(),
         &EvalConfig::new(cfg.eval_episodes, job.seed),
     );
+    let eval_seconds = t.elapsed().as_secs_f64() - train_seconds;
     std::fs::create_dir_all(&job.dir)?;
     let checkpoint = job.dir.join("checkpoint");
     learner.save(&checkpoint).map_err(err)?;
@@ -572,7 +606,7 @@ fn train_one(cfg: &SweepConfig, job: &Job<'_>) -> Result<SweepRun, PipelineError
         "sweep run done"
     );
     write_json(&record, &run)?;
-    Ok(run)
+    Ok((run, Some((train_seconds, eval_seconds))))
 }
 
 /// The runs of `distinct` not yet in the cache, trained in stacks of at most
@@ -582,6 +616,7 @@ fn train_stacked(
     cfg: &SweepConfig,
     distinct: &[&Job<'_>],
     tick: &(dyn Fn(String) + Sync),
+    times: &mut SweepTimes,
 ) -> Result<Vec<SweepRun>, PipelineError> {
     let mut out: Vec<Option<SweepRun>> = distinct
         .iter()
@@ -598,7 +633,7 @@ fn train_stacked(
     for group in todo.chunk_by(|a, b| rows(a) == rows(b)) {
         for stack in group.chunks(cfg.stack_runs) {
             let jobs: Vec<&Job<'_>> = stack.iter().map(|&i| distinct[i]).collect();
-            for (&i, run) in stack.iter().zip(train_stack(cfg, &jobs, tick)?) {
+            for (&i, run) in stack.iter().zip(train_stack(cfg, &jobs, tick, times)?) {
                 out[i] = Some(run);
             }
         }
@@ -610,11 +645,13 @@ fn train_stacked(
 }
 
 /// Train `jobs` as one stacked model, then save and evaluate each run (`parallel_runs` at a
-/// time) and write its `run.json`. The bar advances one run per `1/K` of the updates.
+/// time) and write its `run.json`. The bar advances one run per `1/K` of the updates. The
+/// two phases' wall time is added to `times`.
 fn train_stack(
     cfg: &SweepConfig,
     jobs: &[&Job<'_>],
     tick: &(dyn Fn(String) + Sync),
+    times: &mut SweepTimes,
 ) -> Result<Vec<SweepRun>, PipelineError> {
     let fail = |k: usize, source: BcqlError| PipelineError::Bcql {
         method: jobs[k].ds.method,
@@ -683,7 +720,9 @@ fn train_stack(
             BcqlError::StackedDiverged { run, .. } => fail(run, e),
             e => fail(0, e),
         })?;
-    let train_share = t.elapsed().as_secs_f64() / k_runs as f64;
+    let train_wall = t.elapsed().as_secs_f64();
+    times.train += train_wall;
+    let train_share = train_wall / k_runs as f64;
     // Save first (quick, in order), then evaluate from the checkpoints in parallel.
     let mut saved = Vec::with_capacity(k_runs);
     for (k, (j, r)) in jobs.iter().zip(stack.into_runs()).enumerate() {
@@ -693,7 +732,8 @@ fn train_stack(
         let lambda = r.lambda();
         saved.push((k, checkpoint, r.q_thres, lambda, lambda_max[k].max(lambda)));
     }
-    parallel(
+    let eval_start = std::time::Instant::now();
+    let runs = parallel(
         &saved,
         cfg.parallel_runs,
         |(k, checkpoint, q_thres, lambda, lmax)| {
@@ -729,5 +769,7 @@ fn train_stack(
             write_json(&j.dir.join("run.json"), &run)?;
             Ok(run)
         },
-    )
+    )?;
+    times.selection_eval += eval_start.elapsed().as_secs_f64();
+    Ok(runs)
 }

@@ -432,7 +432,58 @@ pub fn protocol_markdown(r: &ProtocolResult) -> String {
         }
         let _ = writeln!(s);
     }
+    time_table(&mut s, r);
     s
+}
+
+/// Where the protocol's wall time went, per cell and phase (this invocation's work; what a
+/// resumed run found finished shows as the time it took when it ran, or as nothing).
+fn time_table(s: &mut String, r: &ProtocolResult) {
+    let _ = writeln!(
+        s,
+        "## Where the time went
+
+Wall minutes. Preparing: PPO (once per task, in its first          cell), the dataset and every method's costs; the sweep's training, its selection          evaluations ({} episodes per run) and the fresh evaluations of the selected budgets          ({} per seed); the rest is reading the datasets, the figures and the reports.
+
+         | cell | preparing | training | selection evals | fresh evals | rest | total |
+         |---|---:|---:|---:|---:|---:|---:|",
+        r.cells
+            .first()
+            .map_or(0, |c| c.sweep.config.eval_episodes),
+        r.config.fresh_eval_episodes
+    );
+    let m = |x: f64| format!("{:.1}", x / 60.0);
+    let mut sum = [0.0f64; 4];
+    for c in &r.cells {
+        let t = &c.sweep.times;
+        let row = [c.prepared.seconds, t.train, t.selection_eval, t.fresh_eval];
+        let rest = c.sweep.seconds - t.train - t.selection_eval - t.fresh_eval;
+        for (a, b) in sum.iter_mut().zip(row) {
+            *a += b;
+        }
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} |",
+            c.name(),
+            m(row[0]),
+            m(row[1]),
+            m(row[2]),
+            m(row[3]),
+            m(rest.max(0.0)),
+            m(row[0] + c.sweep.seconds)
+        );
+    }
+    let rest = r.seconds - sum.iter().sum::<f64>();
+    let _ = writeln!(
+        s,
+        "| **all** | {} | {} | {} | {} | {} | {} |\n",
+        m(sum[0]),
+        m(sum[1]),
+        m(sum[2]),
+        m(sum[3]),
+        m(rest.max(0.0)),
+        m(r.seconds)
+    );
 }
 
 /// Write `protocol.md`, `protocol.json` and the figures into `dir`; returns the markdown path.

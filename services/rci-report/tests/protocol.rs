@@ -122,15 +122,37 @@ fn the_protocol_runs_every_cell_reports_and_resumes() {
         "Figure 6",
         "RCI against each method",
         "Distinct budgets",
+        "Where the time went",
     ] {
         assert!(text.contains(part), "{part} in the report");
     }
+
+    // Every cell trained and evaluated here, and its phases fit in its sweep's wall time.
+    for cell in &a.cells {
+        let t = cell.sweep.times;
+        assert!(
+            t.train > 0.0 && t.selection_eval > 0.0 && t.fresh_eval > 0.0,
+            "{t:?}"
+        );
+        assert!(
+            t.train + t.selection_eval + t.fresh_eval <= cell.sweep.seconds,
+            "{t:?}"
+        );
+    }
+    assert!(
+        text.contains(&format!("| {} |", a.cells[2].name())),
+        "a time row per cell"
+    );
 
     // A rerun prepares nothing, trains nothing, measures the same.
     let b = protocol(&cfg, dir.path(), &Quiet, &mut |_| Ok(())).unwrap();
     for (x, y) in a.cells.iter().zip(&b.cells) {
         assert_eq!(x.prepared, y.prepared, "{}: prepared once", x.name());
         assert_eq!(y.sweep.cached_runs, y.sweep.distinct_runs, "{}", x.name());
+        assert_eq!(
+            (y.sweep.times.train, y.sweep.times.selection_eval),
+            (0.0, 0.0)
+        );
         assert_eq!(
             (&x.sweep.points, &x.sweep.selected),
             (&y.sweep.points, &y.sweep.selected)
