@@ -221,8 +221,8 @@ pub struct SweepResult {
 /// nothing); what `seconds` holds beyond their sum is reading the datasets and selecting.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct SweepTimes {
-    /// BCQ-L updates of the runs trained (with `stack_runs` = 1, the runs' training summed
-    /// and divided by `parallel_runs`: approximate, since they overlap).
+    /// BCQ-L updates of the runs trained (with `stack_runs` = 1 the runs overlap, so their
+    /// block's wall time is split in proportion to their summed training and evaluation).
     pub train: f64,
     /// Rolling every trained run out on the selection episodes.
     pub selection_eval: f64,
@@ -383,17 +383,21 @@ pub fn sweep(
     let trained = if cfg.stack_runs > 1 {
         train_stacked(cfg, &distinct, &tick, &mut times)?
     } else {
+        let t = std::time::Instant::now();
         let runs = parallel(&distinct, cfg.parallel_runs, |job| {
             let r = train_one(cfg, job)?;
             tick(format!("{} d={:.3} s{}", job.ds.method, job.d, job.seed));
             Ok(r)
         })?;
-        let overlap = cfg.parallel_runs.clamp(1, distinct.len().max(1)) as f64;
-        for (_, split) in &runs {
-            if let Some((train, eval)) = split {
-                times.train += train / overlap;
-                times.selection_eval += eval / overlap;
-            }
+        // The runs overlap: split the block's wall time by their summed phases.
+        let (train, eval) = runs
+            .iter()
+            .filter_map(|(_, split)| *split)
+            .fold((0.0, 0.0), |(a, b), (t, e)| (a + t, b + e));
+        if train + eval > 0.0 {
+            let wall = t.elapsed().as_secs_f64();
+            times.train = wall * train / (train + eval);
+            times.selection_eval = wall * eval / (train + eval);
         }
         runs.into_iter().map(|(r, _)| r).collect()
     };
