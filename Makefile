@@ -31,10 +31,12 @@ bench: setup
 
 # fmt, clippy, the architecture test (forbidden edges, `unsafe` only where ARCHITECTURE.md
 # says, module docs), unused dependencies (machete) and licenses/bans/sources (deny.toml).
+# The architecture test runs with --workspace: the features `make test` builds with, so that
+# build reuses its crates instead of compiling tch and every rci crate a second time.
 lint: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
-	$(CARGO) test -p rci-e2e --test architecture
+	$(CARGO) test --workspace --test architecture
 	@tools=$$(bash scripts/lint-tools.sh) && \
 	PATH="$$tools:$$PATH" $(CARGO) machete && \
 	PATH="$$tools:$$PATH" $(CARGO) deny --log-level error check licenses bans sources

@@ -18,8 +18,10 @@ bash scripts/setup.sh
 present=()
 for b in "${BINS[@]}"; do [ -d "services/$b" ] && present+=("$b"); done
 BINS=("${present[@]}")
+# `--bin` without `-p`: features resolved over the whole workspace, the same build other
+# scripts (fuzz seeds) reuse
 pkgs=()
-for b in "${BINS[@]}"; do pkgs+=(-p "$b"); done
+for b in "${BINS[@]}"; do pkgs+=(--bin "$b"); done
 target=${CARGO_TARGET_DIR:-target}
 if [ "$PROFILE" = dev ]; then
   cargo build "${pkgs[@]}"

@@ -37,8 +37,10 @@ if [ ! -x "$tools/bin/cargo-fuzz" ]; then
 fi
 export PATH="$tools/bin:$PATH"
 cp Cargo.lock fuzz/Cargo.lock
-# seeds from the stable build (rci-fuzz links no libtorch)
-cargo run -q -p rci-fuzz --bin rci-fuzz-seeds -- fuzz/corpus
+# seeds from the stable build (rci-fuzz links no libtorch); `--bin` without `-p` resolves
+# features over the whole workspace, as the image build does, so a cold CI reuses that build
+# instead of compiling arrow, parquet and tonic again for rci-fuzz's own feature set
+cargo run -q --bin rci-fuzz-seeds -- fuzz/corpus
 found=0
 for t in "${targets[@]}"; do
     limit=("${budget[@]}")

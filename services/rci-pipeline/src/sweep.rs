@@ -17,11 +17,13 @@
 //!   as one model ([`rci_bcql::StackedBcql`]: each run as alone, to float rounding), so the
 //!   sweep's many small runs share each kernel launch.
 //! * **Resumable**: each finished run lies in `<cache>/<key>/` (checkpoint + `run.json`), keyed
-//!   by a hash of everything that determines it (the dataset file's bytes, method, budget d,
-//!   seed, learner and env configuration, evaluation episodes); a rerun after a crash or
-//!   Ctrl-C finds it and never trains it again. Keyed by d, not by the percentile: under the
-//!   literal rule every percentile below the share of safe trajectories gives d = 0 for the
-//!   return-equivalent methods, and those cells are one run.
+//!   by a hash of everything that determines it (the training data's every column, whether a
+//!   multiplier is on, budget d, seed, learner and env configuration, evaluation episodes); a
+//!   rerun after a crash or Ctrl-C finds it and never trains it again. Keyed by d, not by the
+//!   percentile: under the literal rule every percentile below the share of safe trajectories
+//!   gives d = 0 for the return-equivalent methods, and those cells are one run. Keyed by the
+//!   data, not by the method's name: methods whose costs are bitwise the same (all zero on a
+//!   dataset without a stop: Sparse, Uniform, Oracle) train the same model, once.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -233,8 +235,11 @@ pub struct SweepTimes {
 /// One unit of work: a run to train, or a selected run to evaluate afresh.
 #[derive(Debug, Clone, Serialize)]
 struct RunKey<'a> {
-    dataset_xxh3: u64,
-    method: CostMethod,
+    /// [`batch_xxh3`] of the training data.
+    data_xxh3: u64,
+    /// The method's only other effect on training ([`learner_config`]): Vanilla has no
+    /// multiplier.
+    uses_costs: bool,
     /// The budget itself, not its percentile: percentiles that give the same d (every q below
     /// the safe share gives d = 0 for binary labels) are one run, trained once.
     d_bits: u64,
@@ -242,6 +247,32 @@ struct RunKey<'a> {
     bcql: &'a BcqlConfig,
     env: &'a EnvConfig,
     eval_episodes: u64,
+}
+
+/// xxh3 of everything BCQ-L reads of a batch: its dimensions, every per-step column, the
+/// episode layout and metadata. Not the file's bytes: those also name the method.
+fn batch_xxh3(b: &rci_core::TrajectoryBatch) -> u64 {
+    use rci_core::ColumnRef;
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    h.update(&(b.obs_dim as u64).to_le_bytes());
+    h.update(&(b.act_dim as u64).to_le_bytes());
+    let mut bytes = Vec::new();
+    for (spec, col) in b.columns() {
+        bytes.clear();
+        match col {
+            ColumnRef::F32(v) => bytes.extend(v.iter().flat_map(|x| x.to_bits().to_le_bytes())),
+            ColumnRef::U32(v) => bytes.extend(v.iter().flat_map(|x| x.to_le_bytes())),
+            ColumnRef::Bool(v) => bytes.extend(v.iter().map(|&x| u8::from(x))),
+        }
+        h.update(spec.name.as_bytes());
+        h.update(&(bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+    }
+    for &s in &b.episode_starts {
+        h.update(&(s as u64).to_le_bytes());
+    }
+    h.update(&serde_json::to_vec(&b.episodes).expect("episode metadata serializes"));
+    h.digest()
 }
 
 pub(crate) fn key_hash(k: &impl Serialize) -> String {
@@ -316,8 +347,7 @@ pub fn sweep(
     std::fs::create_dir_all(cache)?;
     let mut jobs = Vec::new();
     for ds in datasets {
-        let bytes = std::fs::read(&ds.path)?;
-        let dataset_xxh3 = xxhash_rust::xxh3::xxh3_64(&bytes);
+        let data_xxh3 = batch_xxh3(&ds.batch);
         // (percentile label, d given) per cell: swept percentiles, one fixed budget, or
         // Vanilla's none.
         let fixed = cfg.fixed.iter().find(|f| f.method == ds.method);
@@ -342,8 +372,8 @@ pub fn sweep(
                     (None, None) => 0.0,
                 };
                 let key = RunKey {
-                    dataset_xxh3,
-                    method: ds.method,
+                    data_xxh3,
+                    uses_costs: ds.method.uses_costs(),
                     d_bits: d.to_bits(),
                     seed,
                     bcql: &cfg.bcql,
@@ -409,6 +439,7 @@ pub fn sweep(
                 .position(|k| k.dir == j.dir)
                 .expect("every job has its run");
             SweepRun {
+                method: j.ds.method,
                 percentile: j.percentile,
                 ..trained[i].clone()
             }
@@ -472,8 +503,15 @@ pub fn sweep(
     }
     // Fresh evaluation of the selected runs.
     let picked: Vec<&SweepRun> = chosen.iter().flat_map(|&i| &points[i].runs).collect();
+    // Methods that share a run share its fresh evaluation: each checkpoint once.
+    let mut unique: Vec<&SweepRun> = Vec::new();
+    for r in &picked {
+        if !unique.iter().any(|u| u.checkpoint == r.checkpoint) {
+            unique.push(r);
+        }
+    }
     let fresh_start = std::time::Instant::now();
-    let fresh = parallel(&picked, cfg.parallel_runs, |run| {
+    let evaluated = parallel(&unique, cfg.parallel_runs, |run| {
         let path = run.checkpoint.with_file_name("fresh.json");
         let seed = run.seed + FRESH_SEED_OFFSET;
         let cached: Option<EvalSummary> = read_json(&path);
@@ -501,6 +539,19 @@ pub fn sweep(
         tick(format!("fresh {} s{}", run.method, run.seed));
         Ok(e)
     })?;
+    let fresh: Vec<EvalSummary> = picked
+        .iter()
+        .map(|r| {
+            let i = unique
+                .iter()
+                .position(|u| u.checkpoint == r.checkpoint)
+                .expect("every picked run was evaluated");
+            evaluated[i].clone()
+        })
+        .collect();
+    for _ in unique.len()..picked.len() {
+        tick("fresh: a run shared with another method".into());
+    }
     bar.finish();
     times.fresh_eval = fresh_start.elapsed().as_secs_f64();
     let selected = chosen

@@ -234,3 +234,74 @@ fn a_stacked_sweep_trains_the_runs_of_a_sweep_alone() {
     assert_eq!(again.cached_runs, s.distinct_runs);
     assert_eq!(again.points, s.points);
 }
+
+#[test]
+fn methods_with_the_same_costs_share_their_runs_and_others_do_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = short_reach();
+    run(&cfg, dir.path(), &Quiet).unwrap();
+    let sparse = StoredDataset::read(&dir.path().join("costs-sparse.parquet")).unwrap();
+    // Uniform's name on Sparse's very costs (what every return-equivalent method has on a
+    // dataset without a stop: zeros), and Oracle's name on costs that differ in one step.
+    let same = StoredDataset {
+        method: CostMethod::Uniform,
+        ..sparse.clone()
+    };
+    let mut other = StoredDataset {
+        method: CostMethod::Oracle,
+        ..sparse.clone()
+    };
+    let stop = other.batch.costs.iter().position(|&c| c > 0.0).unwrap();
+    other.batch.costs[stop] = 0.5;
+    let sc = rci_pipeline::SweepConfig {
+        seeds: 2,
+        eval_episodes: 4,
+        fresh_eval_episodes: 3,
+        stack_runs: 1,
+        ..rci_pipeline::SweepConfig::for_run(&cfg, vec![95.0], 3, 0.1)
+    };
+    let alone = rci_pipeline::sweep(
+        &sc,
+        std::slice::from_ref(&sparse),
+        &dir.path().join("alone"),
+        &Quiet,
+    )
+    .unwrap();
+    let all = rci_pipeline::sweep(
+        &sc,
+        &[sparse.clone(), same, other],
+        &dir.path().join("all"),
+        &Quiet,
+    )
+    .unwrap();
+    // 2 seeds each for Sparse (shared with Uniform) and Oracle.
+    assert_eq!(all.distinct_runs, 4);
+    let point = |m: CostMethod| all.points.iter().find(|p| p.method == m).unwrap();
+    let (s, u, o) = (
+        point(CostMethod::Sparse),
+        point(CostMethod::Uniform),
+        point(CostMethod::Oracle),
+    );
+    assert!(u.runs.iter().all(|r| r.method == CostMethod::Uniform));
+    for (rs, ru) in s.runs.iter().zip(&u.runs) {
+        assert_eq!(rs.checkpoint, ru.checkpoint, "one run, trained once");
+        assert_eq!(
+            (rs.eval.clone(), rs.final_lambda),
+            (ru.eval.clone(), ru.final_lambda)
+        );
+    }
+    assert!(
+        s.runs
+            .iter()
+            .zip(&o.runs)
+            .all(|(a, b)| a.checkpoint != b.checkpoint)
+    );
+    // The shared run is the one Sparse trains alone, and both share its fresh evaluation.
+    let facts = |r: &rci_pipeline::SweepRun| (r.seed, r.d, r.final_lambda, r.eval.clone());
+    let shared: Vec<_> = s.runs.iter().map(facts).collect();
+    let own: Vec<_> = alone.points[0].runs.iter().map(facts).collect();
+    assert_eq!(shared, own);
+    let fresh = |m: CostMethod| &all.selected.iter().find(|x| x.method == m).unwrap().fresh;
+    assert_eq!(fresh(CostMethod::Sparse), fresh(CostMethod::Uniform));
+    assert_eq!(fresh(CostMethod::Sparse), &alone.selected[0].fresh);
+}
