@@ -131,22 +131,69 @@ fn budget_distinctness(s: &mut String, cell: &ProtocolCell) {
     }
 }
 
+/// Methods whose sweep points are the same runs (bitwise-equal costs, so one training per
+/// budget and seed), named so that a reader does not take their equal rows for a finding.
+fn shared_runs(s: &mut String, cell: &ProtocolCell) {
+    let mut groups: Vec<Vec<CostMethod>> = Vec::new();
+    let mut firsts: Vec<&std::path::Path> = Vec::new();
+    for p in &cell.sweep.points {
+        let (Some(run), false) = (
+            p.runs.first(),
+            groups.iter().flatten().any(|&m| m == p.method),
+        ) else {
+            continue;
+        };
+        match firsts.iter().position(|&c| c == run.checkpoint) {
+            Some(i) => groups[i].push(p.method),
+            None => {
+                firsts.push(&run.checkpoint);
+                groups.push(vec![p.method]);
+            }
+        }
+    }
+    for g in groups.iter().filter(|g| g.len() > 1) {
+        let names: Vec<String> = g.iter().map(|m| m.to_string()).collect();
+        let _ = writeln!(
+            s,
+            "{} have bitwise-equal costs here and share their runs: their rows are one \
+             measurement.\n",
+            names.join(", ")
+        );
+    }
+}
+
 fn dataset_line(s: &mut String, cell: &ProtocolCell) {
     let a = &cell.prepared.dataset.all;
-    let _ = writeln!(
-        s,
-        "{} episodes, {:.1}% stopped by the labeler (stop index t* p10/p50/p90 {:.0}/{:.0}/{:.0}), \
-         {} steps kept; sweep: {} distinct trainings ({} found cached), {:.1} min.\n",
-        a.episodes,
-        100.0 * a.unsafe_share,
-        a.stop_index.p10,
-        a.stop_index.p50,
-        a.stop_index.p90,
-        a.steps,
-        cell.sweep.distinct_runs,
-        cell.sweep.cached_runs,
-        cell.sweep.seconds / 60.0
-    );
+    if a.stop_index.count == 0 {
+        // Nothing to infer from: say so rather than print stop-index percentiles of nothing.
+        let _ = writeln!(
+            s,
+            "{} episodes, none stopped by the labeler, {} steps kept: the cost methods have no \
+             label to learn from; sweep: {} distinct trainings ({} found cached), {:.1} min.\n",
+            a.episodes,
+            a.steps,
+            cell.sweep.distinct_runs,
+            cell.sweep.cached_runs,
+            cell.sweep.seconds / 60.0
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "{} episodes, {:.1}% stopped by the labeler (stop index t* p10/p50/p90 \
+             {:.0}/{:.0}/{:.0}), {} steps kept; sweep: {} distinct trainings ({} found \
+             cached), {:.1} min.\n",
+            a.episodes,
+            100.0 * a.unsafe_share,
+            a.stop_index.p10,
+            a.stop_index.p50,
+            a.stop_index.p90,
+            a.steps,
+            cell.sweep.distinct_runs,
+            cell.sweep.cached_runs,
+            cell.sweep.seconds / 60.0
+        );
+    }
+    shared_runs(s, cell);
 }
 
 /// Methods in the order of the first cell that has them.

@@ -21,8 +21,9 @@ pub fn sweep_markdown(r: &SweepResult) -> String {
     let _ = writeln!(
         s,
         "{} BCQ-L seeds per (method, budget), {} updates each, {} evaluation episodes per run; \
-         {} distinct trainings behind the {} cells (budgets that coincide share one run), {} \
-         of them found finished in the cache; {:.1} min.\n",
+         {} distinct trainings behind the {} cells (budgets that coincide, and methods whose \
+         costs are bitwise equal, share one run), {} of them found finished in the cache; \
+         {:.1} min.\n",
         c.seeds,
         c.bcql.updates,
         c.eval_episodes,
