@@ -177,3 +177,28 @@ pub fn bench_side_by_side(
     tch::set_num_threads(threads);
     total
 }
+
+/// `stacks` stacks of `k` runs each, side by side on their own threads, one libtorch thread
+/// each (how a sweep trains on a multi-core CPU): the sum of their run·updates/s.
+pub fn bench_stacks_side_by_side(
+    cfg: &BcqlConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    k: usize,
+    stacks: usize,
+    updates: usize,
+) -> f64 {
+    let threads = tch::get_num_threads();
+    tch::set_num_threads(1);
+    let total = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..stacks)
+            .map(|_| s.spawn(|| bench_stacked(cfg, obs_dim, act_dim, k, updates)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a bench thread"))
+            .sum()
+    });
+    tch::set_num_threads(threads);
+    total
+}

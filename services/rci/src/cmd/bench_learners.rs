@@ -6,7 +6,10 @@
 use std::process::Command;
 
 use comfy_table::Table;
-use rci_bcql::{BcqlConfig, Implementation, bench_side_by_side, bench_stacked, bench_updates};
+use rci_bcql::{
+    BcqlConfig, Implementation, bench_side_by_side, bench_stacked, bench_stacks_side_by_side,
+    bench_updates,
+};
 use rci_decomp::{CellKind, bench_inference_cell};
 use rci_nn::MatmulPrecision;
 
@@ -275,9 +278,13 @@ pub fn stacked_rows(t: &mut Table, quick: bool) {
         "run·updates/s".into(),
         format!("{:.2}x one run alone", pair / alone),
     ]);
-    for k in [1usize, 15, 75] {
+    let mut k16 = 0.0;
+    for k in [1usize, 15, 16, 75] {
         let updates = if quick { 3 } else { (600 / k).clamp(8, 150) };
         let r = bench_stacked(&default, 35, 2, k, updates);
+        if k == 16 {
+            k16 = r;
+        }
         t.add_row(vec![
             format!("  stacked, K = {k}"),
             format!("{r:.1}"),
@@ -289,6 +296,18 @@ pub fn stacked_rows(t: &mut Table, quick: bool) {
             ),
         ]);
     }
+    // The sweep's schedule: its 16 runs as two stacks of 8, one libtorch thread each.
+    let two = bench_stacks_side_by_side(&default, 35, 2, 8, 2, if quick { 3 } else { 75 });
+    t.add_row(vec![
+        "  two stacks of 8 side by side, one thread each".into(),
+        format!("{two:.1}"),
+        "run·updates/s".into(),
+        format!(
+            "{:.2}x one stack of 16 on every thread, {:.2}x one run alone",
+            two / k16,
+            two / alone
+        ),
+    ]);
     let updates = if quick { 3 } else { 40 };
     let bf16 = rci_bcql::BcqlConfig {
         matmul: MatmulPrecision::Bf16,
