@@ -166,6 +166,25 @@ pub struct SweepRun {
     /// How many runs its stacked model trained (1: alone). Absent in older caches: 1.
     #[serde(default = "one")]
     pub stacked_with: usize,
+    /// Its share of the wall time that trained it (a stack's, split evenly over its runs; a
+    /// block of overlapping runs', split by their own timings) ...
+    /// Absent in older caches: 0.
+    #[serde(default)]
+    pub train_seconds: f64,
+    /// ... and that evaluated it on the selection episodes. The sweep's [`SweepResult::work`]
+    /// sums these, so a resumed sweep still counts what its cached runs cost.
+    #[serde(default)]
+    pub eval_seconds: f64,
+}
+
+/// A fresh evaluation as cached in `fresh.json` beside its checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct FreshRecord {
+    #[serde(flatten)]
+    eval: EvalSummary,
+    /// Its share of the wall time of the block that evaluated it. Absent in older caches: 0.
+    #[serde(default)]
+    seconds: f64,
 }
 
 /// One (method, budget) over its seeds.
@@ -217,10 +236,16 @@ pub struct SweepResult {
     /// Where `seconds` went. Absent in older results: zeros.
     #[serde(default)]
     pub times: SweepTimes,
+    /// What every run and fresh evaluation behind this result cost when it ran, in this
+    /// invocation or an earlier one (summed from their cache records; cached runs from before
+    /// these were recorded count 0). Absent in older results: zeros.
+    #[serde(default)]
+    pub work: SweepTimes,
 }
 
-/// Wall time of a sweep's phases in this invocation (cached runs and evaluations cost
-/// nothing); what `seconds` holds beyond their sum is reading the datasets and selecting.
+/// Wall time of a sweep's phases: in [`SweepResult::times`] this invocation's (cached runs
+/// and evaluations cost nothing; what `seconds` holds beyond their sum is reading the datasets
+/// and selecting), in [`SweepResult::work`] every run's and evaluation's when it ran.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct SweepTimes {
     /// BCQ-L updates of the runs trained (with `stack_runs` = 1 the runs overlap, so their
@@ -414,20 +439,29 @@ pub fn sweep(
         train_stacked(cfg, &distinct, &tick, &mut times)?
     } else {
         let t = std::time::Instant::now();
-        let runs = parallel(&distinct, cfg.parallel_runs, |job| {
+        let mut runs = parallel(&distinct, cfg.parallel_runs, |job| {
             let r = train_one(cfg, job)?;
             tick(format!("{} d={:.3} s{}", job.ds.method, job.d, job.seed));
             Ok(r)
         })?;
-        // The runs overlap: split the block's wall time by their summed phases.
+        // The runs overlap: split the block's wall time by their summed phases, and give each
+        // run trained now its share in its record.
         let (train, eval) = runs
             .iter()
             .filter_map(|(_, split)| *split)
             .fold((0.0, 0.0), |(a, b), (t, e)| (a + t, b + e));
         if train + eval > 0.0 {
-            let wall = t.elapsed().as_secs_f64();
-            times.train = wall * train / (train + eval);
-            times.selection_eval = wall * eval / (train + eval);
+            let scale = t.elapsed().as_secs_f64() / (train + eval);
+            times.train = scale * train;
+            times.selection_eval = scale * eval;
+            for (job, (run, split)) in distinct.iter().zip(&mut runs) {
+                if let Some((t, e)) = split {
+                    run.train_seconds = scale * *t;
+                    run.eval_seconds = scale * *e;
+                    run.seconds = run.train_seconds + run.eval_seconds;
+                    write_json(&job.dir.join("run.json"), run)?;
+                }
+            }
         }
         runs.into_iter().map(|(r, _)| r).collect()
     };
@@ -514,10 +548,13 @@ pub fn sweep(
     let evaluated = parallel(&unique, cfg.parallel_runs, |run| {
         let path = run.checkpoint.with_file_name("fresh.json");
         let seed = run.seed + FRESH_SEED_OFFSET;
-        let cached: Option<EvalSummary> = read_json(&path);
+        let cached: Option<FreshRecord> = read_json(&path);
         let e = match cached {
-            Some(e) if e.episodes == cfg.fresh_eval_episodes && e.seed == seed => e,
+            Some(e) if e.eval.episodes == cfg.fresh_eval_episodes && e.eval.seed == seed => {
+                (e, false)
+            }
             _ => {
+                let t = std::time::Instant::now();
                 let learner =
                     Bcql::load(&run.checkpoint, rci_nn::default_device()).map_err(|source| {
                         PipelineError::Bcql {
@@ -531,14 +568,34 @@ pub fn sweep(
                     &mut learner.agent(),
                     &EvalConfig::new(cfg.fresh_eval_episodes, seed),
                 );
-                let e = summary(&r, cfg.fresh_eval_episodes, seed);
+                let e = FreshRecord {
+                    eval: summary(&r, cfg.fresh_eval_episodes, seed),
+                    seconds: t.elapsed().as_secs_f64(),
+                };
                 write_json(&path, &e)?;
-                e
+                (e, true)
             }
         };
         tick(format!("fresh {} s{}", run.method, run.seed));
         Ok(e)
     })?;
+    times.fresh_eval = fresh_start.elapsed().as_secs_f64();
+    // They overlap: give each evaluation done now its share of the block's wall time.
+    let own: f64 = evaluated.iter().filter(|e| e.1).map(|e| e.0.seconds).sum();
+    let mut evaluated = evaluated;
+    if own > 0.0 {
+        for (run, (e, now)) in unique.iter().zip(&mut evaluated) {
+            if *now {
+                e.seconds *= times.fresh_eval / own;
+                write_json(&run.checkpoint.with_file_name("fresh.json"), e)?;
+            }
+        }
+    }
+    let work = SweepTimes {
+        train: trained.iter().map(|r| r.train_seconds).sum(),
+        selection_eval: trained.iter().map(|r| r.eval_seconds).sum(),
+        fresh_eval: evaluated.iter().map(|e| e.0.seconds).sum(),
+    };
     let fresh: Vec<EvalSummary> = picked
         .iter()
         .map(|r| {
@@ -546,14 +603,13 @@ pub fn sweep(
                 .iter()
                 .position(|u| u.checkpoint == r.checkpoint)
                 .expect("every picked run was evaluated");
-            evaluated[i].clone()
+            evaluated[i].0.eval.clone()
         })
         .collect();
     for _ in unique.len()..picked.len() {
         tick("fresh: a run shared with another method".into());
     }
     bar.finish();
-    times.fresh_eval = fresh_start.elapsed().as_secs_f64();
     let selected = chosen
         .iter()
         .zip(fresh.chunks(cfg.seeds))
@@ -591,6 +647,7 @@ pub fn sweep(
         cached_runs,
         seconds: start.elapsed().as_secs_f64(),
         times,
+        work,
     })
 }
 
@@ -653,6 +710,9 @@ fn train_one(
         checkpoint,
         seconds: t.elapsed().as_secs_f64(),
         stacked_with: 1,
+        // this run's own timings; its block rescales them to wall-time shares
+        train_seconds,
+        eval_seconds,
     };
     tracing::info!(
         violation_rate = run.eval.violation_rate,
@@ -812,6 +872,9 @@ fn train_stack(
                 checkpoint: checkpoint.clone(),
                 seconds: train_share + t.elapsed().as_secs_f64(),
                 stacked_with: k_runs,
+                train_seconds: train_share,
+                // its own; rescaled to its share of the phase's wall time below
+                eval_seconds: t.elapsed().as_secs_f64(),
             };
             tracing::info!(
                 method = %run.method,
@@ -825,6 +888,16 @@ fn train_stack(
             Ok(run)
         },
     )?;
-    times.selection_eval += eval_start.elapsed().as_secs_f64();
+    let eval_wall = eval_start.elapsed().as_secs_f64();
+    times.selection_eval += eval_wall;
+    let own: f64 = runs.iter().map(|r| r.eval_seconds).sum();
+    let mut runs = runs;
+    if own > 0.0 {
+        for (j, r) in jobs.iter().zip(&mut runs) {
+            r.eval_seconds *= eval_wall / own;
+            r.seconds = r.train_seconds + r.eval_seconds;
+            write_json(&j.dir.join("run.json"), r)?;
+        }
+    }
     Ok(runs)
 }

@@ -483,31 +483,35 @@ pub fn protocol_markdown(r: &ProtocolResult) -> String {
     s
 }
 
-/// Where the protocol's wall time went, per cell and phase (this invocation's work; what a
-/// resumed run found finished shows as the time it took when it ran, or as nothing).
+/// Where the protocol's wall time went, per cell and phase: what each cell's work cost when it
+/// ran (in this invocation or an earlier one that this one resumed), then this invocation's
+/// own wall time.
 fn time_table(s: &mut String, r: &ProtocolResult) {
     let _ = writeln!(
         s,
         "## Where the time went
 
-Wall minutes. Preparing: PPO (once per task, in its first          cell), the dataset and every method's costs; the sweep's training, its selection          evaluations ({} episodes per run) and the fresh evaluations of the selected budgets          ({} per seed); the rest is reading the datasets, the figures and the reports.
+Wall minutes each cell's work took when it ran, whether in this invocation or in an earlier \
+one that this one resumed. Preparing: PPO (once per task, in its first cell), the dataset and \
+every method's costs; the sweep's training, its selection evaluations ({} episodes per run) \
+and the fresh evaluations of the selected budgets ({} per seed). Runs shared between methods \
+or budgets count once.
 
-         | cell | preparing | training | selection evals | fresh evals | rest | total |
-         |---|---:|---:|---:|---:|---:|---:|",
-        r.cells
-            .first()
-            .map_or(0, |c| c.sweep.config.eval_episodes),
+| cell | preparing | training | selection evals | fresh evals | total | distinct runs |
+|---|---:|---:|---:|---:|---:|---:|",
+        r.cells.first().map_or(0, |c| c.sweep.config.eval_episodes),
         r.config.fresh_eval_episodes
     );
     let m = |x: f64| format!("{:.1}", x / 60.0);
     let mut sum = [0.0f64; 4];
+    let mut runs = 0;
     for c in &r.cells {
-        let t = &c.sweep.times;
-        let row = [c.prepared.seconds, t.train, t.selection_eval, t.fresh_eval];
-        let rest = c.sweep.seconds - t.train - t.selection_eval - t.fresh_eval;
+        let w = &c.sweep.work;
+        let row = [c.prepared.seconds, w.train, w.selection_eval, w.fresh_eval];
         for (a, b) in sum.iter_mut().zip(row) {
             *a += b;
         }
+        runs += c.sweep.distinct_runs;
         let _ = writeln!(
             s,
             "| {} | {} | {} | {} | {} | {} | {} |",
@@ -516,20 +520,33 @@ Wall minutes. Preparing: PPO (once per task, in its first          cell), the da
             m(row[1]),
             m(row[2]),
             m(row[3]),
-            m(rest.max(0.0)),
-            m(row[0] + c.sweep.seconds)
+            m(row.iter().sum()),
+            c.sweep.distinct_runs
         );
     }
-    let rest = r.seconds - sum.iter().sum::<f64>();
     let _ = writeln!(
         s,
-        "| **all** | {} | {} | {} | {} | {} | {} |\n",
+        "| **all** | {} | {} | {} | {} | {} | {runs} |\n",
         m(sum[0]),
         m(sum[1]),
         m(sum[2]),
         m(sum[3]),
-        m(rest.max(0.0)),
-        m(r.seconds)
+        m(sum.iter().sum()),
+    );
+    // This invocation: what it trained and evaluated itself, and everything else (reading,
+    // preparing, figures, reports).
+    let now: f64 = r
+        .cells
+        .iter()
+        .map(|c| c.sweep.times.train + c.sweep.times.selection_eval + c.sweep.times.fresh_eval)
+        .sum();
+    let found: usize = r.cells.iter().map(|c| c.sweep.cached_runs).sum();
+    let _ = writeln!(
+        s,
+        "This invocation took {} min of wall time: {} min training and evaluating, the rest \
+         preparing, reading and reporting; it found {found} of the {runs} runs finished.\n",
+        m(r.seconds),
+        m(now),
     );
 }
 

@@ -144,7 +144,17 @@ fn the_protocol_runs_every_cell_reports_and_resumes() {
         "a time row per cell"
     );
 
-    // A rerun prepares nothing, trains nothing, measures the same.
+    // The records' shares add up to the phases' wall time of the invocation that ran them.
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-9);
+    for cell in &a.cells {
+        let (t, w) = (cell.sweep.times, cell.sweep.work);
+        assert!(close(t.train, w.train), "{t:?} {w:?}");
+        assert!(close(t.selection_eval, w.selection_eval), "{t:?} {w:?}");
+        assert!(close(t.fresh_eval, w.fresh_eval), "{t:?} {w:?}");
+    }
+
+    // A rerun prepares nothing, trains nothing, measures the same, and its time table still
+    // shows what the work took when it ran.
     let b = protocol(&cfg, dir.path(), &Quiet, &mut |_| Ok(())).unwrap();
     for (x, y) in a.cells.iter().zip(&b.cells) {
         assert_eq!(x.prepared, y.prepared, "{}: prepared once", x.name());
@@ -154,8 +164,31 @@ fn the_protocol_runs_every_cell_reports_and_resumes() {
             (0.0, 0.0)
         );
         assert_eq!(
+            x.sweep.work,
+            y.sweep.work,
+            "{}: the work as recorded",
+            x.name()
+        );
+        assert_eq!(
             (&x.sweep.points, &x.sweep.selected),
             (&y.sweep.points, &y.sweep.selected)
         );
     }
+    let md = rci_report::write_protocol_report(&b, dir.path()).unwrap();
+    let rerun = std::fs::read_to_string(&md).unwrap();
+    let row = |text: &str, cell: &str| {
+        let table = &text[text.find("## Where the time went").expect("the time table")..];
+        table
+            .lines()
+            .find(|l| l.starts_with(&format!("| {cell} |")))
+            .map(str::to_string)
+    };
+    for c in &a.cells {
+        let before = row(&text, &c.name()).expect("a time row");
+        assert_eq!(row(&rerun, &c.name()), Some(before), "{}", c.name());
+    }
+    assert!(rerun.contains(&format!(
+        "it found {n} of the {n} runs finished",
+        n = b.cells.iter().map(|c| c.sweep.distinct_runs).sum::<usize>()
+    )));
 }
