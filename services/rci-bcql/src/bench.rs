@@ -163,19 +163,9 @@ pub fn bench_side_by_side(
     runs: usize,
     updates: usize,
 ) -> f64 {
-    let threads = tch::get_num_threads();
-    tch::set_num_threads(1);
-    let total = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..runs)
-            .map(|_| s.spawn(|| bench_updates(cfg, obs_dim, act_dim, updates)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a bench thread").updates_per_s)
-            .sum()
-    });
-    tch::set_num_threads(threads);
-    total
+    one_thread_each(runs, || {
+        bench_updates(cfg, obs_dim, act_dim, updates).updates_per_s
+    })
 }
 
 /// `stacks` stacks of `k` runs each, side by side on their own threads, one libtorch thread
@@ -188,12 +178,15 @@ pub fn bench_stacks_side_by_side(
     stacks: usize,
     updates: usize,
 ) -> f64 {
+    one_thread_each(stacks, || bench_stacked(cfg, obs_dim, act_dim, k, updates))
+}
+
+/// `f` on `n` threads at once, one libtorch thread each: the sum of what they return.
+fn one_thread_each(n: usize, f: impl Fn() -> f64 + Sync) -> f64 {
     let threads = tch::get_num_threads();
     tch::set_num_threads(1);
     let total = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..stacks)
-            .map(|_| s.spawn(|| bench_stacked(cfg, obs_dim, act_dim, k, updates)))
-            .collect();
+        let handles: Vec<_> = (0..n).map(|_| s.spawn(&f)).collect();
         handles
             .into_iter()
             .map(|h| h.join().expect("a bench thread"))
