@@ -545,7 +545,7 @@ pub fn sweep(
         }
     }
     let fresh_start = std::time::Instant::now();
-    let evaluated = parallel(&unique, cfg.parallel_runs, |run| {
+    let mut evaluated = parallel(&unique, cfg.parallel_runs, |run| {
         let path = run.checkpoint.with_file_name("fresh.json");
         let seed = run.seed + FRESH_SEED_OFFSET;
         let cached: Option<FreshRecord> = read_json(&path);
@@ -582,7 +582,6 @@ pub fn sweep(
     times.fresh_eval = fresh_start.elapsed().as_secs_f64();
     // They overlap: give each evaluation done now its share of the block's wall time.
     let own: f64 = evaluated.iter().filter(|e| e.1).map(|e| e.0.seconds).sum();
-    let mut evaluated = evaluated;
     if own > 0.0 {
         for (run, (e, now)) in unique.iter().zip(&mut evaluated) {
             if *now {
@@ -848,7 +847,7 @@ fn train_stack(
         saved.push((k, checkpoint, r.q_thres, lambda, lambda_max[k].max(lambda)));
     }
     let eval_start = std::time::Instant::now();
-    let runs = parallel(
+    let mut runs = parallel(
         &saved,
         cfg.parallel_runs,
         |(k, checkpoint, q_thres, lambda, lmax)| {
@@ -891,7 +890,6 @@ fn train_stack(
     let eval_wall = eval_start.elapsed().as_secs_f64();
     times.selection_eval += eval_wall;
     let own: f64 = runs.iter().map(|r| r.eval_seconds).sum();
-    let mut runs = runs;
     if own > 0.0 {
         for (j, r) in jobs.iter().zip(&mut runs) {
             r.eval_seconds *= eval_wall / own;
