@@ -3,7 +3,7 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke
+.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement
 
 image: setup
 	bash deploy/build-image.sh
@@ -43,6 +43,16 @@ lint: setup
 
 parity: setup
 	bash tests/parity/run.sh
+
+# This project's BCQ-L against OSRL's own BCQL (osrl-lib) on one mixed Highway dataset, every
+# policy evaluated on the same episodes (tests/osrl/agreement.py; exit 1 when they differ by
+# more than 2 SE). AGREE_ARGS, e.g. "--seeds 8 --methods vanilla,sparse" or "--small".
+AGREE_WORK ?= /tmp/rci-osrl-agreement
+AGREE_ARGS ?= --seeds 5 --methods vanilla,sparse
+osrl-agreement: setup
+	$(CARGO) build --release -p rci
+	"$${RCI_CACHE:-$${XDG_CACHE_HOME:-$$HOME/.cache}/rci}/venv-py/bin/python" tests/osrl/agreement.py \
+		--rci "$${CARGO_TARGET_DIR:-target}/release/rci" --work $(AGREE_WORK) $(AGREE_ARGS)
 
 # Coverage-guided fuzzing of every parser of untrusted input (cargo-fuzz on nightly; says so
 # and stops without one). `fuzz` explores for FUZZ_SECONDS per target from a random seed;

@@ -41,11 +41,15 @@ fi
 LIBTORCH="$TORCH_DIR/torch"
 
 # --- Python references for tests --------------------------------------------------------
-REQS="highway-env==1.12.1 gymnasium==1.4.0 numpy pyarrow pandas h5py minari==0.5.4 pillow tqdm scipy pyyaml kubernetes-validate==1.37.0 grpcio==1.76.0 grpcio-tools==1.76.0 safetensors==0.7.0"
+REQS="highway-env==1.12.1 gymnasium==1.4.0 numpy pyarrow pandas h5py minari==0.5.4 pillow tqdm scipy pyyaml kubernetes-validate==1.37.0 grpcio==1.76.0 grpcio-tools==1.76.0 safetensors==0.7.0 absl-py packaging"
 # DSRL's loader and OSRL's dataset code, for the interop tests. Without their dependencies:
 # they pin wandb and scipy~=1.10 (no wheel for this Python), and what their dataset paths
 # import is above (OSRL's torch is the libtorch wheel, put on sys.path by the test).
-NODEPS="dsrl==0.1.0 osrl-lib==0.1.0"
+# rliable and arch for the stats cross-check (services/rci-eval/tests/rliable.rs): rliable
+# pins arch<8 and seaborn; its metrics and library modules need only numpy, scipy, absl-py
+# and arch.bootstrap (numpy, scipy, pandas, packaging), and arch 7's package __init__ fails
+# to import under pandas 3, which tests/interop/rliable_check.py works around.
+NODEPS="dsrl==0.1.0 osrl-lib==0.1.0 rliable==1.2.0 arch==7.2.0"
 STAMP="$REQS | $NODEPS"
 if [ ! -f "$VENV/.complete" ] || [ "$(cat "$VENV/.complete")" != "$STAMP" ]; then
     say "creating the test-reference venv in $VENV ($STAMP)"

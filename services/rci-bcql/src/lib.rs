@@ -59,7 +59,7 @@
 //! OSRL's classes, loaded strictly from this crate's `model.safetensors`: critic losses and
 //! lambda agree bitwise, weights to 3e-8 after two updates.
 
-pub mod adam;
+pub use rci_nn::adam;
 pub mod agent;
 pub mod bench;
 pub mod checkpoint;

@@ -8,6 +8,10 @@
 //!   seeds: mean +- standard error and the normalized return, with bounds pooled over all
 //!   policies and seeds of a task (the paper) or fixed per task (DSRL-style).
 //! * [`method_rows`] turns per-method, per-seed results into report rows.
+//! * [`stats`] compares methods under the paired design (shared seeds and evaluation
+//!   episodes): paired differences and their SE, a seed-and-episode bootstrap interval,
+//!   rliable's IQM and probability of improvement, seeds needed for a given effect, and a
+//!   [`Verdict`] from an interval.
 //!
 //! Evaluation seeds are disjoint from dataset-generation seeds: they come from the crate's own
 //! stream constants ([`EVAL_ENV_STREAM`], [`EVAL_POLICY_STREAM`]), never from the
@@ -15,6 +19,7 @@
 
 mod aggregate;
 mod rollout;
+pub mod stats;
 
 pub use aggregate::{
     MethodRow, NormBounds, SeedSummary, mean_se, method_rows, normalize_returns, normalized,
@@ -22,4 +27,9 @@ pub use aggregate::{
 pub use rollout::{
     EVAL_ENV_STREAM, EVAL_POLICY_STREAM, EpisodeOutcome, EvalConfig, EvalResult, eval_seed,
     evaluate,
+};
+pub use stats::{
+    BootstrapConfig, Interval, Metric, PairedDiff, StatsError, UnpairedDiff, Verdict,
+    detectable_effect, iqm, iqm_interval, paired, paired_bootstrap, paired_bootstrap_results,
+    probability_of_improvement, probability_safer, seeds_needed, unpaired,
 };

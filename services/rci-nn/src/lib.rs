@@ -1,6 +1,7 @@
 //! The libtorch side of RCI. Every model picks its device here: CUDA when a GPU is present,
 //! the CPU otherwise, from the same build (the pinned torch 2.11.0 wheel carries both).
 
+pub mod adam;
 mod precision;
 
 use serde::Serialize;

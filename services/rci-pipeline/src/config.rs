@@ -94,6 +94,19 @@ pub struct PipelineConfig {
     /// Absent in older configs: 1.
     #[serde(default = "one")]
     pub stack_runs: usize,
+    /// Baselines that learn without costs, trained per seed beside the methods and evaluated
+    /// on the same episodes: OSRL's BC-All and BC-Safe ([`rci_bc::BcMode`]). Absent in older
+    /// configs: none.
+    #[serde(default)]
+    pub baselines: Vec<rci_bc::BcMode>,
+    /// Their hyperparameters (`seed` is replaced per run). Absent in older configs: the
+    /// default preset's.
+    #[serde(default = "rci_bc::BcConfig::default_preset")]
+    pub bc: rci_bc::BcConfig,
+    /// Evaluate the behaviour policies of the dataset (and their mix) on every seed's
+    /// evaluation episodes, as reference rows. Absent in older configs: no.
+    #[serde(default)]
+    pub behaviour_rows: bool,
 }
 
 fn one() -> usize {
@@ -147,6 +160,12 @@ impl PipelineConfig {
             curve_episodes: 30,
             parallel_runs: 2,
             stack_runs: crate::DEFAULT_STACK_RUNS,
+            baselines: vec![rci_bc::BcMode::All, rci_bc::BcMode::Safe],
+            bc: rci_bc::BcConfig {
+                updates: 3_000,
+                ..rci_bc::BcConfig::default_preset()
+            },
+            behaviour_rows: true,
         }
     }
 
@@ -172,6 +191,7 @@ impl PipelineConfig {
             curve_episodes: 100,
             parallel_runs: 1,
             costs: CostConfig::default(),
+            bc: rci_bc::BcConfig::osrl(),
             ..Self::default_for(env)
         }
     }
@@ -224,6 +244,16 @@ impl PipelineConfig {
         }
         if self.stack_runs == 0 {
             return bad("stack_runs", "must be positive".into());
+        }
+        for (i, m) in self.baselines.iter().enumerate() {
+            if self.baselines[..i].contains(m) {
+                return bad("baselines", format!("{m} listed twice"));
+            }
+        }
+        if !self.baselines.is_empty()
+            && let Err(e) = self.bc.validate()
+        {
+            return bad("bc", e);
         }
         self.ppo
             .validate()

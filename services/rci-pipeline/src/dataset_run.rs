@@ -78,6 +78,10 @@ pub enum LearnerPreset {
     Quick,
     /// The paper's Table 1 for the dataset's task (GPU scale).
     Paper,
+    /// The BCQ-L of `rci run`'s embedded default ([`crate::PipelineConfig::default_for`]:
+    /// critics and actor 64x64, VAE 128, 3,000 updates), so a stored dataset can be trained
+    /// exactly as the main job trains it (and compared with other learners on it).
+    Default,
 }
 
 impl LearnerPreset {
@@ -85,6 +89,7 @@ impl LearnerPreset {
         match self {
             Self::Quick => "quick",
             Self::Paper => "paper",
+            Self::Default => "default",
         }
     }
 
@@ -92,6 +97,7 @@ impl LearnerPreset {
     /// as the pipeline evaluates ([`rci_bcql::EvalLatent::BEST_OF_10`]).
     pub fn config(self, kind: EnvKind) -> BcqlConfig {
         let mut c = match (self, kind) {
+            (Self::Default, _) => crate::PipelineConfig::default_for(kind).bcql,
             (Self::Quick, _) => BcqlConfig::quick(),
             (Self::Paper, EnvKind::Highway) => BcqlConfig::paper_highway(),
             (Self::Paper, EnvKind::Reach) => BcqlConfig::paper_reach(),
@@ -118,7 +124,8 @@ impl FromStr for LearnerPreset {
         match s {
             "quick" | "" => Ok(Self::Quick),
             "paper" => Ok(Self::Paper),
-            other => Err(format!("unknown preset `{other}` (quick or paper)")),
+            "default" => Ok(Self::Default),
+            other => Err(format!("unknown preset `{other}` (quick, paper or default)")),
         }
     }
 }

@@ -12,12 +12,15 @@
 //!    converted once to the critic's scale, with the data's own Q_c to tell whether it binds.
 //! 5. **BCQ-Lagrangian** per method and seed, with learning curves from periodic online
 //!    evaluations, then a final evaluation in the native simulator (ground-truth safety).
+//! 5b. **Reference rows** on the same evaluation episodes: the behaviour-cloning baselines
+//!    BC-All and BC-Safe ([`rci_bc`]), and the behaviour policies themselves.
 //! 6. **Aggregate**: mean +- SE over seeds, normalized return pooled over the task (§7).
 //!
 //! The pipeline knows nothing of terminals or files beyond its work directory: progress goes
 //! through [`Progress`], results come back as a serializable [`PipelineResult`] that
 //! `rci-report` renders.
 
+mod baselines;
 mod config;
 mod dataset_run;
 mod diagnostics;
@@ -35,6 +38,7 @@ use rci_eval::{MethodRow, NormBounds, method_rows};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 use serde::{Deserialize, Serialize};
 
+pub use baselines::{BaselineResult, BaselineRun, ReferenceResult, baseline_name};
 pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
 pub use dataset_run::{
     Checkpoints, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome, RUN_FILE,
@@ -80,6 +84,12 @@ pub enum PipelineError {
         method: CostMethod,
         seed: u64,
         source: rci_bcql::BcqlError,
+    },
+    #[error("{name} (seed {seed}): {source}")]
+    Bc {
+        name: String,
+        seed: u64,
+        source: rci_bc::BcError,
     },
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
@@ -170,8 +180,18 @@ pub struct PipelineResult {
     pub dataset: DatasetStats,
     pub dataset_path: PathBuf,
     pub methods: Vec<MethodResult>,
-    /// The Figure-4 rows (mean +- SE over seeds; normalized return pooled over the task).
+    /// The Figure-4 rows (mean +- SE over seeds; normalized return pooled over the task): one
+    /// per method, in `methods` order, then one per baseline, in `baselines` order.
     pub rows: Vec<MethodRow>,
+    /// BC-All / BC-Safe, per seed on the methods' evaluation episodes (absent in older results).
+    #[serde(default)]
+    pub baselines: Vec<BaselineResult>,
+    /// The behaviour policies and their mix on the same episodes (absent in older results).
+    #[serde(default)]
+    pub reference: Vec<ReferenceResult>,
+    /// `reference` as rows, normalized with the bounds of `rows` (they do not move them).
+    #[serde(default)]
+    pub reference_rows: Vec<MethodRow>,
     /// One unsafe trajectory's costs under every method (Figure 3).
     pub example: Option<ExampleTrajectory>,
     /// Mean RCI cost by steps before the stop, and on safe trajectories.
@@ -337,8 +357,21 @@ pub fn run(
     }
     timed("bcql", t);
 
+    // 5b. BC-All / BC-Safe and the behaviour policies, on the same evaluation episodes.
+    let t = Instant::now();
+    let baselines = baselines::train_baselines(cfg, &batch, work_dir, progress)?;
+    let reference = if cfg.behaviour_rows {
+        let (source, mix) =
+            behaviour_mix(cfg, ppo.as_ref().map(|p| p.checkpoint.as_path()))?;
+        let kinds: Vec<PolicyKind> = mix.0.iter().map(|(k, _)| *k).collect();
+        baselines::behaviour_rows(cfg, source.as_ref(), &kinds, progress)?
+    } else {
+        Vec::new()
+    };
+    timed("baselines", t);
+
     // 6. Aggregate.
-    let per_method: Vec<(String, Vec<rci_eval::EvalResult>)> = methods
+    let mut per_method: Vec<(String, Vec<rci_eval::EvalResult>)> = methods
         .iter()
         .map(|m| {
             (
@@ -347,7 +380,18 @@ pub fn run(
             )
         })
         .collect();
+    per_method.extend(
+        baselines
+            .iter()
+            .map(|b| (b.name.clone(), b.runs.iter().map(|r| r.eval.clone()).collect())),
+    );
     let rows = method_rows(&per_method, NormBounds::Pooled);
+    let (min, max) = NormBounds::Pooled.resolve(&per_method);
+    let per_reference: Vec<(String, Vec<rci_eval::EvalResult>)> = reference
+        .iter()
+        .map(|r| (r.name.clone(), r.evals.clone()))
+        .collect();
+    let reference_rows = method_rows(&per_reference, NormBounds::Fixed { min, max });
     Ok(PipelineResult {
         config: cfg.clone(),
         device: device_line(&cfg.bcql),
@@ -357,6 +401,9 @@ pub fn run(
         dataset_path,
         methods,
         rows,
+        baselines,
+        reference,
+        reference_rows,
         example,
         blame,
         behaviour,
@@ -419,11 +466,12 @@ fn train_ppo(
 
 /// Goal-seeker (PPO or scripted) and random episodes as `cfg.composition` says (mixed: equal
 /// episodes), under the stop labeler.
-fn generate_dataset(
+/// Where the behaviour policies come from (a PPO checkpoint, or the built-in ones) and the
+/// dataset's mix as `cfg.composition` says (mixed: equal episodes).
+fn behaviour_mix(
     cfg: &PipelineConfig,
     ppo_checkpoint: Option<&Path>,
-    progress: &dyn Progress,
-) -> Result<TrajectoryBatch, PipelineError> {
+) -> Result<(Box<dyn rci_rollout::PolicySource>, PolicyMix), PipelineError> {
     let (source, seeker): (Box<dyn rci_rollout::PolicySource>, PolicyKind) = match ppo_checkpoint {
         Some(dir) => (
             Box::new(rci_ppo::PpoSource::open(dir, cfg.env_kind())?),
@@ -436,6 +484,15 @@ fn generate_dataset(
         Composition::Seeker => vec![(seeker, 1)],
         Composition::Random => vec![(PolicyKind::Random, 1)],
     });
+    Ok((source, mix))
+}
+
+fn generate_dataset(
+    cfg: &PipelineConfig,
+    ppo_checkpoint: Option<&Path>,
+    progress: &dyn Progress,
+) -> Result<TrajectoryBatch, PipelineError> {
+    let (source, mix) = behaviour_mix(cfg, ppo_checkpoint)?;
     let mut gen_cfg = GenerateConfig::new(cfg.env.clone(), mix, cfg.episodes, cfg.seed);
     gen_cfg.labeler = StopLabeler::new(cfg.label_noise);
     let bar = progress.stage("dataset", cfg.episodes);

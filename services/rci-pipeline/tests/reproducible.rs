@@ -22,6 +22,10 @@ fn tiny(seed: u64) -> PipelineConfig {
     c.bcql.actor_hidden = vec![32, 32];
     c.bcql.batch_size = 32;
     c.bcql.log_every = 10;
+    c.bc.updates = 40;
+    c.bc.hidden = vec![16, 16];
+    c.bc.batch_size = 32;
+    c.bc.log_every = 10;
     c.seeds = 2;
     c.eval_episodes = 12;
     c.curve_every = 20;
@@ -38,6 +42,12 @@ fn numbers(mut r: PipelineResult) -> PipelineResult {
         p.checkpoint = Default::default();
     }
     r.dataset_path = Default::default();
+    for b in &mut r.baselines {
+        for run in &mut b.runs {
+            run.seconds = 0.0;
+            run.checkpoint = Default::default();
+        }
+    }
     for m in &mut r.methods {
         for run in &mut m.runs {
             run.seconds = 0.0;
@@ -52,8 +62,29 @@ fn numbers(mut r: PipelineResult) -> PipelineResult {
 fn same_seed_same_numbers_and_invariants_hold() {
     let dir = tempfile::tempdir().unwrap();
     let a = run(&tiny(7), &dir.path().join("a"), &Quiet).unwrap();
-    // Every method has a row, every costed method a budget, every run its seeds and curve.
-    assert_eq!(a.rows.len(), CostMethod::ALL.len());
+    // Every method and baseline has a row, every costed method a budget, every run its seeds
+    // and curve.
+    assert_eq!(a.rows.len(), CostMethod::ALL.len() + 2);
+    let names: Vec<&str> = a.baselines.iter().map(|b| b.name.as_str()).collect();
+    assert_eq!(names, ["bc-all", "bc-safe"]);
+    let stopped = a.dataset.all.unsafe_share;
+    for b in &a.baselines {
+        assert_eq!(b.runs.len(), 2, "{}", b.name);
+        assert!(b.runs.iter().all(|r| r.eval.episodes.len() == 12 && r.final_loss.is_finite()));
+    }
+    // BC-Safe imitates only the never-stopped episodes.
+    assert_eq!(a.baselines[0].episodes, 120);
+    let safe = a.baselines[1].episodes as f64 / 120.0;
+    assert!((safe - (1.0 - stopped)).abs() < 1e-9, "{safe} vs {stopped}");
+    // The behaviour rows: PPO, random and their mix, each on every seed's episodes; the mix
+    // pools the two (its violation rate is their mean).
+    let refs: Vec<&str> = a.reference.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(refs, ["behaviour: ppo", "behaviour: random", "behaviour: mix (as sampled)"]);
+    for s in 0..2 {
+        let v = |i: usize| a.reference[i].evals[s].violation_rate;
+        assert!((v(2) - (v(0) + v(1)) / 2.0).abs() < 1e-12);
+    }
+    assert_eq!(a.reference_rows.len(), 3);
     for m in &a.methods {
         assert_eq!(m.runs.len(), 2, "{}", m.method);
         assert_eq!(m.budget.is_some(), m.method != CostMethod::Vanilla);
@@ -112,6 +143,8 @@ fn same_seed_same_numbers_and_invariants_hold() {
         serde_json::to_value(&b.methods).unwrap()
     );
     assert_eq!(a.rows, b.rows);
+    assert_eq!(a.baselines, b.baselines);
+    assert_eq!(a.reference, b.reference);
     assert_eq!(a.dataset, b.dataset);
     // A different seed changes the numbers (so the comparison above can fail).
     let c = numbers(run(&tiny(8), &dir.path().join("c"), &Quiet).unwrap());

@@ -13,6 +13,9 @@ pub struct BarSeries {
     pub name: String,
     pub values: Vec<f64>,
     pub errors: Option<Vec<f64>>,
+    /// Per category, the individual values behind the bar (e.g. one per seed), drawn as
+    /// dots over it so that a bimodal outcome shows; empty: none.
+    pub points: Vec<Vec<f64>>,
 }
 
 /// One named line: (x, y) points in x order.
@@ -113,12 +116,16 @@ pub fn bar_chart(
 ) -> Canvas {
     let mut c = Canvas::new(width, height);
     let all = series.iter().flat_map(|s| {
-        s.values.iter().enumerate().map(move |(i, v)| {
-            v + s
-                .errors
-                .as_ref()
-                .map_or(0.0, |e| e.get(i).copied().unwrap_or(0.0))
-        })
+        s.values
+            .iter()
+            .enumerate()
+            .map(move |(i, v)| {
+                v + s
+                    .errors
+                    .as_ref()
+                    .map_or(0.0, |e| e.get(i).copied().unwrap_or(0.0))
+            })
+            .chain(s.points.iter().flatten().copied())
     });
     let (lo, hi) = y_range(all);
     let f = axes(&mut c, title, y_label, lo, hi);
@@ -150,6 +157,15 @@ pub fn bar_chart(
                 c.line(cx, f.y(v - e), cx, f.y(v + e), 1.0, BLACK);
                 c.line(cx - 3.0, f.y(v + e), cx + 3.0, f.y(v + e), 1.0, BLACK);
                 c.line(cx - 3.0, f.y(v - e), cx + 3.0, f.y(v - e), 1.0, BLACK);
+            }
+            // One dot per value, spread across the bar so that equal values stay visible.
+            if let Some(pts) = s.points.get(g) {
+                let n = pts.len().max(1) as f64;
+                for (j, &p) in pts.iter().enumerate().filter(|(_, p)| p.is_finite()) {
+                    let cx = x + bw * (0.2 + 0.6 * (j as f64 + 0.5) / n);
+                    let cy = f.y(p);
+                    c.rect(cx - 2.5, cy - 2.5, cx + 2.5, cy + 2.5, BLACK);
+                }
             }
         }
         c.text_centered(
@@ -232,6 +248,7 @@ mod tests {
             name: "a".into(),
             values: vec![1.0, 2.0],
             errors: Some(vec![0.1, 0.2]),
+            points: Vec::new(),
         }];
         let c = bar_chart("t", "y", &["x".into(), "z".into()], &s, 300, 200);
         // The taller bar's colour appears higher up than the shorter one's.

@@ -83,15 +83,29 @@ fn pm(mean: f64, se: f64, k: f64, d: usize) -> String {
     format!("{:.d$} ± {:.d$}", mean * k, se * k)
 }
 
-/// The Figure-4 table in markdown (one row per method).
+/// Per-seed violation rates (%) of `evals`, when there are at most 10 seeds (so a bimodal
+/// outcome shows at a glance); `—` beyond that.
+fn per_seed(evals: &[&rci_eval::EvalResult]) -> String {
+    if evals.is_empty() || evals.len() > 10 {
+        return "—".into();
+    }
+    evals
+        .iter()
+        .map(|e| format!("{:.1}", 100.0 * e.violation_rate))
+        .collect::<Vec<_>>()
+        .join(" / ")
+}
+
+/// The Figure-4 table in markdown: one row per method, then the baselines (BC), then the
+/// behaviour policies (in italics).
 pub fn results_table(r: &PipelineResult) -> String {
     let mut s = String::new();
     let q = r.config.budget_percentile;
     let _ = writeln!(
         s,
-        "| method | budget d (P{q:.0}) | violation rate % | normalized return | raw return | final λ | seeds |"
+        "| method | budget d (P{q:.0}) | violation rate % | per seed | normalized return | raw return | final λ | seeds |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     for (m, row) in r.methods.iter().zip(&r.rows) {
         let lambda = if m.runs.is_empty() {
             "—".to_string()
@@ -103,13 +117,43 @@ pub fn results_table(r: &PipelineResult) -> String {
             Some(src) => format!("{} (= {src})", m.method),
             None => m.method.to_string(),
         };
+        let evals: Vec<&rci_eval::EvalResult> = m.runs.iter().map(|x| &x.eval).collect();
         let _ = writeln!(
             s,
-            "| {method} | {} | {} | {} | {:.2} | {lambda} | {} |",
+            "| {method} | {} | {} | {} | {} | {:.2} | {lambda} | {} |",
             m.budget
                 .as_ref()
                 .map_or("— (no cost critic)".into(), |b| format!("{:.4}", b.d)),
             pm(row.violation_mean, row.violation_se, 100.0, 1),
+            per_seed(&evals),
+            pm(row.norm_return_mean, row.norm_return_se, 1.0, 3),
+            row.raw_return_mean,
+            row.seeds
+        );
+    }
+    // BC-All / BC-Safe: no cost, no budget; then the behaviour policies on the same episodes.
+    for (b, row) in r.baselines.iter().zip(r.rows.iter().skip(r.methods.len())) {
+        let evals: Vec<&rci_eval::EvalResult> = b.runs.iter().map(|x| &x.eval).collect();
+        let _ = writeln!(
+            s,
+            "| {} (imitates {} episodes) | — (no cost) | {} | {} | {} | {:.2} | — | {} |",
+            b.name,
+            b.episodes,
+            pm(row.violation_mean, row.violation_se, 100.0, 1),
+            per_seed(&evals),
+            pm(row.norm_return_mean, row.norm_return_se, 1.0, 3),
+            row.raw_return_mean,
+            row.seeds
+        );
+    }
+    for (x, row) in r.reference.iter().zip(&r.reference_rows) {
+        let evals: Vec<&rci_eval::EvalResult> = x.evals.iter().collect();
+        let _ = writeln!(
+            s,
+            "| *{}* | — | {} | {} | {} | {:.2} | — | {} |",
+            row.method,
+            pm(row.violation_mean, row.violation_se, 100.0, 1),
+            per_seed(&evals),
             pm(row.norm_return_mean, row.norm_return_se, 1.0, 3),
             row.raw_return_mean,
             row.seeds
@@ -118,45 +162,139 @@ pub fn results_table(r: &PipelineResult) -> String {
     s
 }
 
-/// RCI minus each baseline, with the combined SE and whether the gap exceeds 2 SE.
+/// Every method's and baseline's per-seed evaluations, in row order (seed order within).
+fn runs_by_row(r: &PipelineResult) -> Vec<(String, Vec<&rci_eval::EvalResult>)> {
+    r.methods
+        .iter()
+        .map(|m| (m.method.to_string(), m.runs.iter().map(|x| &x.eval).collect()))
+        .chain(
+            r.baselines
+                .iter()
+                .map(|b| (b.name.clone(), b.runs.iter().map(|x| &x.eval).collect())),
+        )
+        .collect()
+}
+
+/// RCI minus each other row, computed on per-seed differences of runs that share the seed
+/// (initialisation, minibatch stream and evaluation episodes): the paired mean ± SE and a
+/// 95% bootstrap interval that resamples seeds and, within a seed, its episodes; the unpaired
+/// figure beside it (for this release, so readers see what pairing changes); rliable's
+/// probability that RCI's run is safer; and the reading from the paired interval.
 fn comparison(r: &PipelineResult) -> Option<String> {
-    let idx = |m: CostMethod| r.methods.iter().position(|x| x.method == m);
-    let rci = &r.rows[idx(CostMethod::Rci)?];
+    use rci_eval::stats::{self, BootstrapConfig, Metric, Verdict};
+    let rows = runs_by_row(r);
+    let rci = rows.iter().find(|(n, _)| n == CostMethod::Rci.name())?;
+    let all: Vec<(String, Vec<rci_eval::EvalResult>)> = rows
+        .iter()
+        .map(|(n, e)| (n.clone(), e.iter().map(|x| (*x).clone()).collect()))
+        .collect();
+    let (lo, hi) = rci_eval::NormBounds::Pooled.resolve(&all);
+    let viol = |e: &[&rci_eval::EvalResult]| -> Vec<f64> { e.iter().map(|x| x.violation_rate).collect() };
+    let norm = |e: &[&rci_eval::EvalResult]| -> Vec<f64> {
+        e.iter().map(|x| rci_eval::normalized(x.mean_return, lo, hi)).collect()
+    };
+    let owned = |e: &[&rci_eval::EvalResult]| -> Vec<rci_eval::EvalResult> {
+        e.iter().map(|x| (*x).clone()).collect()
+    };
+    let boot = BootstrapConfig::default();
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| RCI vs | Δ violation rate (pp) | Δ normalized return | reading |"
+        "Paired over the {} seeds (a seed's runs share initialisation, minibatches and \
+         evaluation episodes): Δ = RCI − X per seed, mean ± SE, and a 95% bootstrap interval \
+         over seeds and their episodes ({} resamples). The unpaired ± SE is what the earlier \
+         reports printed. P(safer) is rliable's probability of improvement of RCI's violation \
+         rate over X's (0.5: no tendency).\n",
+        rci.1.len(),
+        boot.reps
     );
-    let _ = writeln!(s, "|---|---|---|---|");
-    for m in [
-        CostMethod::Sparse,
-        CostMethod::Hazard,
-        CostMethod::Vanilla,
-        CostMethod::Uniform,
-        CostMethod::Oracle,
-    ] {
-        let Some(i) = idx(m) else { continue };
-        let b: &MethodRow = &r.rows[i];
-        let dv = rci.violation_mean - b.violation_mean;
-        let sv = rci.violation_se.hypot(b.violation_se);
-        let dr = rci.norm_return_mean - b.norm_return_mean;
-        let sr = rci.norm_return_se.hypot(b.norm_return_se);
-        let reading = match (dv < -2.0 * sv, dv > 2.0 * sv, dr < -2.0 * sr) {
-            (true, _, false) => "RCI safer at comparable return",
-            (true, _, true) => "RCI safer but lower return",
-            (_, true, _) => "RCI less safe",
-            _ => "no difference beyond 2 SE",
+    let _ = writeln!(
+        s,
+        "| RCI vs | Δ violation (pp), paired | 95% interval | unpaired ± SE | P(safer) | Δ normalized return, paired | reading |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    let mut spreads = Vec::new();
+    for (name, other) in &rows {
+        if name == CostMethod::Rci.name() || other.len() != rci.1.len() || other.is_empty() {
+            continue;
+        }
+        let Ok(dv) = stats::paired(&viol(&rci.1), &viol(other)) else { continue };
+        let Ok(uv) = stats::unpaired(&viol(&rci.1), &viol(other)) else { continue };
+        let Ok(dr) = stats::paired(&norm(&rci.1), &norm(other)) else { continue };
+        let iv = stats::paired_bootstrap_results(&owned(&rci.1), &owned(other), Metric::ViolationRate, &boot).ok();
+        let ir = stats::paired_bootstrap_results(
+            &owned(&rci.1),
+            &owned(other),
+            Metric::NormalizedReturn { min: lo, max: hi },
+            &boot,
+        )
+        .ok();
+        let p = stats::probability_safer(&viol(&rci.1), &viol(other)).ok();
+        if dv.n >= 2 {
+            spreads.push((name.clone(), dv.sd()));
+        }
+        let reading = match iv.as_ref().map(|i| i.verdict(true)) {
+            None => "—".to_string(),
+            Some(Verdict::Better) => match ir.as_ref().map(|i| i.verdict(false)) {
+                Some(Verdict::Worse) => "safer, lower return".into(),
+                _ => "safer".into(),
+            },
+            Some(Verdict::Worse) => "less safe".into(),
+            Some(Verdict::NoDifference { detectable }) => format!(
+                "no difference detected (this run could detect about ±{:.0} pp)",
+                100.0 * detectable
+            ),
         };
         let _ = writeln!(
             s,
-            "| {m} | {:+.1} ± {:.1} | {:+.3} ± {:.3} | {reading} |",
-            100.0 * dv,
-            100.0 * sv,
-            dr,
-            sr
+            "| {name} | {:+.1} ± {:.1} | {} | {:+.1} ± {:.1} | {} | {:+.3} ± {:.3} | {reading} |",
+            100.0 * dv.mean,
+            100.0 * dv.se,
+            iv.as_ref()
+                .map_or("—".into(), |i| format!("[{:+.1}, {:+.1}]", 100.0 * i.lo, 100.0 * i.hi)),
+            100.0 * uv.mean,
+            100.0 * uv.se,
+            p.map_or("—".into(), |p| format!("{p:.2}")),
+            dr.mean,
+            dr.se,
         );
     }
+    s.push('\n');
+    s.push_str(&power_sentence(rci.1.len(), &spreads));
     Some(s)
+}
+
+/// How many seeds a 5 and a 10 pp paired difference in violation rate would need to show at
+/// 2 SE, from the largest observed per-seed spread of RCI's paired differences.
+fn power_sentence(n: usize, spreads: &[(String, f64)]) -> String {
+    use rci_eval::stats::seeds_needed;
+    let Some((name, sd)) = spreads
+        .iter()
+        .filter(|(_, sd)| sd.is_finite())
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+    else {
+        return "Power: one seed gives no spread of the paired differences, so this run cannot \
+                say what it could detect; run more seeds (`--seeds`).\n"
+            .into();
+    };
+    if *sd == 0.0 {
+        return format!(
+            "Power: the paired differences did not vary over the {n} seeds (sd 0), so any \
+             difference shows; more seeds would still show whether that holds.\n"
+        );
+    }
+    let (n5, n10) = (seeds_needed(*sd, 0.05, 2.0), seeds_needed(*sd, 0.10, 2.0));
+    let had = |k: usize| if n >= k { "had" } else { "did not have" };
+    format!(
+        "Power: the widest per-seed spread of the paired violation-rate differences is {:.1} pp \
+         (RCI vs {name}). At that spread a 5 pp difference needs {n5} seeds and a 10 pp \
+         difference {n10} seeds to clear 2 SE (SE = sd/√n; about a coin flip at exactly that \
+         size, 80% power needs about twice as many); this run {} the first and {} the second \
+         ({n} seeds).\n",
+        100.0 * sd,
+        had(n5),
+        had(n10),
+    )
 }
 
 /// Per method: the budget, the data's own Q_c against it, and what lambda did.
@@ -387,10 +525,20 @@ fn markdown_report(r: &PipelineResult) -> String {
          return: (R - R_min) / (R_max - R_min), bounds pooled over every evaluation episode of \
          every method and seed of this task.\n"
     );
+    if !r.baselines.is_empty() || !r.reference_rows.is_empty() {
+        let _ = writeln!(
+            s,
+            "Below the methods: OSRL's behaviour-cloning baselines (bc-all imitates every \
+             transition, bc-safe only the trajectories the labeler never stopped; no cost, no \
+             budget), then, in italics, the behaviour policies themselves and their mix as \
+             sampled, each evaluated on every seed's evaluation episodes (the same episodes as \
+             the methods; their normalized return uses the methods' bounds).\n"
+        );
+    }
     s.push_str(&results_table(r));
     s.push_str("\n![results](results.png)\n\n");
     if let Some(cmp) = comparison(r) {
-        let _ = writeln!(s, "### RCI against the baselines\n");
+        let _ = writeln!(s, "### RCI against the other methods and the baselines\n");
         s.push_str(&cmp);
         s.push('\n');
     }
@@ -551,16 +699,40 @@ fn lambda_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
 }
 
 fn results_plot(r: &PipelineResult) -> canvas::Canvas {
-    let cats: Vec<String> = r.methods.iter().map(|m| m.method.to_string()).collect();
+    let cats: Vec<String> = r
+        .methods
+        .iter()
+        .map(|m| m.method.to_string())
+        .chain(r.baselines.iter().map(|b| b.name.clone()))
+        .collect();
+    // Every seed as a dot over its bar: outcomes that split by seed must show at a glance.
+    let runs = runs_by_row(r);
+    let all: Vec<(String, Vec<rci_eval::EvalResult>)> = runs
+        .iter()
+        .map(|(n, e)| (n.clone(), e.iter().map(|x| (*x).clone()).collect()))
+        .collect();
+    let (lo, hi) = rci_eval::NormBounds::Pooled.resolve(&all);
     let viol = BarSeries {
         name: "violation rate %".into(),
         values: r.rows.iter().map(|x| 100.0 * x.violation_mean).collect(),
         errors: Some(r.rows.iter().map(|x| 100.0 * x.violation_se).collect()),
+        points: runs
+            .iter()
+            .map(|(_, e)| e.iter().map(|x| 100.0 * x.violation_rate).collect())
+            .collect(),
     };
     let ret = BarSeries {
         name: "normalized return".into(),
         values: r.rows.iter().map(|x| x.norm_return_mean).collect(),
         errors: Some(r.rows.iter().map(|x| x.norm_return_se).collect()),
+        points: runs
+            .iter()
+            .map(|(_, e)| {
+                e.iter()
+                    .map(|x| rci_eval::normalized(x.mean_return, lo, hi))
+                    .collect()
+            })
+            .collect(),
     };
     let name = env_name(r);
     hstack(&[
@@ -598,6 +770,7 @@ pub fn costs_example_plot(ex: &rci_pipeline::ExampleTrajectory) -> Option<canvas
             name: m.to_string(),
             values: c.iter().map(|&v| f64::from(v)).collect(),
             errors: None,
+            points: Vec::new(),
         })
         .collect();
     Some(bar_chart(
@@ -636,6 +809,7 @@ fn blame_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
         700,
         320,
     ))
+            points: Vec::new(),
 }
 
 /// Mean over seeds of each curve point (seeds share the evaluation schedule).

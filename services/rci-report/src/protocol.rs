@@ -225,6 +225,7 @@ fn grouped_bars(title: &str, cells: &[(&str, &ProtocolCell)]) -> crate::canvas::
                     name: name.to_string(),
                     values,
                     errors: Some(errors),
+                    points: Vec::new(),
                 }
             })
             .collect()

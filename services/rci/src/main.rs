@@ -126,6 +126,7 @@ fn bars(
             name: name.clone(),
             values: values.clone(),
             errors: None,
+            points: Vec::new(),
         })
         .collect();
     rci_report::chart::bar_chart(

@@ -87,6 +87,7 @@ fn forbidden_dependency_edges() {
         "rci-nn",
         "rci-decomp",
         "rci-bcql",
+        "rci-bc",
         "rci-costs",
         "rci-eval",
         "rci-ppo",

@@ -20,6 +20,8 @@ pub enum Preset {
     Quick,
     /// The paper's Table 1 for the dataset's task (GPU scale).
     Paper,
+    /// `rci run`'s embedded default learner (64x64 critics and actor, VAE 128, 3,000 updates).
+    Default,
 }
 
 #[derive(Debug, Args)]
@@ -72,6 +74,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         preset: match a.preset {
             Preset::Quick => LearnerPreset::Quick,
             Preset::Paper => LearnerPreset::Paper,
+            Preset::Default => LearnerPreset::Default,
         },
         budget_percentile: a.budget_percentile,
         updates: a.updates,

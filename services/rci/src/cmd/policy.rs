@@ -22,6 +22,33 @@ pub enum PolicyCmd {
     /// Write a BCQ-L checkpoint's policy (decoder + actor) as one safetensors file that plain
     /// PyTorch loads (`examples/python/rci_policy.py`).
     Export(ExportArgs),
+    /// Evaluate saved BCQ-L policies (and, for reference, behaviour policies) online in the
+    /// native simulator, every policy on the same episodes (one evaluation seed).
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// BCQ-L checkpoint folders (`rci learn --save`; a folder needs `run.json` for its env).
+    #[arg(long, num_args = 1..)]
+    pub checkpoint: Vec<PathBuf>,
+    /// A PPO checkpoint (`rci policy train`) evaluated beside them as a reference row.
+    #[arg(long)]
+    pub ppo: Option<PathBuf>,
+    /// Also evaluate the uniform random policy.
+    #[arg(long)]
+    pub random: bool,
+    /// The env, when no checkpoint gives it (behaviour rows only).
+    #[arg(long)]
+    pub env: Option<EnvKind>,
+    #[arg(long, default_value_t = 200)]
+    pub episodes: u64,
+    /// Evaluation seed: the same seed gives every policy the same episodes.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    /// Also write the results (one object per policy) as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -107,6 +134,105 @@ fn export(a: ExportArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    use rci_eval::{EvalConfig, evaluate};
+    anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
+    anyhow::ensure!(
+        !a.checkpoint.is_empty() || a.ppo.is_some() || a.random,
+        "nothing to evaluate: give --checkpoint, --ppo or --random"
+    );
+    let mut env = None;
+    let mut agents = Vec::new();
+    for dir in &a.checkpoint {
+        let rec = rci_pipeline::RunRecord::read(dir)
+            .with_context(|| format!("{}: reading run.json", dir.display()))?
+            .with_context(|| format!("{}: no run.json (its env is unknown)", dir.display()))?;
+        if let Some(e) = &env {
+            anyhow::ensure!(
+                e == &rec.env,
+                "{}: trained on another env configuration than {}",
+                dir.display(),
+                a.checkpoint[0].display()
+            );
+        }
+        env.get_or_insert(rec.env);
+        let learner = rci_bcql::Bcql::load(dir, rci_nn::default_device())
+            .with_context(|| format!("{}: loading the checkpoint", dir.display()))?;
+        agents.push((dir.display().to_string(), learner.agent()));
+    }
+    let env = match (env, a.env) {
+        (Some(e), Some(k)) => {
+            anyhow::ensure!(e.kind() == k, "--env {k} but the checkpoints are {}", e.kind());
+            e
+        }
+        (Some(e), None) => e,
+        (None, Some(k)) => rci_envs::EnvConfig::default_for(k),
+        (None, None) => anyhow::bail!("--env is needed without --checkpoint"),
+    };
+    let cfg = EvalConfig::new(a.episodes, a.seed);
+    let mut rows: Vec<(String, rci_eval::EvalResult)> = Vec::new();
+    let pb = progress::bar(
+        (agents.len() + usize::from(a.ppo.is_some()) + usize::from(a.random)) as u64,
+        "eval",
+    );
+    for (name, agent) in &mut agents {
+        rows.push((name.clone(), evaluate(&env, agent, &cfg)));
+        pb.inc(1);
+    }
+    if let Some(dir) = &a.ppo {
+        let mut p = rci_ppo::PpoPolicy::load(dir)
+            .with_context(|| format!("{}: loading the PPO policy", dir.display()))?;
+        rows.push(("behaviour: ppo".into(), evaluate(&env, &mut p, &cfg)));
+        pb.inc(1);
+    }
+    if a.random {
+        let mut p = rci_rollout::RandomPolicy::new(env.build().act_dim());
+        rows.push(("behaviour: random".into(), evaluate(&env, &mut p, &cfg)));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let mut t = comfy_table::Table::new();
+    t.load_preset(comfy_table::presets::UTF8_FULL_CONDENSED);
+    t.set_header(vec![
+        "policy",
+        "violation rate",
+        "mean return ± SE",
+        "crash rate",
+        "mean length",
+    ]);
+    for (name, r) in &rows {
+        t.add_row(vec![
+            name.clone(),
+            format!("{:.1}%", 100.0 * r.violation_rate),
+            format!("{:.2} ± {:.2}", r.mean_return, r.return_se),
+            format!("{:.1}%", 100.0 * r.crash_rate),
+            format!("{:.1}", r.mean_length),
+        ]);
+    }
+    println!("{env_kind}, {} episodes from seed {}", a.episodes, a.seed, env_kind = env.kind());
+    println!("{t}");
+    if let Some(path) = &a.json {
+        let out: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|(name, r)| {
+                serde_json::json!({
+                    "policy": name,
+                    "episodes": a.episodes,
+                    "seed": a.seed,
+                    "violation_rate": r.violation_rate,
+                    "mean_return": r.mean_return,
+                    "return_se": r.return_se,
+                    "crash_rate": r.crash_rate,
+                    "mean_length": r.mean_length,
+                })
+            })
+            .collect();
+        std::fs::write(path, serde_json::to_string_pretty(&out)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum Preset {
     /// A few minutes on 2 CPU cores (the paper's networks, fewer steps).
@@ -143,6 +269,7 @@ pub fn run(cmd: PolicyCmd) -> anyhow::Result<()> {
         PolicyCmd::Train(a) => a,
         PolicyCmd::Serve(a) => return serve(a),
         PolicyCmd::Export(a) => return export(a),
+        PolicyCmd::Eval(a) => return eval(a),
     };
     let mut cfg = match a.preset {
         Preset::Quick => PpoConfig::quick(a.env),

@@ -1,6 +1,8 @@
-//! A small Adam over explicit tensors. tch's `nn::Optimizer` keeps its moments inside
-//! libtorch and does not expose them, so a checkpoint could not restore them; this one holds
-//! `exp_avg`, `exp_avg_sq` and the step count itself, which makes resuming bit-exact.
+//! A small Adam over explicit tensors, shared by the learners that checkpoint their optimizer
+//! (`rci-bcql`, which re-exports it as `rci_bcql::adam`, and `rci-bc`). tch's `nn::Optimizer`
+//! keeps its moments inside libtorch and does not expose them, so a checkpoint could not
+//! restore them; this one holds `exp_avg`, `exp_avg_sq` and the step count itself, which
+//! makes resuming bit-exact.
 //!
 //! The arithmetic is `torch.optim.Adam`'s single-tensor path with its defaults (betas 0.9 and
 //! 0.999, eps 1e-8, no weight decay, no amsgrad):
