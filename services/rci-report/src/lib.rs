@@ -805,11 +805,11 @@ fn blame_plot(r: &PipelineResult) -> Option<canvas::Canvas> {
             name: "rci".into(),
             values: b.before_stop.clone(),
             errors: None,
+            points: Vec::new(),
         }],
         700,
         320,
     ))
-            points: Vec::new(),
 }
 
 /// Mean over seeds of each curve point (seeds share the evaluation schedule).
