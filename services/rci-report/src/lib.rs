@@ -25,7 +25,6 @@ use std::path::{Path, PathBuf};
 
 use chart::{BarSeries, LineSeries, bar_chart, hstack, line_chart};
 use rci_costs::CostMethod;
-use rci_eval::MethodRow;
 use rci_pipeline::{MethodResult, PipelineResult};
 
 /// The files written.
