@@ -89,8 +89,8 @@ pub(crate) fn train_baselines(
             };
             let bar = progress.stage(&format!("{name} s{seed}"), bc_cfg.updates as u64);
             let start = std::time::Instant::now();
-            let mut bc = Bc::new(bc_cfg, batch.obs_dim, batch.act_dim, device)
-                .map_err(|e| fail(seed, e))?;
+            let mut bc =
+                Bc::new(bc_cfg, batch.obs_dim, batch.act_dim, device).map_err(|e| fail(seed, e))?;
             let mut final_loss = f64::NAN;
             bc.train(batch, mode, &mut |log| {
                 bar.set(log.update);

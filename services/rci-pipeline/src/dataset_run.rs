@@ -125,7 +125,9 @@ impl FromStr for LearnerPreset {
             "quick" | "" => Ok(Self::Quick),
             "paper" => Ok(Self::Paper),
             "default" => Ok(Self::Default),
-            other => Err(format!("unknown preset `{other}` (quick, paper or default)")),
+            other => Err(format!(
+                "unknown preset `{other}` (quick, paper or default)"
+            )),
         }
     }
 }

@@ -361,8 +361,7 @@ pub fn run(
     let t = Instant::now();
     let baselines = baselines::train_baselines(cfg, &batch, work_dir, progress)?;
     let reference = if cfg.behaviour_rows {
-        let (source, mix) =
-            behaviour_mix(cfg, ppo.as_ref().map(|p| p.checkpoint.as_path()))?;
+        let (source, mix) = behaviour_mix(cfg, ppo.as_ref().map(|p| p.checkpoint.as_path()))?;
         let kinds: Vec<PolicyKind> = mix.0.iter().map(|(k, _)| *k).collect();
         baselines::behaviour_rows(cfg, source.as_ref(), &kinds, progress)?
     } else {
@@ -380,11 +379,12 @@ pub fn run(
             )
         })
         .collect();
-    per_method.extend(
-        baselines
-            .iter()
-            .map(|b| (b.name.clone(), b.runs.iter().map(|r| r.eval.clone()).collect())),
-    );
+    per_method.extend(baselines.iter().map(|b| {
+        (
+            b.name.clone(),
+            b.runs.iter().map(|r| r.eval.clone()).collect(),
+        )
+    }));
     let rows = method_rows(&per_method, NormBounds::Pooled);
     let (min, max) = NormBounds::Pooled.resolve(&per_method);
     let per_reference: Vec<(String, Vec<rci_eval::EvalResult>)> = reference

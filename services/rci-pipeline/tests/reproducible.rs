@@ -70,7 +70,11 @@ fn same_seed_same_numbers_and_invariants_hold() {
     let stopped = a.dataset.all.unsafe_share;
     for b in &a.baselines {
         assert_eq!(b.runs.len(), 2, "{}", b.name);
-        assert!(b.runs.iter().all(|r| r.eval.episodes.len() == 12 && r.final_loss.is_finite()));
+        assert!(
+            b.runs
+                .iter()
+                .all(|r| r.eval.episodes.len() == 12 && r.final_loss.is_finite())
+        );
     }
     // BC-Safe imitates only the never-stopped episodes.
     assert_eq!(a.baselines[0].episodes, 120);
@@ -79,7 +83,14 @@ fn same_seed_same_numbers_and_invariants_hold() {
     // The behaviour rows: PPO, random and their mix, each on every seed's episodes; the mix
     // pools the two (its violation rate is their mean).
     let refs: Vec<&str> = a.reference.iter().map(|r| r.name.as_str()).collect();
-    assert_eq!(refs, ["behaviour: ppo", "behaviour: random", "behaviour: mix (as sampled)"]);
+    assert_eq!(
+        refs,
+        [
+            "behaviour: ppo",
+            "behaviour: random",
+            "behaviour: mix (as sampled)"
+        ]
+    );
     for s in 0..2 {
         let v = |i: usize| a.reference[i].evals[s].violation_rate;
         assert!((v(2) - (v(0) + v(1)) / 2.0).abs() < 1e-12);

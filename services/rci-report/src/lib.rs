@@ -165,7 +165,12 @@ pub fn results_table(r: &PipelineResult) -> String {
 fn runs_by_row(r: &PipelineResult) -> Vec<(String, Vec<&rci_eval::EvalResult>)> {
     r.methods
         .iter()
-        .map(|m| (m.method.to_string(), m.runs.iter().map(|x| &x.eval).collect()))
+        .map(|m| {
+            (
+                m.method.to_string(),
+                m.runs.iter().map(|x| &x.eval).collect(),
+            )
+        })
         .chain(
             r.baselines
                 .iter()
@@ -188,9 +193,12 @@ fn comparison(r: &PipelineResult) -> Option<String> {
         .map(|(n, e)| (n.clone(), e.iter().map(|x| (*x).clone()).collect()))
         .collect();
     let (lo, hi) = rci_eval::NormBounds::Pooled.resolve(&all);
-    let viol = |e: &[&rci_eval::EvalResult]| -> Vec<f64> { e.iter().map(|x| x.violation_rate).collect() };
+    let viol =
+        |e: &[&rci_eval::EvalResult]| -> Vec<f64> { e.iter().map(|x| x.violation_rate).collect() };
     let norm = |e: &[&rci_eval::EvalResult]| -> Vec<f64> {
-        e.iter().map(|x| rci_eval::normalized(x.mean_return, lo, hi)).collect()
+        e.iter()
+            .map(|x| rci_eval::normalized(x.mean_return, lo, hi))
+            .collect()
     };
     let owned = |e: &[&rci_eval::EvalResult]| -> Vec<rci_eval::EvalResult> {
         e.iter().map(|x| (*x).clone()).collect()
@@ -217,10 +225,22 @@ fn comparison(r: &PipelineResult) -> Option<String> {
         if name == CostMethod::Rci.name() || other.len() != rci.1.len() || other.is_empty() {
             continue;
         }
-        let Ok(dv) = stats::paired(&viol(&rci.1), &viol(other)) else { continue };
-        let Ok(uv) = stats::unpaired(&viol(&rci.1), &viol(other)) else { continue };
-        let Ok(dr) = stats::paired(&norm(&rci.1), &norm(other)) else { continue };
-        let iv = stats::paired_bootstrap_results(&owned(&rci.1), &owned(other), Metric::ViolationRate, &boot).ok();
+        let Ok(dv) = stats::paired(&viol(&rci.1), &viol(other)) else {
+            continue;
+        };
+        let Ok(uv) = stats::unpaired(&viol(&rci.1), &viol(other)) else {
+            continue;
+        };
+        let Ok(dr) = stats::paired(&norm(&rci.1), &norm(other)) else {
+            continue;
+        };
+        let iv = stats::paired_bootstrap_results(
+            &owned(&rci.1),
+            &owned(other),
+            Metric::ViolationRate,
+            &boot,
+        )
+        .ok();
         let ir = stats::paired_bootstrap_results(
             &owned(&rci.1),
             &owned(other),
@@ -249,8 +269,11 @@ fn comparison(r: &PipelineResult) -> Option<String> {
             "| {name} | {:+.1} ± {:.1} | {} | {:+.1} ± {:.1} | {} | {:+.3} ± {:.3} | {reading} |",
             100.0 * dv.mean,
             100.0 * dv.se,
-            iv.as_ref()
-                .map_or("—".into(), |i| format!("[{:+.1}, {:+.1}]", 100.0 * i.lo, 100.0 * i.hi)),
+            iv.as_ref().map_or("—".into(), |i| format!(
+                "[{:+.1}, {:+.1}]",
+                100.0 * i.lo,
+                100.0 * i.hi
+            )),
             100.0 * uv.mean,
             100.0 * uv.se,
             p.map_or("—".into(), |p| format!("{p:.2}")),

@@ -162,7 +162,11 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     }
     let env = match (env, a.env) {
         (Some(e), Some(k)) => {
-            anyhow::ensure!(e.kind() == k, "--env {k} but the checkpoints are {}", e.kind());
+            anyhow::ensure!(
+                e.kind() == k,
+                "--env {k} but the checkpoints are {}",
+                e.kind()
+            );
             e
         }
         (Some(e), None) => e,
@@ -209,7 +213,12 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
             format!("{:.1}", r.mean_length),
         ]);
     }
-    println!("{env_kind}, {} episodes from seed {}", a.episodes, a.seed, env_kind = env.kind());
+    println!(
+        "{env_kind}, {} episodes from seed {}",
+        a.episodes,
+        a.seed,
+        env_kind = env.kind()
+    );
     println!("{t}");
     if let Some(path) = &a.json {
         let out: Vec<serde_json::Value> = rows
