@@ -43,7 +43,7 @@
 //! # Randomness and checkpoints
 //! All randomness (initialisation, minibatch indices, VAE and decoder latents, the agent's
 //! latents) comes from ChaCha8 streams of `cfg.seed`, drawn on the host, so the exact RNG
-//! position is part of a checkpoint. Optimizers are this crate's own [`adam::Adam`] (tch's
+//! position is part of a checkpoint. Optimizers are the workspace's own [`rci_nn::adam::Adam`] (tch's
 //! `nn::Optimizer` does not expose its moments), so checkpoints restore Adam's moments and
 //! step counts and resuming is bit-exact on CPU with fixed threads.
 //!

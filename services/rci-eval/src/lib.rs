@@ -1,6 +1,6 @@
 //! Online evaluation of policies in the native simulators (docs/ALGORITHMS.md §7).
 //!
-//! * [`evaluate`] rolls a [`Policy`] out in the simulator for a fixed number of episodes and
+//! * [`evaluate`] rolls a [`Policy`](rci_rollout::Policy) out in the simulator for a fixed number of episodes and
 //!   records, per episode, the undiscounted return over the *whole* episode (evaluation
 //!   episodes are not stopped at the first unsafe step), the ground-truth safety events (the
 //!   same criterion the labeler reads) and the episode length.
