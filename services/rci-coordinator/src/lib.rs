@@ -178,6 +178,9 @@ pub struct TrainStored {
     pub updates: u64,
     pub eval_episodes: u64,
     pub seed: u64,
+    /// `""`/`bcql` or a BC baseline (`bc-all`, `bc-safe`); absent in older jobs: BCQ-L.
+    #[serde(default)]
+    pub learner: String,
 }
 
 impl TrainStored {
@@ -189,6 +192,7 @@ impl TrainStored {
             updates: t.updates,
             eval_episodes: t.eval_episodes,
             seed: t.seed,
+            learner: t.learner.clone(),
         }
     }
 
@@ -199,6 +203,7 @@ impl TrainStored {
             updates: self.updates,
             eval_episodes: self.eval_episodes,
             seed: self.seed,
+            learner: self.learner.clone(),
         }
     }
 }

@@ -14,7 +14,8 @@
 
 use std::path::{Path, PathBuf};
 
-use rci_bcql::{Bcql, BcqlAgent};
+use rci_bc::{Bc, BcAgent, BcMode};
+use rci_bcql::Bcql;
 use rci_envs::EnvConfig;
 use rci_eval::{EvalConfig, evaluate};
 use rci_pipeline::{
@@ -22,6 +23,7 @@ use rci_pipeline::{
     RunRecord, StoredDataset, train_checkpointed, train_stack_checkpointed,
 };
 use rci_proto::{FieldError, v1};
+use rci_rollout::Policy;
 
 use crate::LearnerConfig;
 
@@ -67,6 +69,10 @@ fn run_id_for(dataset_hash: u64, spec: &v1::TrainSpec) -> String {
     ] {
         h.update(&v.to_le_bytes());
     }
+    // only a BC baseline hashes its learner, so BCQ-L's run ids stay what they were
+    if !rci_service::spec::is_bcql(&spec.learner) {
+        h.update(spec.learner.as_bytes());
+    }
     format!("run-{:016x}", h.digest())
 }
 
@@ -105,8 +111,8 @@ fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> 
     Ok(p)
 }
 
-fn eval(env: &EnvConfig, mut agent: BcqlAgent, episodes: u64, seed: u64) -> v1::EvalResult {
-    let r = evaluate(env, &mut agent, &EvalConfig::new(episodes, seed));
+fn eval(env: &EnvConfig, agent: &mut dyn Policy, episodes: u64, seed: u64) -> v1::EvalResult {
+    let r = evaluate(env, agent, &EvalConfig::new(episodes, seed));
     tracing::info!(
         episodes,
         violation_rate = r.violation_rate,
@@ -208,6 +214,9 @@ pub(crate) fn train(
         return Ok(done);
     }
     let _claim = Claim::take(&p.run_id)?;
+    if let Some(mode) = bc_mode(&spec.learner) {
+        return train_bc(&path, &ds, &p, mode, stop);
+    }
     tracing::info!(run_id = %p.run_id, env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian");
     let partial = p.dir.join(PARTIAL_DIR);
     std::fs::create_dir_all(&p.dir).map_err(internal)?;
@@ -342,9 +351,16 @@ fn finish(
         seed: p.spec.seed,
         lambda: Some(learner.lambda()),
         eval: None,
+        baseline: None,
     };
-    let eval = (p.spec.eval_episodes > 0)
-        .then(|| eval(&env, learner.agent(), p.spec.eval_episodes, p.spec.seed));
+    let eval = (p.spec.eval_episodes > 0).then(|| {
+        eval(
+            &env,
+            &mut learner.agent(),
+            p.spec.eval_episodes,
+            p.spec.seed,
+        )
+    });
     let info = RunRecord {
         eval: eval.as_ref().map(|e| EvalRecord {
             episodes: e.episodes,
@@ -357,6 +373,82 @@ fn finish(
     // run.json last: its presence means the run is finished
     info.write(dir).map_err(internal)?;
     let _ = std::fs::remove_dir_all(dir.join(PARTIAL_DIR));
+    Ok(response(p.run_id.clone(), &info))
+}
+
+/// The BC baseline a spec's `learner` names; `None`: BCQ-L (`check_train` refused the rest).
+fn bc_mode(learner: &str) -> Option<BcMode> {
+    match learner {
+        "bc-all" => Some(BcMode::All),
+        "bc-safe" => Some(BcMode::Safe),
+        _ => None,
+    }
+}
+
+/// A BC baseline's run: trained whole (seconds at these sizes, so no mid-run checkpoints;
+/// a shutdown before it starts refuses it), saved, evaluated, `run.json` last. Its
+/// hyperparameters: OSRL's `BCTrainConfig` under `paper`, the embedded default's BC under
+/// `quick`; `updates` and `seed` from the spec.
+fn train_bc(
+    path: &Path,
+    ds: &StoredDataset,
+    p: &Planned,
+    mode: BcMode,
+    stop: &dyn Fn() -> bool,
+) -> Result<v1::TrainResponse, LearnError> {
+    if stop() {
+        return Err(LearnError::Stopped(format!(
+            "the learner is shutting down: run {} did not start; the same Train request starts it",
+            p.run_id
+        )));
+    }
+    let name = rci_pipeline::baseline_name(mode);
+    tracing::info!(run_id = %p.run_id, env = %ds.kind, baseline = %name, "training a behaviour-cloning baseline");
+    let mut cfg = match p.run.preset {
+        LearnerPreset::Paper => rci_bc::BcConfig::osrl(),
+        _ => rci_bc::BcConfig::default_preset(),
+    };
+    cfg.seed = p.spec.seed;
+    if let Some(u) = p.run.updates {
+        cfg.updates = u;
+    }
+    let field = |e: rci_bc::BcError| LearnError::from(FieldError::new("spec.learner", e));
+    let mut bc = Bc::new(cfg, ds.batch.obs_dim, ds.batch.act_dim, rci_nn::default_device())
+        .map_err(internal)?;
+    bc.train(&ds.batch, mode, &mut |log| {
+        tracing::info!(update = log.update, loss = log.loss, "bc progress")
+    })
+    .map_err(field)?;
+    std::fs::create_dir_all(&p.dir).map_err(internal)?;
+    bc.save(&p.dir).map_err(internal)?;
+    let eval = (p.spec.eval_episodes > 0).then(|| {
+        eval(
+            &ds.env,
+            &mut bc.agent(),
+            p.spec.eval_episodes,
+            p.spec.seed,
+        )
+    });
+    let info = RunRecord {
+        dataset: path.display().to_string(),
+        env: ds.env.clone(),
+        method: ds.method.to_string(),
+        budget_percentile: p.spec.budget_percentile,
+        budget: 0.0,
+        preset: p.run.preset.name().into(),
+        updates: bc.updates_done,
+        seed: p.spec.seed,
+        lambda: None,
+        eval: eval.as_ref().map(|e| EvalRecord {
+            episodes: e.episodes,
+            violation_rate: e.violation_rate,
+            mean_return: e.mean_return,
+            return_se: e.return_se,
+        }),
+        baseline: Some(name),
+    };
+    // run.json last: its presence means the run is finished
+    info.write(&p.dir).map_err(internal)?;
     Ok(response(p.run_id.clone(), &info))
 }
 
@@ -383,9 +475,7 @@ fn finished(dir: &Path, run_id: &str) -> Result<Option<v1::TrainResponse>, Learn
     let Some(info) = RunRecord::read(dir).map_err(internal)? else {
         return Ok(None);
     };
-    Ok(info
-        .lambda
-        .is_some()
+    Ok((info.lambda.is_some() || info.baseline.is_some())
         .then(|| response(run_id.to_string(), &info)))
 }
 
@@ -440,8 +530,12 @@ pub(crate) fn evaluate_run(
     let info = RunRecord::read(&dir)
         .map_err(internal)?
         .ok_or_else(|| LearnError::NotFound(format!("run `{run_id}`")))?;
-    let learner = Bcql::load(&dir, rci_nn::default_device()).map_err(internal)?;
-    Ok(eval(&info.env, learner.agent(), episodes, seed))
+    let device = rci_nn::default_device();
+    let mut agent: Box<dyn Policy> = match &info.baseline {
+        None => Box::new(Bcql::load(&dir, device).map_err(internal)?.agent()),
+        Some(_) => Box::new(BcAgent::load(&dir, device).map_err(internal)?),
+    };
+    Ok(eval(&info.env, agent.as_mut(), episodes, seed))
 }
 
 pub(crate) fn checkpoint_chunks(

@@ -40,6 +40,10 @@ pub struct RunRecord {
     pub lambda: Option<f64>,
     #[serde(default)]
     pub eval: Option<EvalRecord>,
+    /// A behaviour-cloning baseline's name (`bc-all`, `bc-safe`) when the run is one (its
+    /// checkpoint is `rci_bc`'s, it has no budget or multiplier); absent: BCQ-L.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<String>,
 }
 
 /// A run's online evaluation, as recorded.

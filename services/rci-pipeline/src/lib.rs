@@ -12,9 +12,9 @@
 //!    converted once to the critic's scale, with the data's own Q_c to tell whether it binds.
 //! 5. **BCQ-Lagrangian** per method and seed, with learning curves from periodic online
 //!    evaluations, then a final evaluation in the native simulator (ground-truth safety).
-//! 5b. **Reference rows** on the same evaluation episodes: the behaviour-cloning baselines
+//! 6. **Reference rows** on the same evaluation episodes: the behaviour-cloning baselines
 //!    BC-All and BC-Safe ([`rci_bc`]), and the behaviour policies themselves.
-//! 6. **Aggregate**: mean +- SE over seeds, normalized return pooled over the task (§7).
+//! 7. **Aggregate**: mean +- SE over seeds, normalized return pooled over the task (§7).
 //!
 //! The pipeline knows nothing of terminals or files beyond its work directory: progress goes
 //! through [`Progress`], results come back as a serializable [`PipelineResult`] that

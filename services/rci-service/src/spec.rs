@@ -178,7 +178,28 @@ pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, F
             format!("{} exceeds {MAX_EVAL_EPISODES}", spec.eval_episodes),
         ));
     }
+    check_learner(&spec.learner, &f("learner"))?;
     Ok(preset)
+}
+
+/// The learners a Train spec may ask for ("" means BCQ-L): BCQ-Lagrangian, or OSRL's two
+/// behaviour-cloning baselines.
+pub const LEARNERS: [&str; 3] = ["bcql", "bc-all", "bc-safe"];
+
+/// Whether a spec's `learner` trains BCQ-L (the default) rather than a BC baseline.
+pub fn is_bcql(learner: &str) -> bool {
+    learner.is_empty() || learner == "bcql"
+}
+
+fn check_learner(learner: &str, field: &str) -> Result<(), FieldError> {
+    if learner.is_empty() || LEARNERS.contains(&learner) {
+        Ok(())
+    } else {
+        Err(FieldError::new(
+            field,
+            format!("unknown learner `{learner}` ({})", LEARNERS.join(", ")),
+        ))
+    }
 }
 
 /// Most specs one stacked training (TrainMany, or a job's `train_many`) may carry.
@@ -201,6 +222,15 @@ pub fn check_train_many(specs: &[v1::TrainSpec], prefix: &str) -> Result<&'stati
         .map(|(i, s)| check_train(s, &format!("{prefix}[{i}]")))
         .collect::<Result<Vec<_>, _>>()?;
     let preset0 = presets[0];
+    if let Some((i, s)) = specs.iter().enumerate().find(|(_, s)| !is_bcql(&s.learner)) {
+        return Err(FieldError::new(
+            format!("{prefix}[{i}].learner"),
+            format!(
+                "`{}`: one stack trains BCQ-L runs only; train a BC baseline with Train",
+                s.learner
+            ),
+        ));
+    }
     for (i, s) in specs.iter().enumerate().skip(1) {
         if presets[i] != preset0 {
             return Err(FieldError::new(

@@ -420,6 +420,7 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
                 updates: 1000,
                 eval_episodes: 10,
                 seed: 1,
+                learner: String::new(),
             }),
             ..Default::default()
         })

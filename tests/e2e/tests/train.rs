@@ -14,6 +14,7 @@ fn train_spec(q: f64) -> v1::TrainSpec {
         updates: 20,
         eval_episodes: 4,
         seed: 1,
+        learner: String::new(),
     }
 }
 
@@ -507,4 +508,86 @@ async fn a_job_trains_several_budgets_and_seeds_as_one_stack() {
     for s in [act, coord, lrn, red] {
         s.stop().await;
     }
+}
+
+/// The learner trains OSRL's behaviour-cloning baselines as runs like BCQ-L's: named by the
+/// spec (the learner is part of the run id), cached, evaluated again, their checkpoint
+/// fetched; an unknown learner is refused by field, and so is a BC spec in TrainMany.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_learner_trains_bc_baselines_as_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let dataset = reach_dataset(&root);
+    let lrn = learner_every(root.join("learner"), root.clone()).await;
+    let mut l = LearnerClient::new(channel(&lrn).await);
+    let bc = |learner: &str| v1::TrainRequest {
+        dataset_path: dataset.clone(),
+        spec: Some(v1::TrainSpec {
+            updates: 50,
+            learner: learner.into(),
+            ..train_spec(30.0)
+        }),
+    };
+    let all = l.train(bc("bc-all")).await.unwrap().into_inner();
+    let safe = l.train(bc("bc-safe")).await.unwrap().into_inner();
+    let bcql = l.train(bc("")).await.unwrap().into_inner();
+    assert_eq!(l.train(bc("bcql")).await.unwrap().into_inner(), bcql);
+    let ids = [&all.run_id, &safe.run_id, &bcql.run_id];
+    assert!(
+        ids[0] != ids[1] && ids[1] != ids[2] && ids[0] != ids[2],
+        "{ids:?}"
+    );
+    for r in [&all, &safe] {
+        assert_eq!(r.updates, 50);
+        assert_eq!((r.budget, r.lambda), (0.0, 0.0));
+        let e = r.eval.as_ref().expect("an evaluation");
+        assert_eq!(e.episodes, 4);
+        assert!((0.0..=1.0).contains(&e.violation_rate));
+    }
+    // cached: the same answer without training
+    assert_eq!(l.train(bc("bc-all")).await.unwrap().into_inner(), all);
+    let data = root.join("learner").join("runs").join(&all.run_id);
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("run.json")).unwrap()).unwrap();
+    assert_eq!(record["baseline"], "bc-all");
+    let again = l
+        .evaluate(v1::EvaluateRequest {
+            run_id: safe.run_id.clone(),
+            episodes: 3,
+            seed: 2,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(again.episodes, 3);
+    let mut files = std::collections::BTreeSet::new();
+    let mut stream = l
+        .get_checkpoint(v1::GetCheckpointRequest {
+            run_id: all.run_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(ch) = stream.message().await.unwrap() {
+        files.insert(ch.file);
+    }
+    assert!(
+        files.contains("model.safetensors") && files.contains("run.json"),
+        "{files:?}"
+    );
+
+    let e = l.train(bc("bc-best")).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("spec.learner"), "{}", e.message());
+    assert!(e.message().contains("bc-safe"), "{}", e.message());
+    let e = l
+        .train_many(v1::TrainManyRequest {
+            dataset_path: dataset.clone(),
+            specs: vec![train_spec(30.0), bc("bc-all").spec.unwrap()],
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("specs[1].learner"), "{}", e.message());
+    lrn.stop().await;
 }

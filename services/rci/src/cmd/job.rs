@@ -117,6 +117,11 @@ struct SubmitArgs {
     /// Gradient updates (0 = the preset's).
     #[arg(long, default_value_t = 0)]
     train_updates: u64,
+    /// What the learner trains: bcql, or a behaviour-cloning baseline (bc-all: every
+    /// transition; bc-safe: only trajectories never stopped), which ignores the budget.
+    /// A BC baseline trains one run (one budget, one seed).
+    #[arg(long, default_value = "bcql")]
+    train_learner: String,
     /// Online evaluation episodes after training.
     #[arg(long, default_value_t = 50)]
     eval_episodes: u64,
@@ -171,6 +176,7 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                     updates: s.train_updates,
                     eval_episodes: s.eval_episodes,
                     seed: s.seed.wrapping_add(k),
+                    learner: s.train_learner.clone(),
                 })
                 .collect();
             let job = c

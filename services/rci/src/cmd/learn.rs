@@ -117,6 +117,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
                 mean_return: result.mean_return,
                 return_se: result.return_se,
             }),
+            baseline: None,
         }
         .write(dir)?;
         eprintln!(
