@@ -19,7 +19,7 @@ use rci_pipeline::{PipelineConfig, learner_config};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 
 const UPDATES: usize = 800;
-const EVAL_EPISODES: usize = 30;
+const EVAL_EPISODES: u64 = 30;
 
 #[test]
 fn vanilla_bcql_imitates_ppo_about_as_well_as_bc_all() {
