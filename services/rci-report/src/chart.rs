@@ -168,9 +168,19 @@ pub fn bar_chart(
                 }
             }
         }
+        // Labels wider than their group alternate between two rows so that they stay legible.
+        let widest = categories
+            .iter()
+            .map(|c| Canvas::text_width(c, 1))
+            .fold(0.0, f64::max);
+        let row = if widest + 4.0 > gw && g % 2 == 1 {
+            10.0
+        } else {
+            0.0
+        };
         c.text_centered(
             f.x0 + (g as f64 + 0.5) * gw,
-            f.y0 + f.h + 8.0,
+            f.y0 + f.h + 8.0 + row,
             cat,
             1,
             BLACK,

@@ -283,7 +283,44 @@ fn comparison(r: &PipelineResult) -> Option<String> {
     }
     s.push('\n');
     s.push_str(&power_sentence(rci.1.len(), &spreads));
+    s.push_str(&iqm_table(&rows, &viol, &norm, &boot));
     Some(s)
+}
+
+/// rliable's aggregate per row: the interquartile mean over seeds of the violation rate and
+/// of the normalized return, each with its stratified-bootstrap 95% interval (Agarwal et al.,
+/// NeurIPS 2021). With few seeds the IQM is close to the median, robust to one odd seed where
+/// the mean is not.
+fn iqm_table(
+    rows: &[(String, Vec<&rci_eval::EvalResult>)],
+    viol: &dyn Fn(&[&rci_eval::EvalResult]) -> Vec<f64>,
+    norm: &dyn Fn(&[&rci_eval::EvalResult]) -> Vec<f64>,
+    boot: &rci_eval::stats::BootstrapConfig,
+) -> String {
+    use rci_eval::stats::{iqm_interval, single_task};
+    let mut s = String::from(
+        "\nrliable's summary: interquartile mean over seeds with a stratified-bootstrap 95% \
+         interval.\n\n| row | IQM violation % | 95% interval | IQM normalized return | 95% interval |\n|---|---|---|---|---|\n",
+    );
+    for (name, runs) in rows.iter().filter(|(_, r)| !r.is_empty()) {
+        let (Ok(v), Ok(n)) = (
+            iqm_interval(&single_task(&viol(runs)), boot),
+            iqm_interval(&single_task(&norm(runs)), boot),
+        ) else {
+            continue;
+        };
+        let _ = writeln!(
+            s,
+            "| {name} | {:.1} | [{:.1}, {:.1}] | {:.3} | [{:.3}, {:.3}] |",
+            100.0 * v.estimate,
+            100.0 * v.lo,
+            100.0 * v.hi,
+            n.estimate,
+            n.lo,
+            n.hi
+        );
+    }
+    s
 }
 
 /// How many seeds a 5 and a 10 pp paired difference in violation rate would need to show at

@@ -279,7 +279,7 @@ pub fn stacked_rows(t: &mut Table, quick: bool) {
         format!("{:.2}x one run alone", pair / alone),
     ]);
     let mut k16 = 0.0;
-    for k in [1usize, 15, 16, 75] {
+    for k in [1usize, 3, 10, 15, 16, 20, 75] {
         let updates = if quick { 3 } else { (600 / k).clamp(8, 150) };
         let r = bench_stacked(&default, 35, 2, k, updates);
         if k == 16 {
