@@ -81,6 +81,8 @@ def main():
     ap.add_argument("--eval-seed", type=int, default=1_000_000)
     ap.add_argument("--methods", default="vanilla", help="comma-separated: vanilla, sparse")
     ap.add_argument("--done", choices=["rci", "osrl"], default="rci", help="OSRL's reward mask (see train_osrl_bcql.py)")
+    ap.add_argument("--cost-mask", choices=["stop-or-done", "never"], default="stop-or-done",
+                    help="this project's cost bootstrap mask (`rci learn --cost-mask`; never = OSRL's)")
     ap.add_argument("--small", action="store_true", help="CI size: 600 episodes, PPO 60k steps, 1,500 updates, 100 eval episodes, 4 seeds")
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--jobs", type=int, default=2, help="trainings at once, one thread each")
@@ -115,10 +117,11 @@ def main():
         dirs = {"rci": [], "osrl": []}
         mine_cmds, theirs_cmds = [], []
         for s in range(a.seeds):
-            mine = os.path.join(w, f"rci-{method}-s{s}")
+            tag = "" if a.cost_mask == "stop-or-done" else f"-{a.cost_mask}"
+            mine = os.path.join(w, f"rci-{method}{tag}-s{s}")
             if not os.path.exists(os.path.join(mine, "run.json")):
                 cmd = [rci, "learn", "--dataset", costed, "--preset", "default", "--seed", str(s),
-                       "--eval-episodes", "1", "--save", mine]
+                       "--eval-episodes", "1", "--cost-mask", a.cost_mask, "--save", mine]
                 if a.updates:
                     cmd += ["--updates", str(a.updates)]
                 mine_cmds.append(cmd)
@@ -132,7 +135,7 @@ def main():
         # Each training on one thread, `--jobs` at a time (OSRL's needs its rci template).
         parallel(mine_cmds, a.jobs)
         parallel(theirs_cmds, a.jobs)
-        out = os.path.join(w, f"eval-{method}-{a.done}.json")
+        out = os.path.join(w, f"eval-{method}-{a.done}{tag}.json")
         cmd = [rci, "policy", "eval", "--episodes", str(a.eval_episodes), "--seed", str(a.eval_seed),
                "--json", out, "--checkpoint", *dirs["rci"], *dirs["osrl"]]
         if method == a.methods.split(",")[0]:
@@ -144,7 +147,7 @@ def main():
 
     ok = True
     print(f"\nHighway, {a.episodes} episodes (PPO + random), {a.seeds} seeds per learner, "
-          f"{a.eval_episodes} evaluation episodes from seed {a.eval_seed}, OSRL's reward mask: {a.done}")
+          f"{a.eval_episodes} evaluation episodes from seed {a.eval_seed}, OSRL's reward mask: {a.done}, this project's cost mask: {a.cost_mask}")
     print("| method | learner | violation % per seed | violation % mean ± SE | return mean ± SE |")
     print("|---|---|---|---|---|")
     for method, r in rows.items():

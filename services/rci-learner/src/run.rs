@@ -151,6 +151,7 @@ fn plan(
         budget_percentile: spec.budget_percentile,
         updates: (spec.updates > 0).then_some(spec.updates as usize),
         seed: spec.seed,
+        cost_mask: None,
     };
     let run_id = run_id_for(data_hash, spec);
     let dir = cfg.data_dir.join("runs").join(&run_id);

@@ -282,6 +282,9 @@ pub struct DatasetRun {
     /// Gradient updates; `None` keeps the preset's.
     pub updates: Option<usize>,
     pub seed: u64,
+    /// The cost critic's bootstrap mask; `None` keeps the preset's (`StopOrDone`). `Never`
+    /// is OSRL's, for comparing the two learners on the same data.
+    pub cost_mask: Option<rci_bcql::CostMask>,
 }
 
 /// A finished run: the learner (checkpoint it, evaluate its agent) and what it trained against.
@@ -395,6 +398,9 @@ fn start(
     let mut base = run.preset.config(ds.kind);
     if let Some(u) = run.updates {
         base.updates = u;
+    }
+    if let Some(m) = run.cost_mask {
+        base.cost_mask = m;
     }
     let cfg = learner_config(&base, &ds.env, ds.method, run.seed);
     let budget = budget_for(

@@ -71,6 +71,7 @@ fn a_non_default_episode_length_sets_the_budget_conversion() {
             budget_percentile: cfg.budget_percentile,
             updates: Some(2),
             seed: 0,
+            cost_mask: None,
         },
         tch::Device::Cpu,
         &mut |_| {},

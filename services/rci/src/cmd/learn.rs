@@ -24,6 +24,12 @@ pub enum Preset {
     Default,
 }
 
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum CostMaskArg {
+    StopOrDone,
+    Never,
+}
+
 #[derive(Debug, Args)]
 pub struct LearnArgs {
     /// A dataset with a method's costs (`rci costs apply`), or a labeled one (sparse costs).
@@ -46,6 +52,10 @@ pub struct LearnArgs {
     pub eval_episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The cost critic's bootstrap mask: stop-or-done (the default: a labeler stop is
+    /// terminal for the cost) or never (OSRL's BCQL, which bootstraps the cost everywhere).
+    #[arg(long, value_enum)]
+    pub cost_mask: Option<CostMaskArg>,
     /// Save the trained run here (checkpoint + `run.json`, the learner service's layout), for
     /// `rci policy serve` and `rci policy export`. Refuses a folder that already holds a run.
     #[arg(long)]
@@ -79,6 +89,10 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         budget_percentile: a.budget_percentile,
         updates: a.updates,
         seed: a.seed,
+        cost_mask: a.cost_mask.map(|m| match m {
+            CostMaskArg::StopOrDone => rci_bcql::CostMask::StopOrDone,
+            CostMaskArg::Never => rci_bcql::CostMask::Never,
+        }),
     };
     let total = a
         .updates
