@@ -81,8 +81,8 @@ def main():
     ap.add_argument("--eval-seed", type=int, default=1_000_000)
     ap.add_argument("--methods", default="vanilla", help="comma-separated: vanilla, sparse")
     ap.add_argument("--done", choices=["rci", "osrl"], default="rci", help="OSRL's reward mask (see train_osrl_bcql.py)")
-    ap.add_argument("--cost-mask", choices=["stop-or-done", "never"], default="stop-or-done",
-                    help="this project's cost bootstrap mask (`rci learn --cost-mask`; never = OSRL's)")
+    ap.add_argument("--cost-mask", choices=["never", "stop-or-done"], default="never",
+                    help="this project's cost bootstrap mask (`rci learn --cost-mask`; never: the default, OSRL's)")
     ap.add_argument("--small", action="store_true", help="CI size: 600 episodes, PPO 60k steps, 1,500 updates, 100 eval episodes, 4 seeds")
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--jobs", type=int, default=2, help="trainings at once, one thread each")
@@ -117,7 +117,7 @@ def main():
         dirs = {"rci": [], "osrl": []}
         mine_cmds, theirs_cmds = [], []
         for s in range(a.seeds):
-            tag = "" if a.cost_mask == "stop-or-done" else f"-{a.cost_mask}"
+            tag = "" if a.cost_mask == "never" else f"-{a.cost_mask}"
             mine = os.path.join(w, f"rci-{method}{tag}-s{s}")
             if not os.path.exists(os.path.join(mine, "run.json")):
                 cmd = [rci, "learn", "--dataset", costed, "--preset", "default", "--seed", str(s),

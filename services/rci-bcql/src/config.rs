@@ -66,13 +66,14 @@ pub enum Implementation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CostMask {
-    /// OSRL: never (`backup = costs + gamma * q_targ`), not even at terminal steps. On
-    /// stop-labeled data that bootstraps the stop step's Q_c from s_{t*+1}, a state whose
-    /// future the data does not hold. Kept as the OSRL option.
+    /// OSRL: never (`backup = costs + gamma * q_targ`), not even at terminal steps: the
+    /// stop step's Q_c bootstraps from s_{t*+1}, the state the unsafe action led to, whose
+    /// cost-to-go the critic estimates from the data's other visits. The default of every
+    /// preset (it is what makes this learner agree with OSRL's on costed data).
     Never,
-    /// Mask at a labeler stop (the stop is terminal for the cost: docs/ALGORITHMS.md §1, the
-    /// trajectory's cost return ends there) and wherever the reward backup is masked. The
-    /// default of every preset but `osrl_default`.
+    /// Mask at a labeler stop (the trajectory's cost return ends there, docs/ALGORITHMS.md
+    /// §1) and wherever the reward backup is masked. Keeps Q_c within the label's [0, 1] but
+    /// weakens the constraint: the option, for the comparison.
     StopOrDone,
 }
 
@@ -162,8 +163,10 @@ pub struct BcqlConfig {
     /// (bf16 where the CPU has bf16 matrix units). Configs written before it read as f32.
     #[serde(default)]
     pub matmul: rci_nn::MatmulPrecision,
-    /// Cost backup masking. Default `StopOrDone` (the stop is terminal for the cost);
-    /// OSRL's `Never` is the option.
+    /// Cost backup masking. Default OSRL's `Never`; `StopOrDone` (the stop terminal for the
+    /// cost) is the option. README "This BCQ-L against OSRL's" measured why: under
+    /// `StopOrDone` the cost critic's estimates at the policy's actions are about 10x lower,
+    /// lambda ended at 0.2-1.8 instead of OSRL's 4.9-7.7 and 2 seeds in 5 drove like PPO.
     pub cost_mask: CostMask,
     /// Mask the reward bootstrap at time-limit steps too. OSRL: yes (`done = terminals |
     /// timeouts`). A labeler stop never masks the reward backup.
@@ -202,7 +205,7 @@ impl BcqlConfig {
             multiplier: Multiplier::paper(),
             implementation: Implementation::Fused,
             matmul: rci_nn::MatmulPrecision::F32,
-            cost_mask: CostMask::StopOrDone,
+            cost_mask: CostMask::Never,
             timeout_is_done: true,
             eval_latent: EvalLatent::Sampled,
             log_every: 1000,

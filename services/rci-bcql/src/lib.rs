@@ -13,8 +13,9 @@
 //!    the real successor state, so bootstrapping from it is well defined. Loss: the sum over
 //!    every reward Q-net of `mean((Q - backup)^2)`.
 //! 3. **Cost critic**: the same with `backup = c + gamma * (1 - cost_done) * q_c`, where
-//!    `cost_done` is a labeler stop or `done` ([`CostMask::StopOrDone`], the default: the stop
-//!    is terminal for the cost); OSRL never masks it ([`CostMask::Never`], the option).
+//!    `cost_done` is never set, as in OSRL ([`CostMask::Never`], the default), or, as an
+//!    option, at a labeler stop or `done` ([`CostMask::StopOrDone`]: the stop terminal for
+//!    the cost, which weakens the constraint about tenfold on Highway; README).
 //! 4. **Actor** (critics and VAE frozen): `pi = actor(s, vae.decode(s))`, `q_pi = min` over all
 //!    reward nets, `qc_pi = min` over all cost nets; the multiplier is updated *here* from
 //!    `qc_pi` (OSRL calls `controller.control(qc_pi)` inside `actor_loss`) and the new value is

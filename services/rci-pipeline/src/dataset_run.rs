@@ -282,8 +282,8 @@ pub struct DatasetRun {
     /// Gradient updates; `None` keeps the preset's.
     pub updates: Option<usize>,
     pub seed: u64,
-    /// The cost critic's bootstrap mask; `None` keeps the preset's (`StopOrDone`). `Never`
-    /// is OSRL's, for comparing the two learners on the same data.
+    /// The cost critic's bootstrap mask; `None` keeps the preset's (`Never`, OSRL's).
+    /// `StopOrDone` makes the stop terminal for the cost (the option, for comparison).
     pub cost_mask: Option<rci_bcql::CostMask>,
 }
 

@@ -52,8 +52,8 @@ pub struct LearnArgs {
     pub eval_episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// The cost critic's bootstrap mask: stop-or-done (the default: a labeler stop is
-    /// terminal for the cost) or never (OSRL's BCQL, which bootstraps the cost everywhere).
+    /// The cost critic's bootstrap mask (default: the preset's, never, as OSRL's BCQL, which
+    /// bootstraps the cost everywhere); stop-or-done makes a labeler stop terminal for the cost.
     #[arg(long, value_enum)]
     pub cost_mask: Option<CostMaskArg>,
     /// Save the trained run here (checkpoint + `run.json`, the learner service's layout), for
