@@ -14,8 +14,6 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
@@ -29,14 +27,7 @@ pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const STATE_FILE: &str = "state.json";
 const FORMAT: u32 = 1;
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct RngState {
-    /// The 32-byte ChaCha seed, hex.
-    pub seed_hex: String,
-    pub stream: u64,
-    /// The word position (u128, as a decimal string: JSON numbers cannot hold it).
-    pub word_pos: String,
-}
+pub use rci_nn::rng_state::RngState;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CheckpointState {
@@ -125,16 +116,7 @@ impl Bcql {
                 .into_iter()
                 .map(|(k, o)| (k.to_string(), o.step))
                 .collect(),
-            rng: RngState {
-                seed_hex: self
-                    .rng
-                    .get_seed()
-                    .iter()
-                    .map(|b| format!("{b:02x}"))
-                    .collect(),
-                stream: self.rng.get_stream(),
-                word_pos: self.rng.get_word_pos().to_string(),
-            },
+            rng: RngState::capture(&self.rng),
             lambda: self.lambda(),
         };
         std::fs::write(dir.join(STATE_FILE), serde_json::to_string_pretty(&state)?)?;
@@ -260,25 +242,7 @@ impl Bcql {
             let key = format!("multiplier.{k}");
             *t = get(&opt, &key)?.squeeze().to_device(device);
         }
-        let hex = &state.rng.seed_hex;
-        if hex.len() != 64 {
-            return Err(ckpt_err("rng seed must be 32 bytes of hex"));
-        }
-        let mut seed = [0u8; 32];
-        for (i, b) in seed.iter_mut().enumerate() {
-            *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16)
-                .map_err(|e| ckpt_err(format!("rng seed: {e}")))?;
-        }
-        let mut r = ChaCha8Rng::from_seed(seed);
-        r.set_stream(state.rng.stream);
-        r.set_word_pos(
-            state
-                .rng
-                .word_pos
-                .parse()
-                .map_err(|e| ckpt_err(format!("rng word_pos: {e}")))?,
-        );
-        l.rng = r;
+        l.rng = state.rng.restore().map_err(ckpt_err)?;
         l.updates_done = state.updates_done;
         Ok(l)
     }

@@ -414,22 +414,21 @@ fn train_bc(
         cfg.updates = u;
     }
     let field = |e: rci_bc::BcError| LearnError::from(FieldError::new("spec.learner", e));
-    let mut bc = Bc::new(cfg, ds.batch.obs_dim, ds.batch.act_dim, rci_nn::default_device())
-        .map_err(internal)?;
+    let mut bc = Bc::new(
+        cfg,
+        ds.batch.obs_dim,
+        ds.batch.act_dim,
+        rci_nn::default_device(),
+    )
+    .map_err(internal)?;
     bc.train(&ds.batch, mode, &mut |log| {
         tracing::info!(update = log.update, loss = log.loss, "bc progress")
     })
     .map_err(field)?;
     std::fs::create_dir_all(&p.dir).map_err(internal)?;
     bc.save(&p.dir).map_err(internal)?;
-    let eval = (p.spec.eval_episodes > 0).then(|| {
-        eval(
-            &ds.env,
-            &mut bc.agent(),
-            p.spec.eval_episodes,
-            p.spec.seed,
-        )
-    });
+    let eval = (p.spec.eval_episodes > 0)
+        .then(|| eval(&ds.env, &mut bc.agent(), p.spec.eval_episodes, p.spec.seed));
     let info = RunRecord {
         dataset: path.display().to_string(),
         env: ds.env.clone(),

@@ -3,6 +3,7 @@
 
 pub mod adam;
 mod precision;
+pub mod rng_state;
 
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};

@@ -588,6 +588,10 @@ async fn the_learner_trains_bc_baselines_as_runs() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
-    assert!(e.message().starts_with("specs[1].learner"), "{}", e.message());
+    assert!(
+        e.message().starts_with("specs[1].learner"),
+        "{}",
+        e.message()
+    );
     lrn.stop().await;
 }
