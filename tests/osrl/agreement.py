@@ -144,6 +144,8 @@ def main():
         res = {r["policy"]: r for r in json.load(open(out))}
         rows[method] = {k: [res[d] for d in v] for k, v in dirs.items()}
         rows[method]["behaviour"] = [r for p, r in res.items() if p.startswith("behaviour")]
+        rows[method]["lambda"] = {k: [json.load(open(os.path.join(d, "run.json")))["lambda"] for d in v]
+                                  for k, v in dirs.items()}
 
     ok = True
     print(f"\nHighway, {a.episodes} episodes (PPO + random), {a.seeds} seeds per learner, "
@@ -162,7 +164,17 @@ def main():
         for b in r["behaviour"]:
             print(f"| {method} | {b['policy']} | | {100 * b['violation_rate']:.1f} | "
                   f"{b['mean_return']:.2f} ± {b['return_se']:.2f} (episodes) |")
-        for i, what in enumerate(("violation %", "return")):
+        # The final multiplier reads the cost critic directly (lambda = alpha * the running sum
+        # of the policy's mean Q_c): a costed method's learners must agree on it too. The
+        # outcome alone can hide a different cost critic behind a bimodal spread.
+        checks = ["violation %", "return"]
+        if method != "vanilla":
+            for learner in ("rci", "osrl"):
+                lam = r["lambda"][learner]
+                stats[learner] = stats[learner] + (mean_se(lam),)
+                print(f"| {method} | {learner}: final λ | {' / '.join(f'{x:.2f}' for x in lam)} | | |")
+            checks.append("final lambda")
+        for i, what in enumerate(checks):
             (ma, sa), (mb, sb) = stats["rci"][i], stats["osrl"][i]
             se = math.sqrt(sa ** 2 + sb ** 2)
             agree = abs(ma - mb) <= 2 * se
