@@ -18,7 +18,7 @@ use rci_eval::{EvalConfig, evaluate};
 use rci_pipeline::{PipelineConfig, learner_config};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 
-const UPDATES: usize = 800;
+const UPDATES: usize = 3000;
 const EVAL_EPISODES: u64 = 30;
 
 #[test]
@@ -27,7 +27,7 @@ fn vanilla_bcql_imitates_ppo_about_as_well_as_bc_all() {
     let source = rci_ppo::PpoSource::open(&dir, EnvKind::Highway).unwrap();
     let env = EnvConfig::default_for(EnvKind::Highway);
     let mut gen_cfg =
-        GenerateConfig::new(env.clone(), PolicyMix(vec![(PolicyKind::Ppo, 1)]), 300, 3);
+        GenerateConfig::new(env.clone(), PolicyMix(vec![(PolicyKind::Ppo, 1)]), 2000, 3);
     gen_cfg.labeler = StopLabeler::new(0);
     let batch = generate_with(&gen_cfg, &source, &|_| {}).unwrap();
     let device = rci_nn::default_device();
