@@ -3,7 +3,8 @@
 //!
 //! The PPO policy is a checked-in fixture (`fixtures/ppo-highway`, 600 KB): the one the
 //! default `rci run` trains (Table 2, 500k steps, seed 0), saved by `rci policy train --env
-//! highway --preset paper --out services/rci-pipeline/tests/fixtures/ppo-highway`. Training
+//! highway --preset paper --out services/rci-pipeline/tests/fixtures/ppo-highway`; last
+//! replaced 2026-12-25 by the PPO that `rci run` trained then (`imitation.rs`). Training
 //! it here would take minutes; replaying it takes seconds. When the simulator, its reward
 //! or the unsafe criterion change, retrain it with that command: this test then says
 //! whether the new scenario still meets the targets.

@@ -4,8 +4,14 @@
 //! on the same episodes). A learner that cannot imitate the behaviour it was given makes every
 //! cost method's comparison meaningless, so this guards the learner rather than a method.
 //!
-//! Small scale: 300 episodes replayed from the checked-in PPO fixture (see `behaviour.rs`),
-//! 800 updates of the default preset's networks, 30 evaluation episodes.
+//! 2,000 episodes replayed from the checked-in PPO fixture (see `behaviour.rs`; about 5 s),
+//! the default preset's learner and its 3,000 updates (about 50 s on 2 cores), 30
+//! evaluation episodes.
+//!
+//! Not robust, and known: on data of the fixture this replaced (a PPO of the same config
+//! trained by an older build; BC-All cloned it to a return of 34.9) Vanilla BCQ-L returned
+//! 0.6 at 300 or 2,000 episodes and 800 or 3,000 updates. Which property of a behaviour's data
+//! decides that is open (issue #27's note).
 
 use std::path::Path;
 
@@ -18,7 +24,7 @@ use rci_eval::{EvalConfig, evaluate};
 use rci_pipeline::{PipelineConfig, learner_config};
 use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix, generate_with};
 
-const UPDATES: usize = 3000;
+const UPDATES: usize = 3_000;
 const EVAL_EPISODES: u64 = 30;
 
 #[test]
