@@ -259,6 +259,10 @@ fn comparison(r: &PipelineResult) -> Option<String> {
                 _ => "safer".into(),
             },
             Some(Verdict::Worse) => "less safe".into(),
+            // no spread to detect anything with: say what the seeds show
+            Some(Verdict::NoDifference { .. }) if dv.mean == 0.0 && dv.sd() == 0.0 => {
+                "equal on every seed".into()
+            }
             Some(Verdict::NoDifference { detectable }) => format!(
                 "no difference detected (this run could detect about ±{:.0} pp)",
                 100.0 * detectable
