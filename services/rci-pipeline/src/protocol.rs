@@ -24,9 +24,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::sweep::{key_hash, read_json, write_json};
 use crate::{
-    Behaviour, Composition, ExampleTrajectory, FixedBudget, PipelineConfig, PipelineError,
-    PpoSummary, Progress, Selection, StageProgress, StoredDataset, SweepConfig, SweepResult,
-    example_trajectory, generate_dataset, sweep, train_ppo, write_dataset,
+    Behaviour, Composition, EvalSummary, ExampleTrajectory, FixedBudget, PipelineConfig,
+    PipelineError, PpoSummary, Progress, Selection, StageProgress, StoredDataset, SweepConfig,
+    SweepResult, example_trajectory, generate_dataset, sweep, train_ppo, write_dataset,
 };
 
 /// Figure 7's episode: the first reset seed of the fresh evaluation stream (a fixed rule, not
@@ -473,10 +473,15 @@ pub fn protocol(
     })
 }
 
-/// RCI against another method on fresh episodes: differences of the seed means and their
-/// standard error, sqrt(se_a^2 + se_b^2) (independent seeds).
+/// RCI against another method on fresh episodes. Paired where both evaluated the same seeds
+/// (at least two): the mean of the per-seed differences and its SE (a seed's runs share
+/// initialisation, minibatch stream and evaluation episodes); otherwise the difference of the
+/// seed means with sqrt(se_a^2 + se_b^2).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Comparison {
+    /// Whether the figures below are paired over seeds (absent in older results: no).
+    #[serde(default)]
+    pub paired: bool,
     /// `a - b` in violation rate (a fraction) and its SE.
     pub violation_diff: f64,
     pub violation_se: f64,
@@ -502,10 +507,77 @@ impl Comparison {
 
 /// `a` against `b`.
 pub fn compare(a: &Selection, b: &Selection) -> Comparison {
+    let seeds = |s: &Selection| s.fresh.iter().map(|e| e.seed).collect::<Vec<_>>();
+    if a.fresh.len() >= 2 && seeds(a) == seeds(b) {
+        let col =
+            |s: &Selection, f: fn(&EvalSummary) -> f64| s.fresh.iter().map(f).collect::<Vec<_>>();
+        let viol = |e: &EvalSummary| e.violation_rate;
+        let ret = |e: &EvalSummary| e.mean_return;
+        if let (Ok(v), Ok(r)) = (
+            rci_eval::stats::paired(&col(a, viol), &col(b, viol)),
+            rci_eval::stats::paired(&col(a, ret), &col(b, ret)),
+        ) {
+            return Comparison {
+                paired: true,
+                violation_diff: v.mean,
+                violation_se: v.se,
+                return_diff: r.mean,
+                return_se: r.se,
+            };
+        }
+    }
     Comparison {
+        paired: false,
         violation_diff: a.violation_mean - b.violation_mean,
         violation_se: a.violation_se.hypot(b.violation_se),
         return_diff: a.return_mean - b.return_mean,
         return_se: a.return_se.hypot(b.return_se),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn selection(seeds: &[u64], viol: &[f64], ret: &[f64]) -> Selection {
+        let fresh: Vec<EvalSummary> = seeds
+            .iter()
+            .zip(viol.iter().zip(ret))
+            .map(|(&seed, (&violation_rate, &mean_return))| EvalSummary {
+                episodes: 10,
+                seed,
+                mean_return,
+                return_se: 0.0,
+                violation_rate,
+            })
+            .collect();
+        let (vm, vs) =
+            rci_eval::mean_se(&fresh.iter().map(|e| e.violation_rate).collect::<Vec<_>>());
+        let (rm, rs) = rci_eval::mean_se(&fresh.iter().map(|e| e.mean_return).collect::<Vec<_>>());
+        Selection {
+            method: CostMethod::Rci,
+            percentile: None,
+            fresh,
+            return_mean: rm,
+            return_se: rs,
+            norm_return_mean: 0.0,
+            violation_mean: vm,
+            violation_se: vs,
+        }
+    }
+
+    #[test]
+    fn shared_seeds_compare_paired_and_others_unpaired() {
+        // b is a shifted by a constant per seed: paired SE 0, unpaired large
+        let a = selection(&[1, 2, 3], &[0.1, 0.5, 0.0], &[10.0, 30.0, 20.0]);
+        let b = selection(&[1, 2, 3], &[0.2, 0.6, 0.1], &[9.0, 29.0, 19.0]);
+        let c = compare(&a, &b);
+        assert!(c.paired);
+        assert!((c.violation_diff + 0.1).abs() < 1e-12 && c.violation_se < 1e-12);
+        assert!((c.return_diff - 1.0).abs() < 1e-12 && c.return_se < 1e-12);
+        let d = selection(&[4, 5, 6], &[0.2, 0.6, 0.1], &[9.0, 29.0, 19.0]);
+        let u = compare(&a, &d);
+        assert!(!u.paired);
+        assert!(u.violation_se > 0.1, "{u:?}");
     }
 }

@@ -64,8 +64,9 @@ fn rci_readings(s: &mut String, cell: &ProtocolCell) {
     };
     let _ = writeln!(
         s,
-        "\nRCI against each method (RCI − other; fresh episodes, SE = √(SE₁² + SE₂²), a \
-         difference counts beyond 2 SE):\n"
+        "\nRCI against each method (RCI − other on fresh episodes; paired over the seeds both \
+         share, the SE of the per-seed differences, marked *unpaired* where the seeds differ \
+         and SE = √(SE₁² + SE₂²); a difference counts beyond 2 SE):\n"
     );
     let _ = writeln!(
         s,
@@ -80,8 +81,9 @@ fn rci_readings(s: &mut String, cell: &ProtocolCell) {
         let c: Comparison = compare(rci, other);
         let _ = writeln!(
             s,
-            "| {} | {:+.1} ± {:.1} | {} | {:+.2} ± {:.2} | {} |",
+            "| {}{} | {:+.1} ± {:.1} | {} | {:+.2} ± {:.2} | {} |",
             other.method,
+            if c.paired { "" } else { " *unpaired*" },
             100.0 * c.violation_diff,
             100.0 * c.violation_se,
             Comparison::reading(c.violation_diff, c.violation_se),
