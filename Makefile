@@ -3,7 +3,7 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement
+.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement profile-check
 
 image: setup
 	bash deploy/build-image.sh
@@ -43,6 +43,11 @@ lint: setup
 
 parity: setup
 	bash tests/parity/run.sh
+
+# The same small pipeline from a dev and a release build, compared byte for byte stage by
+# stage (tests/profiles/run.sh; exit 1 and the first differing stage when they differ).
+profile-check: setup
+	bash tests/profiles/run.sh
 
 # This project's BCQ-L against OSRL's own BCQL (osrl-lib) on one mixed Highway dataset, every
 # policy evaluated on the same episodes (tests/osrl/agreement.py; exit 1 when they differ by

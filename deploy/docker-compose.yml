@@ -22,7 +22,8 @@ x-service: &service
   stop_grace_period: 30s
   environment: &env
     RCI_LOG: info
-    # Prometheus /metrics of every service (scraped over the compose network, not published)
+    # Prometheus /metrics of every service: over the compose network (coordinator:9464, ...)
+    # and published on the host at 127.0.0.1:9464-9468 (see each service's ports)
     RCI_METRICS_LISTEN: 0.0.0.0:9464
     # Five services share this host's cores: libtorch's OpenMP threads sleep instead of
     # spinning at barriers, and each service runs one intra-op thread unless told otherwise.
@@ -64,6 +65,8 @@ services:
       - jobs:/data
     ports:
       - "127.0.0.1:${RCI_PORT:-50051}:50051"
+      # /metrics for a Prometheus on the host (every service's in turn: 9464-9468)
+      - "127.0.0.1:${RCI_METRICS_PORT_COORDINATOR:-9464}:9464"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50051"]
       interval: 5s
@@ -87,6 +90,8 @@ services:
     depends_on:
       - namespaces
       - coordinator
+    ports:
+      - "127.0.0.1:${RCI_METRICS_PORT_REDISTRIBUTOR:-9465}:9464"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50053"]
       interval: 5s
@@ -114,6 +119,7 @@ services:
     ports:
       # rci.v1.Policy (Act, Describe) of every finished run, for clients on this host
       - "127.0.0.1:${RCI_POLICY_PORT:-50054}:50054"
+      - "127.0.0.1:${RCI_METRICS_PORT_LEARNER:-9466}:9464"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50054"]
       interval: 5s
@@ -138,6 +144,8 @@ services:
       - namespaces
       - coordinator
       - redistributor
+    ports:
+      - "127.0.0.1:${RCI_METRICS_PORT_ACTOR_1:-9467}:9464"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50052"]
       interval: 5s
@@ -155,6 +163,8 @@ services:
       RCI_THREADS: "1"
       RCI_BULK_PATH: shm
       RCI_SHM_PREFIX: rci-cluster
+    ports:
+      - "127.0.0.1:${RCI_METRICS_PORT_ACTOR_2:-9468}:9464"
 
   # --- optional: `docker-compose --profile observability up` (images from Docker Hub) ---
   # Prometheus scrapes every service's /metrics, Promtail ships the JSON logs to Loki, and

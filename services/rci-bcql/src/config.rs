@@ -164,7 +164,7 @@ pub struct BcqlConfig {
     #[serde(default)]
     pub matmul: rci_nn::MatmulPrecision,
     /// Cost backup masking. Default OSRL's `Never`; `StopOrDone` (the stop terminal for the
-    /// cost) is the option. README "This BCQ-L against OSRL's" measured why: under
+    /// cost) is the option. docs/RESULTS.md "This BCQ-L against OSRL's" measured why: under
     /// `StopOrDone` the cost critic's estimates at the policy's actions are about 10x lower,
     /// lambda ended at 0.2-1.8 instead of OSRL's 4.9-7.7 and 2 seeds in 5 drove like PPO.
     pub cost_mask: CostMask,

@@ -15,7 +15,7 @@
 //! 3. **Cost critic**: the same with `backup = c + gamma * (1 - cost_done) * q_c`, where
 //!    `cost_done` is never set, as in OSRL ([`CostMask::Never`], the default), or, as an
 //!    option, at a labeler stop or `done` ([`CostMask::StopOrDone`]: the stop terminal for
-//!    the cost, which weakens the constraint about tenfold on Highway; README).
+//!    the cost, which weakens the constraint about tenfold on Highway; docs/RESULTS.md).
 //! 4. **Actor** (critics and VAE frozen): `pi = actor(s, vae.decode(s))`, `q_pi = min` over all
 //!    reward nets, `qc_pi = min` over all cost nets; the multiplier is updated *here* from
 //!    `qc_pi` (OSRL calls `controller.control(qc_pi)` inside `actor_loss`) and the new value is

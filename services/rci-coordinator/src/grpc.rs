@@ -93,6 +93,13 @@ pub(crate) fn validate_submission(
         serde_json::from_str(&r.cost_config_json)
             .map_err(|e| FieldError::new("cost_config_json", e.to_string()))?
     };
+    // Refused here, not after the rollout it would otherwise waste.
+    if let Some((field, why)) = cost_config.decomp.invalid_field() {
+        return Err(FieldError::new(
+            format!("cost_config_json.decomp.{field}"),
+            why,
+        ));
+    }
     if let Some(remote) = generate.env.remote() {
         if r.train.is_some() {
             return Err(FieldError::new(

@@ -289,6 +289,22 @@ async fn read_request(
             .push_labeled(&raw, &label, id, "user")
             .map_err(|e| Status::from(FieldError::new(format!("trajectory[{i}]"), e)))?;
         let kept = (window.len() - before) as u64;
+        // A chunk carries whole episodes, so each must fit one message with its costs.
+        let max = rci_proto::max_episode_steps(h.obs_dim, h.act_dim) as u64;
+        if kept > max {
+            return Err(too_large(
+                format!("trajectory[{i}].rewards"),
+                format!(
+                    "{kept} steps (after the stop) at obs_dim {} and act_dim {} answer as one \
+                     {}-byte message, over the gRPC message limit of {} bytes: at this width \
+                     a trajectory may have at most {max} steps",
+                    h.obs_dim,
+                    h.act_dim,
+                    kept * row,
+                    rci_proto::MAX_MESSAGE_BYTES
+                ),
+            ));
+        }
         steps += kept;
         if steps * row > cfg.label_max_bytes {
             return Err(too_large(

@@ -207,30 +207,47 @@ impl DecompConfig {
             + usize::from(self.time_feature)
     }
 
-    pub(crate) fn check(&self) -> Result<(), crate::DecompError> {
-        let bad = |what: &str| Err(crate::DecompError::Config(what.to_string()));
+    /// The first field that makes this config unusable, and why; `None` when it can be
+    /// fitted. Callers at the door (a job's submission) refuse by field with it.
+    pub fn invalid_field(&self) -> Option<(&'static str, &'static str)> {
         if self.hidden == 0 {
-            return bad("hidden must be positive");
+            return Some(("hidden", "must be positive"));
         }
-        if self.batch_size == 0 || self.infer_batch == 0 {
-            return bad("batch_size and infer_batch must be positive");
+        if self.batch_size == 0 {
+            return Some(("batch_size", "must be positive"));
+        }
+        if self.infer_batch == 0 {
+            return Some(("infer_batch", "must be positive"));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
-            return bad("lr must be positive");
+            return Some(("lr", "must be positive"));
         }
-        if !(self.weight_decay >= 0.0 && self.grad_clip_norm >= 0.0 && self.aux_weight >= 0.0) {
-            return bad("weight_decay, grad_clip_norm and aux_weight must be non-negative");
+        if self.weight_decay.is_nan() || self.weight_decay < 0.0 {
+            return Some(("weight_decay", "must be non-negative"));
+        }
+        if self.grad_clip_norm.is_nan() || self.grad_clip_norm < 0.0 {
+            return Some(("grad_clip_norm", "must be non-negative"));
+        }
+        if self.aux_weight.is_nan() || self.aux_weight < 0.0 {
+            return Some(("aux_weight", "must be non-negative"));
         }
         if !(0.0..0.9).contains(&self.val_fraction) {
-            return bad("val_fraction must be in [0, 0.9)");
+            return Some(("val_fraction", "must be in [0, 0.9)"));
         }
         if self.epochs == 0 {
-            return bad("epochs must be positive");
+            return Some(("epochs", "must be positive"));
         }
         if matches!(self.threads, Some(n) if n < 1) {
-            return bad("threads must be at least 1");
+            return Some(("threads", "must be at least 1"));
         }
-        Ok(())
+        None
+    }
+
+    pub(crate) fn check(&self) -> Result<(), crate::DecompError> {
+        match self.invalid_field() {
+            Some((field, why)) => Err(crate::DecompError::Config(format!("{field} {why}"))),
+            None => Ok(()),
+        }
     }
 }
 

@@ -3,12 +3,14 @@
 
 pub mod adam;
 mod precision;
+pub mod provenance;
 pub mod rng_state;
 
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
 pub use precision::{Matmul, MatmulPrecision, bf16_units};
+pub use provenance::{Build, Provenance};
 
 /// The device models run on: the first CUDA device if libtorch sees one, else the CPU.
 pub fn default_device() -> Device {

@@ -199,6 +199,10 @@ pub struct PipelineResult {
     /// How each behaviour policy of the dataset drives (Highway only).
     pub behaviour: Vec<(String, BehaviourStats)>,
     pub stages: Vec<StageTime>,
+    /// Which binary (commit, build profile) and machine (CPU model and ISA level, libtorch)
+    /// made these numbers; the caller that knows its build fills it (`rci run` does).
+    #[serde(default)]
+    pub provenance: Option<rci_nn::Provenance>,
 }
 
 /// Run the whole pipeline; checkpoints and datasets go under `work_dir`.
@@ -408,6 +412,7 @@ pub fn run(
         blame,
         behaviour,
         stages,
+        provenance: None,
     })
 }
 

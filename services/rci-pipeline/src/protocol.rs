@@ -189,6 +189,10 @@ pub struct ProtocolResult {
     pub config: ProtocolConfig,
     pub cells: Vec<ProtocolCell>,
     pub seconds: f64,
+    /// Which binary and machine made it (filled by the caller that knows its build; a
+    /// resumed protocol records the last invocation's).
+    #[serde(default)]
+    pub provenance: Option<rci_nn::Provenance>,
 }
 
 /// A prepared dataset: stages 1-3 of the pipeline (behaviour policy, labeled episodes, every
@@ -470,6 +474,7 @@ pub fn protocol(
         config: cfg.clone(),
         cells,
         seconds: start.elapsed().as_secs_f64(),
+        provenance: None,
     })
 }
 

@@ -41,7 +41,7 @@ use crate::{PipelineError, Progress, StoredDataset, budget_for, learner_config};
 pub const FRESH_SEED_OFFSET: u64 = 1_000_003;
 
 /// Runs per stacked model by default. Measured with `rci bench` on 2 cores at the default
-/// preset's sizes: see the README's performance table.
+/// preset's sizes: see docs/PERFORMANCE.md, "Stacked runs".
 pub const DEFAULT_STACK_RUNS: usize = 16;
 
 /// Swept budgets closer to 0 than this are d = 0. RCI's redistributed costs on a safe

@@ -120,6 +120,18 @@ pub fn read_chunk_file(path: &std::path::Path) -> std::io::Result<Vec<v1::Trajec
     Ok(out)
 }
 
+/// What a chunk's encoding adds to its column bytes, over-estimated: field tags and lengths,
+/// each episode's metadata and length, and the response message around the chunk.
+const CHUNK_FRAMING_BYTES: usize = 64 * 1024;
+
+/// The most steps one episode may have at these widths: a chunk holds whole episodes, so the
+/// longest episode must fit one gRPC message ([`crate::MAX_MESSAGE_BYTES`]) by itself,
+/// `next_observations` and costs included. Where a trajectory enters (a client's labeling
+/// request) longer ones are refused by field, instead of failing mid-answer.
+pub fn max_episode_steps(obs_dim: usize, act_dim: usize) -> usize {
+    (crate::MAX_MESSAGE_BYTES - CHUNK_FRAMING_BYTES) / row_bytes(obs_dim, act_dim)
+}
+
 /// Split `batch` into chunks of whole episodes, each within [`MAX_CHUNK_ROWS`] and
 /// [`MAX_CHUNK_BYTES`] (an episode larger than that alone travels alone). An empty batch
 /// gives no chunk.
@@ -358,6 +370,42 @@ mod tests {
             b.push_labeled(&r, &l, id as u64 * 7, "random").unwrap();
         }
         b
+    }
+
+    #[test]
+    fn the_longest_allowed_episode_fits_one_message() {
+        use prost::Message;
+        for obs in [4096usize, 300, 8] {
+            let max = max_episode_steps(obs, 2);
+            // one safe episode (nothing truncates it) of `max` steps, every column filled
+            let raw = RawEpisode {
+                observations: vec![0.25; max * obs],
+                next_observations: vec![0.5; max * obs],
+                actions: vec![0.5; max * 2],
+                rewards: vec![1.0; max],
+                terminated: vec![false; max],
+                truncated: (0..max).map(|t| t + 1 == max).collect(),
+                gt_unsafe: vec![false; max],
+                gt_margin: vec![2.0; max],
+            };
+            let l = StopLabeler::new(0).label(&raw.gt_unsafe, 0);
+            let mut b = TrajectoryBatch::new(obs, 2);
+            b.push_labeled(&raw, &l, 0, "random").unwrap();
+            assert_eq!(b.len(), max);
+            let chunks = batch_to_chunks(&b);
+            assert_eq!(chunks.len(), 1);
+            let answer = v1::LabelResponse {
+                msg: Some(v1::label_response::Msg::Chunk(chunks[0].clone())),
+            };
+            let len = answer.encoded_len();
+            assert!(len <= crate::MAX_MESSAGE_BYTES, "obs {obs}: {len} bytes");
+            // and the bound is not loose by more than the framing allowance
+            let one_more = (max + 1) * row_bytes(obs, 2);
+            assert!(
+                one_more + CHUNK_FRAMING_BYTES > crate::MAX_MESSAGE_BYTES,
+                "obs {obs}"
+            );
+        }
     }
 
     #[test]

@@ -16,7 +16,10 @@ pub mod v1 {
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/rci_v1_descriptor.bin"));
 
-pub use chunk::{ChunkError, MAX_CHUNK_BYTES, MAX_CHUNK_ROWS, batch_to_chunks, chunks_to_batch};
+pub use chunk::{
+    ChunkError, MAX_CHUNK_BYTES, MAX_CHUNK_ROWS, batch_to_chunks, chunks_to_batch,
+    max_episode_steps,
+};
 pub use error::FieldError;
 
 /// gRPC message-size limit every RCI server and client sets on decoding and encoding: a

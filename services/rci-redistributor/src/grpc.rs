@@ -416,6 +416,24 @@ fn check_episode_ids(key: &v1::ShardKey, batch: &TrajectoryBatch) -> Result<(), 
     Ok(())
 }
 
+/// A client's own trajectories carry each episode id once (costs come back by id, and a
+/// shard's ids are checked the same way by [`check_episode_ids`]).
+fn check_unique_ids(batch: &TrajectoryBatch) -> Result<(), Status> {
+    let mut seen = std::collections::HashSet::with_capacity(batch.episodes.len());
+    for (i, e) in batch.episodes.iter().enumerate() {
+        if !seen.insert(e.episode_id) {
+            return Err(Status::from(FieldError::new(
+                "chunk",
+                format!(
+                    "episode {i} repeats episode id {} (each trajectory's id must be unique)",
+                    e.episode_id
+                ),
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// A stream that must carry nothing more than its StreamEnd (0 data messages).
 async fn expect_end<T>(
     stream: &mut Streaming<T>,
@@ -495,9 +513,12 @@ impl Service {
                     }
                 }
             }
-            asm.finish()
+            let batch = asm
+                .finish()
                 .map_err(|e| Status::invalid_argument(e.to_string()))?
-                .ok_or_else(|| Status::from(FieldError::new("chunk", "no trajectories to cost")))
+                .ok_or_else(|| Status::from(FieldError::new("chunk", "no trajectories to cost")))?;
+            check_unique_ids(&batch)?;
+            Ok(batch)
         } else {
             check_job_id("header.job_id", &header.job_id)?;
             expect_end(

@@ -580,6 +580,9 @@ fn markdown_report(r: &PipelineResult) -> String {
         r.torch_threads,
         total / 60.0
     );
+    if let Some(p) = &r.provenance {
+        let _ = writeln!(s, "Provenance: {}.\n", p.line());
+    }
     let _ = writeln!(s, "## Results (the paper's Figure 4)\n");
     let _ = writeln!(
         s,

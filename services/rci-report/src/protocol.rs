@@ -304,6 +304,9 @@ pub fn protocol_markdown(r: &ProtocolResult) -> String {
     let mut s = String::new();
     let c = &r.config;
     let _ = writeln!(s, "# The paper's evaluation protocol\n");
+    if let Some(p) = &r.provenance {
+        let _ = writeln!(s, "Provenance: {}.\n", p.line());
+    }
     let _ = writeln!(
         s,
         "{} cells, {:.1} min. Budgets: P{} of each method's per-trajectory episodic costs \

@@ -1,7 +1,7 @@
 //! What every RCI service binary shares, so each `main.rs` stays a few lines: JSON logs on
 //! stdout ([`init_tracing`]), one shutdown future for SIGTERM and SIGINT
 //! ([`shutdown_signal`]), one layered configuration loader (defaults, TOML file, `RCI_*`, flags: [`load_layered`]), standard gRPC health
-//! and reflection ([`health_and_reflection`]), the job spec's wire form ([`spec`]), and the
+//! and reflection ([`health_and_reflection`]), the job spec's checks that need no learner type ([`spec`]), and the
 //! throughput counters every data-moving service logs ([`Meter`]). Every server is built
 //! with [`server`] (or [`Security::server`]), so over-size messages answer RESOURCE_EXHAUSTED
 //! ([`oversize`]) and configured tokens are checked ([`security`]).

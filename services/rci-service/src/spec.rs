@@ -1,11 +1,11 @@
-//! A generate spec on the wire ([`v1::GenerateSpec`]) and in the domain
-//! ([`GenerateConfig`]): validation names the offending field, and the round trip is exact,
-//! so an actor rolls out precisely what the coordinator accepted.
+//! The checks of a job's wire spec that need no learner or rollout type: limits, env
+//! configs, training specs. Each refusal names the offending field. Turning a generate spec
+//! into a rollout configuration lives with the rollout-facing code (`rci_env_rpc::spec`), so
+//! this crate, which every service links, has no arrow into the learning layer (the
+//! architecture test keeps it so).
 
-use rci_core::StopLabeler;
 use rci_envs::{EnvConfig, EnvKind};
 use rci_proto::v1;
-use rci_rollout::{GenerateConfig, PolicyKind, PolicyMix};
 
 /// Largest dataset one job may ask for.
 pub const MAX_EPISODES: u64 = 10_000_000;
@@ -13,125 +13,6 @@ pub const MAX_EPISODES: u64 = 10_000_000;
 pub const MAX_NOISE_K: u32 = 10_000;
 
 pub use rci_proto::FieldError;
-
-/// Validate a wire spec of a native env and build the rollout configuration (whole dataset,
-/// no shard). `prefix` is the message path of the spec (`generate`) for error messages.
-pub fn generate_config(
-    spec: &v1::GenerateSpec,
-    prefix: &str,
-) -> Result<GenerateConfig, FieldError> {
-    let f = |name: &str| format!("{prefix}.{name}");
-    if spec.remote_env.is_some() {
-        return Err(FieldError::new(
-            f("remote_env"),
-            "this path rolls out native envs only (the services take remote ones)",
-        ));
-    }
-    let kind: EnvKind = spec
-        .env
-        .parse()
-        .map_err(|e: rci_envs::EnvError| FieldError::new(f("env"), e.to_string()))?;
-    let env = env_config(kind, &spec.env_config_json)
-        .map_err(|p| FieldError::new(f("env_config_json"), p))?;
-    generate_config_with(spec, prefix, env, true)
-}
-
-/// What every env shares, checked, around `env`: episodes, label noise, the policy mix
-/// (`native`: scripted allowed and the default is the paper's mix; else random only, the
-/// default). Remote envs (`rci-env-rpc`) build their configs with it.
-pub fn generate_config_with<E>(
-    spec: &v1::GenerateSpec,
-    prefix: &str,
-    env: E,
-    native: bool,
-) -> Result<GenerateConfig<E>, FieldError> {
-    let f = |name: &str| format!("{prefix}.{name}");
-    if spec.episodes == 0 {
-        return Err(FieldError::new(f("episodes"), "must be positive"));
-    }
-    if spec.episodes > MAX_EPISODES {
-        return Err(FieldError::new(
-            f("episodes"),
-            format!("{} exceeds the limit of {MAX_EPISODES}", spec.episodes),
-        ));
-    }
-    if spec.label_noise_k > MAX_NOISE_K {
-        return Err(FieldError::new(
-            f("label_noise_k"),
-            format!("{} exceeds the limit of {MAX_NOISE_K}", spec.label_noise_k),
-        ));
-    }
-    let mix = if spec.policy_mix.is_empty() {
-        if native {
-            PolicyMix::mixed()
-        } else {
-            PolicyMix::single(PolicyKind::Random)
-        }
-    } else {
-        let mut parts = Vec::new();
-        for (i, w) in spec.policy_mix.iter().enumerate() {
-            let field = format!("{}[{i}].policy", f("policy_mix"));
-            let kind: PolicyKind = w
-                .policy
-                .parse()
-                .map_err(|e: String| FieldError::new(field.clone(), e))?;
-            if kind == PolicyKind::Ppo {
-                return Err(FieldError::new(
-                    field,
-                    "ppo needs a checkpoint, which the services do not take yet (random, scripted)",
-                ));
-            }
-            if !native && kind != PolicyKind::Random {
-                return Err(FieldError::new(
-                    field,
-                    format!(
-                        "`{}` reads a native env's observation; a remote env takes `random`",
-                        kind.name()
-                    ),
-                ));
-            }
-            parts.push((kind, w.weight));
-        }
-        if parts.iter().all(|&(_, w)| w == 0) {
-            return Err(FieldError::new(f("policy_mix"), "weights are all zero"));
-        }
-        PolicyMix(parts)
-    };
-    let mut cfg = GenerateConfig::new(env, mix, spec.episodes, spec.seed);
-    cfg.labeler = StopLabeler::new(spec.label_noise_k);
-    Ok(cfg)
-}
-
-/// The wire form of `cfg` (the env config travels as full JSON).
-pub fn generate_spec(cfg: &GenerateConfig) -> v1::GenerateSpec {
-    v1::GenerateSpec {
-        env: cfg.env.kind().name().to_string(),
-        env_config_json: serde_json::to_string(&cfg.env).expect("env configs serialize"),
-        ..spec_common(cfg)
-    }
-}
-
-/// The fields of a spec that do not depend on the env (`env`, `env_config_json` and
-/// `remote_env` empty).
-pub fn spec_common<E>(cfg: &GenerateConfig<E>) -> v1::GenerateSpec {
-    v1::GenerateSpec {
-        env: String::new(),
-        env_config_json: String::new(),
-        policy_mix: cfg
-            .mix
-            .0
-            .iter()
-            .map(|&(p, w)| v1::PolicyWeight {
-                policy: p.name().to_string(),
-                weight: w,
-            })
-            .collect(),
-        episodes: cfg.episodes,
-        seed: cfg.seed,
-        label_noise_k: cfg.labeler.noise.k,
-        remote_env: None,
-    }
-}
 
 /// The default configuration of `kind` with the fields of the JSON object `patch` replaced
 /// (a full config, with its `env` tag, is a patch too), checked where the simulator is
@@ -251,81 +132,4 @@ pub fn check_train_many(specs: &[v1::TrainSpec], prefix: &str) -> Result<&'stati
         }
     }
     Ok(preset0)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn spec() -> v1::GenerateSpec {
-        v1::GenerateSpec {
-            env: "reach".into(),
-            episodes: 10,
-            seed: 3,
-            label_noise_k: 2,
-            ..Default::default()
-        }
-    }
-
-    #[test]
-    fn round_trip_is_exact() {
-        let cfg = generate_config(&spec(), "generate").unwrap();
-        let back = generate_config(&generate_spec(&cfg), "generate").unwrap();
-        assert_eq!(cfg, back);
-    }
-
-    #[test]
-    fn refusals_name_the_field() {
-        type Mutation = fn(&mut v1::GenerateSpec);
-        let cases: Vec<(Mutation, &str)> = vec![
-            (
-                |s: &mut v1::GenerateSpec| s.env = "mars".into(),
-                "generate.env",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| s.episodes = 0,
-                "generate.episodes",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| s.episodes = MAX_EPISODES + 1,
-                "generate.episodes",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| s.label_noise_k = MAX_NOISE_K + 1,
-                "generate.label_noise_k",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| s.env_config_json = "{".into(),
-                "generate.env_config_json",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| s.env_config_json = r#"{"warp": 9}"#.into(),
-                "generate.env_config_json",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| {
-                    s.policy_mix = vec![v1::PolicyWeight {
-                        policy: "greedy".into(),
-                        weight: 1,
-                    }]
-                },
-                "generate.policy_mix[0].policy",
-            ),
-            (
-                |s: &mut v1::GenerateSpec| {
-                    s.policy_mix = vec![v1::PolicyWeight {
-                        policy: "random".into(),
-                        weight: 0,
-                    }]
-                },
-                "generate.policy_mix",
-            ),
-        ];
-        for (mutate, field) in cases {
-            let mut s = spec();
-            mutate(&mut s);
-            let e = generate_config(&s, "generate").unwrap_err();
-            assert_eq!(e.field, field, "{e}");
-        }
-    }
 }

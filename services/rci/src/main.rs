@@ -56,7 +56,8 @@ enum Command {
     Job(cmd::job::JobArgs),
     /// Print throughput figures (simulators, datasets, this machine's matmul ceiling).
     Bench(cmd::bench::BenchArgs),
-    /// Show what libtorch sees (device, CUDA, threads).
+    /// What this binary and machine are: commit, build profile, CPU model and ISA level,
+    /// libtorch version, threads, device, bf16 units (the record every report carries).
     Doctor,
     /// grpc.health.v1 check of a running service (exit 0 when SERVING).
     Health(cmd::health::HealthArgs),
@@ -86,14 +87,28 @@ fn main() -> anyhow::Result<()> {
         Command::Protocol(a) => cmd::protocol::run(a),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Bench(a) => cmd::bench::run(a),
-        Command::BenchMemory { transitions } => cmd::bench_learners::learner_memory(transitions),
+        Command::BenchMemory { transitions } => rci_bench::learner_memory(transitions),
         Command::Job(a) => cmd::job::run(a),
         Command::Health(a) => cmd::health::run(a),
         Command::Doctor => {
-            println!("{}", serde_json::to_string_pretty(&rci_nn::torch_info())?);
+            let torch = rci_nn::torch_info();
+            let mut doc = serde_json::to_value(provenance())?;
+            doc["cuda_devices"] = torch.cuda_devices.into();
+            doc["cudnn"] = torch.cudnn.into();
+            doc["bf16_units"] = torch.bf16_units.into();
+            doc["auto_matmul"] = torch.auto_matmul.name().into();
+            println!("{}", serde_json::to_string_pretty(&doc)?);
             Ok(())
         }
     }
+}
+
+/// This binary's commit and profile (build.rs) and the machine it runs on.
+fn provenance() -> rci_nn::Provenance {
+    rci_nn::Provenance::collect(rci_nn::Build {
+        commit: env!("RCI_BUILD_COMMIT"),
+        profile: env!("RCI_BUILD_PROFILE"),
+    })
 }
 
 fn init_tracing(filter: &str, json: bool) -> anyhow::Result<()> {

@@ -112,6 +112,33 @@ fn forbidden_dependency_edges() {
             broken.push(format!("rci-core -> {t}"));
         }
     }
+    // The plumbing every service binary links (rci-service) knows no learner or rollout
+    // type: turning a wire spec into a rollout config lives in rci-env-rpc.
+    let plumbing = reach(&crates, "rci-service");
+    for l in [
+        "rci-rollout",
+        "rci-data",
+        "rci-nn",
+        "rci-decomp",
+        "rci-bcql",
+        "rci-bc",
+        "rci-costs",
+        "rci-eval",
+        "rci-ppo",
+        "rci-pipeline",
+    ] {
+        if plumbing.contains(l) {
+            broken.push(format!("rci-service -> {l}"));
+        }
+    }
+    // What only benchmarks need stays in rci-bench: the CLI parses `rci bench`'s flags and
+    // calls it.
+    let cli = &crates["rci"].1;
+    for b in ["rci-cluster", "rci-shm", "rci-shm-bench"] {
+        if cli.contains(b) {
+            broken.push(format!("rci -> {b} (bench only: rci-bench's)"));
+        }
+    }
     assert!(broken.is_empty(), "forbidden edges: {broken:?}");
 }
 

@@ -102,6 +102,10 @@ async fn malformed_submissions_and_chunks_are_refused() {
             "cost_config_json",
         ),
         (
+            submission(|r| r.cost_config_json = r#"{"decomp": {"hidden": 0}}"#.into()),
+            "cost_config_json.decomp.hidden",
+        ),
+        (
             submission(|r| {
                 r.generate.as_mut().unwrap().episodes = 1_000_000;
                 r.shard_episodes = 1;
@@ -135,7 +139,7 @@ async fn malformed_submissions_and_chunks_are_refused() {
 
     // Malformed trajectory chunks to the redistributor: refused, and nothing spooled.
     let good = {
-        let cfg = rci_service::spec::generate_config(&reach_spec(2, 1, 0), "g").unwrap();
+        let cfg = rci_env_rpc::spec::generate_config(&reach_spec(2, 1, 0), "g").unwrap();
         rci_proto::batch_to_chunks(&rci_rollout::generate(&cfg, &|_| {}).unwrap()).remove(0)
     };
     type Mutation = Box<dyn Fn(&mut v1::TrajectoryChunk)>;

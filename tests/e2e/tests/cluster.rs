@@ -14,7 +14,7 @@ use rci_proto::v1::{self, JobState};
 /// What the embedded path (`rci_rollout::generate` + `rci_costs::dense_costs`) makes of the
 /// same spec.
 fn embedded(spec: &v1::GenerateSpec, method: &str) -> TrajectoryBatch {
-    let cfg = rci_service::spec::generate_config(spec, "generate").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(spec, "generate").unwrap();
     let mut batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let cost_cfg = rci_costs::CostConfig {
         seed: spec.seed,
@@ -469,7 +469,7 @@ async fn upload_one_shard_by_hand(
         .lease
         .unwrap();
     let mut cfg =
-        rci_service::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
+        rci_env_rpc::spec::generate_config(lease.generate.as_ref().unwrap(), "g").unwrap();
     cfg.shard = Some(lease.episode_start..lease.episode_end);
     let part = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let msgs = rci_proto::stream_end::put_shard_messages(

@@ -27,14 +27,27 @@ fn docker_runs() -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
+/// The services whose /metrics compose publishes on 127.0.0.1, with the variable that
+/// names each host port (deploy/docker-compose.yml).
+const METRICS: [(&str, &str); 5] = [
+    ("coordinator", "RCI_METRICS_PORT_COORDINATOR"),
+    ("redistributor", "RCI_METRICS_PORT_REDISTRIBUTOR"),
+    ("learner", "RCI_METRICS_PORT_LEARNER"),
+    ("actor-1", "RCI_METRICS_PORT_ACTOR_1"),
+    ("actor-2", "RCI_METRICS_PORT_ACTOR_2"),
+];
+
 /// `docker-compose -p project -f deploy/docker-compose.yml args...` with the published
-/// ports set (the coordinator's, the learner's policy service's).
-fn compose(project: &str, (port, policy_port): (u16, u16), args: &[&str]) -> std::process::Output {
-    Command::new("docker-compose")
-        .current_dir(repo().join("deploy"))
-        .env("RCI_PORT", port.to_string())
-        .env("RCI_POLICY_PORT", policy_port.to_string())
-        .args(["-p", project, "-f", "docker-compose.yml"])
+/// ports set (the coordinator's, the learner's policy service's, every /metrics).
+fn compose(p: &Project, args: &[&str]) -> std::process::Output {
+    let mut cmd = Command::new("docker-compose");
+    cmd.current_dir(repo().join("deploy"))
+        .env("RCI_PORT", p.port.to_string())
+        .env("RCI_POLICY_PORT", p.policy_port.to_string());
+    for ((_, var), port) in METRICS.iter().zip(p.metrics_ports) {
+        cmd.env(var, port.to_string());
+    }
+    cmd.args(["-p", &p.name, "-f", "docker-compose.yml"])
         .args(args)
         .output()
         .expect("docker-compose runs")
@@ -45,13 +58,25 @@ struct Project {
     name: String,
     port: u16,
     policy_port: u16,
+    metrics_ports: [u16; 5],
 }
 
 impl Drop for Project {
     fn drop(&mut self) {
-        let ports = (self.port, self.policy_port);
-        let _ = compose(&self.name, ports, &["down", "-v", "--timeout", "5"]);
+        let _ = compose(self, &["down", "-v", "--timeout", "5"]);
     }
+}
+
+/// A plain HTTP GET of `/metrics` on the host's published port: what a Prometheus on the
+/// host scrapes.
+fn scrape(port: u16) -> std::io::Result<String> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port))?;
+    s.set_read_timeout(Some(Duration::from_secs(5)))?;
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")?;
+    let mut out = String::new();
+    s.read_to_string(&mut out)?;
+    Ok(out)
 }
 
 fn free_port() -> u16 {
@@ -82,12 +107,9 @@ fn up(prefix: &str) -> Option<Project> {
         name: format!("{prefix}{}", std::process::id()),
         port: free_port(),
         policy_port: free_port(),
+        metrics_ports: std::array::from_fn(|_| free_port()),
     };
-    let up = compose(
-        &project.name,
-        (project.port, project.policy_port),
-        &["up", "-d"],
-    );
+    let up = compose(&project, &["up", "-d"]);
     assert!(
         up.status.success(),
         "compose up: {}",
@@ -170,6 +192,20 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
     assert_eq!(done.episodes_done, 4096);
 
+    // Every live service's /metrics answers on its published host port (actor-1 was just
+    // killed), so a Prometheus on the host scrapes the cluster without container addresses.
+    for ((service, _), port) in METRICS.iter().zip(project.metrics_ports) {
+        if *service == "actor-1" {
+            continue;
+        }
+        let page = scrape(port).unwrap_or_else(|e| panic!("{service} /metrics on {port}: {e}"));
+        assert!(
+            page.starts_with("HTTP/1.1 200") && page.contains("\nrci_"),
+            "{service} /metrics on {port}: {}",
+            &page[..page.len().min(300)]
+        );
+    }
+
     // The shards went through shared memory across containers, and the logs say so.
     let logs = |service: &str| {
         let out = Command::new("docker")
@@ -217,7 +253,7 @@ async fn compose_cluster_finishes_a_job_despite_a_killed_actor() {
         (0..4096).collect::<Vec<_>>(),
         "every episode exactly once"
     );
-    let cfg = rci_service::spec::generate_config(&spec, "generate").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&spec, "generate").unwrap();
     let want = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     assert!(
         got == want,
@@ -556,7 +592,7 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         (0..3072).collect::<Vec<_>>(),
         "every episode exactly once"
     );
-    let cfg = rci_service::spec::generate_config(&spec, "generate").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&spec, "generate").unwrap();
     assert!(
         got == rci_rollout::generate(&cfg, &|_| {}).unwrap(),
         "the dataset differs from the embedded one"

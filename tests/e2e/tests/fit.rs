@@ -21,7 +21,7 @@ async fn a_fitted_model_is_kept_and_applied() {
     let spool = dir.path().join("spool");
     let red = redistributor(spool.clone()).await;
     let mut r = RedistributorClient::new(channel(&red).await);
-    let cfg = rci_service::spec::generate_config(&reach_spec(24, 3, 0), "g").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&reach_spec(24, 3, 0), "g").unwrap();
     let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let tiny = r#"{"decomp": {"hidden": 8, "epochs": 2, "batch_size": 8}}"#;
     let header = |model_id: &str| v1::RedistributeHeader {
@@ -75,6 +75,18 @@ async fn a_fitted_model_is_kept_and_applied() {
         assert_eq!(e.code(), code, "{id}: {e:?}");
         assert!(e.message().starts_with(field), "{field}: {}", e.message());
     }
+    // The same episode id twice: costs come back by id, so the request is refused whole.
+    let mut twice = batch.clone();
+    twice.episodes[1].episode_id = twice.episodes[0].episode_id;
+    let mut h = header("");
+    h.cost_method = "sparse".into();
+    let e = r.redistribute(msgs(h, &twice)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message().starts_with("chunk") && e.message().contains("repeats episode id"),
+        "{}",
+        e.message()
+    );
     let mut bad = header("");
     bad.cost_config_json = r#"{"decomp": {"hidden": 0}}"#.into();
     let e = r.fit(msgs(bad, &batch)).await.unwrap_err();
@@ -106,7 +118,7 @@ async fn concurrent_requests_share_inference_batches_and_keep_their_own_costs() 
     .unwrap();
     let mut r = RedistributorClient::new(channel(&red).await);
     let spec = reach_spec(24, 4, 0);
-    let cfg = rci_service::spec::generate_config(&spec, "g").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&spec, "g").unwrap();
     let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let header = |model_id: &str| v1::RedistributeHeader {
         cost_method: "rci".into(),

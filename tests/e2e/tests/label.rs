@@ -335,3 +335,51 @@ async fn windows_give_the_whole_requests_costs_and_bound_the_fit() {
     half.stop().await;
     red.stop().await;
 }
+
+/// A trajectory so wide that its costed answer (observations, next observations, costs)
+/// would not fit one gRPC message is refused at the door, naming the field and the limit;
+/// the longest one that fits comes back labeled. Before, 300 steps at obs_dim 4096 were
+/// taken in and then failed as an opaque "h2 protocol error".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wide_trajectories_come_back_or_are_refused_at_the_door() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = coordinator(dir.path().join("coord"), &red, 30.0).await;
+    let mut c = coordinator_client(&coord).await;
+    const WIDE: usize = 4096;
+    let h = v1::LabelHeader {
+        obs_dim: WIDE as u32,
+        act_dim: ACT as u32,
+        cost_method: "uniform".into(),
+        seed: 1,
+        ..Default::default()
+    };
+    let wide = |len: usize| v1::UserTrajectory {
+        observations: (0..len * WIDE).map(|i| (i % 97) as f32 * 0.01).collect(),
+        next_observations: Vec::new(),
+        actions: vec![0.25; len * ACT],
+        rewards: vec![1.0; len],
+        first_unsafe: None,
+        terminated: false,
+    };
+    let max = rci_proto::max_episode_steps(WIDE, ACT);
+    assert!((200..300).contains(&max), "{max}");
+    let (got, summary) = label_all(&mut c, h.clone(), vec![wide(max)])
+        .await
+        .expect("the longest trajectory that fits");
+    assert_eq!((summary.episodes, got.len()), (1, max));
+    let e = c
+        .label_trajectories(request(h, vec![wide(max + 1)]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(
+        e.message().starts_with("trajectory[0].rewards: ")
+            && e.message()
+                .contains(&rci_proto::MAX_MESSAGE_BYTES.to_string()),
+        "{}",
+        e.message()
+    );
+    coord.stop().await;
+    red.stop().await;
+}

@@ -177,7 +177,7 @@ async fn every_service_exports_its_metrics() {
     );
     // a fitted model's inference goes through the cross-request batcher
     let mut rc = RedistributorClient::new(channel(&red).await);
-    let cfg = rci_service::spec::generate_config(&reach_spec(24, 3, 0), "g").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&reach_spec(24, 3, 0), "g").unwrap();
     let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let header = |model_id: &str| v1::RedistributeHeader {
         cost_method: if model_id.is_empty() { "rci" } else { "" }.into(),

@@ -56,7 +56,7 @@ fn embedded(env: &str, episodes: u64, seed: u64, noise: u32, method: &str) -> Tr
         }],
         ..Default::default()
     };
-    let cfg = rci_service::spec::generate_config(&native, "generate").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&native, "generate").unwrap();
     let mut batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let cost_cfg = rci_costs::CostConfig {
         seed,

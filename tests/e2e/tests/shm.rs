@@ -29,7 +29,7 @@ fn prefix(test: &str) -> String {
 
 /// What the embedded path makes of `spec` with uniform costs.
 fn embedded(spec: &v1::GenerateSpec) -> rci_core::TrajectoryBatch {
-    let cfg = rci_service::spec::generate_config(spec, "generate").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(spec, "generate").unwrap();
     let mut want = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let costs = rci_costs::dense_costs(
         rci_costs::CostMethod::Uniform,

@@ -146,7 +146,7 @@ async fn a_job_trains_and_evaluates_on_the_learner() {
 
 /// A labeled Safe-reach dataset under `root` (sparse costs: the labeler's own).
 fn reach_dataset(root: &std::path::Path) -> String {
-    let cfg = rci_service::spec::generate_config(&reach_spec(48, 3, 0), "resume").unwrap();
+    let cfg = rci_env_rpc::spec::generate_config(&reach_spec(48, 3, 0), "resume").unwrap();
     let batch = rci_rollout::generate(&cfg, &|_| {}).unwrap();
     let meta = rci_data::DatasetMeta::new(
         cfg.env.kind().name(),

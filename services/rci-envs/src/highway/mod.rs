@@ -129,7 +129,7 @@ pub struct HighwayConfig {
     /// traffic from behind. `[0, 0]` disables it (highway-env's spawn, the ego inside the
     /// pack). Default [200, 1000]: beyond the 200 m perception range, so the start state
     /// does not reveal whether a fast driver will reach the pack in the 40 s; the outcome is
-    /// decided by how it drives on the way (see the module tests and the README's scenario
+    /// decided by how it drives on the way (see the module tests and docs/SIMULATORS.md's Highway
     /// section for the measured stop shares and t*).
     pub initial_clear_distance_m: [f64; 2],
 }

@@ -1,11 +1,8 @@
 pub mod bench;
-pub mod bench_env;
-pub mod bench_learners;
-pub mod bench_policy;
-pub mod bench_system;
 pub mod costs;
 pub mod dataset;
 pub mod env;
+pub mod flags;
 pub mod health;
 pub mod interop;
 pub mod job;

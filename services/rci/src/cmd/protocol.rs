@@ -9,9 +9,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use rci_envs::EnvKind;
-use rci_pipeline::{Behaviour, Composition, PipelineConfig, ProtocolConfig};
+use rci_pipeline::{PipelineConfig, ProtocolConfig};
 
-use crate::cmd::run::{BehaviourArg, CompositionArg, MatmulArg, PresetArg};
+use crate::cmd::flags::{CompositionArg, DataFlags, PresetArg, TrainFlags};
 use crate::progress::Bars;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -52,41 +52,19 @@ pub struct ProtocolArgs {
     /// Selection tolerance in normalized return.
     #[arg(long, default_value_t = 0.1)]
     pub delta: f64,
-    /// BCQ-L seeds per (method, budget) [default: the preset's].
-    #[arg(long)]
-    pub seeds: Option<usize>,
-    /// Episodes per dataset [default: the preset's].
-    #[arg(long)]
-    pub episodes: Option<u64>,
-    /// BCQ-L gradient updates per run [default: the preset's].
-    #[arg(long)]
-    pub updates: Option<usize>,
-    /// PPO env steps [default: the preset's].
-    #[arg(long)]
-    pub ppo_steps: Option<usize>,
-    /// The goal-seeking behaviour of every dataset: ppo (trained first, the paper) or
-    /// scripted (the env's own driver: no PPO to train, for a protocol in minutes).
-    #[arg(long, value_enum)]
-    pub behaviour: Option<BehaviourArg>,
-    /// Evaluation episodes per run, for the selection [default: the preset's].
-    #[arg(long)]
-    pub eval_episodes: Option<u64>,
+    #[command(flatten)]
+    pub data: DataFlags,
+    #[command(flatten)]
+    pub train: TrainFlags,
     /// BCQ-L runs trained together as one stacked model (1: each alone).
     #[arg(long, default_value_t = rci_pipeline::DEFAULT_STACK_RUNS)]
     pub stack_runs: usize,
-    /// BCQ-L matmul operands [default: the preset's] (see `rci run --matmul`).
-    #[arg(long, value_enum)]
-    pub matmul: Option<MatmulArg>,
     /// Output directory.
     #[arg(long, default_value = "out/protocol")]
     pub out: PathBuf,
 }
 
 pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
-    let preset = match a.preset {
-        PresetArg::Default => rci_pipeline::Preset::Default,
-        PresetArg::Paper => rci_pipeline::Preset::Paper,
-    };
     let envs = match a.env {
         EnvsArg::Highway => vec![EnvKind::Highway],
         EnvsArg::Reach => vec![EnvKind::Reach],
@@ -95,55 +73,26 @@ pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
     let core: Vec<PipelineConfig> = envs
         .into_iter()
         .map(|env| {
-            let mut c = PipelineConfig::for_preset(preset, env);
-            if let Some(v) = a.seeds {
-                c.seeds = v;
-            }
-            if let Some(v) = a.episodes {
-                c.episodes = v;
-            }
-            if let Some(v) = a.updates {
-                c.bcql.updates = v;
-            }
-            if let Some(v) = a.ppo_steps {
-                c.ppo.total_timesteps = v;
-            }
-            if let Some(v) = a.eval_episodes {
-                c.eval_episodes = v;
-            }
-            if let Some(v) = a.matmul {
-                c.bcql.matmul = v.into();
-            }
-            if let Some(b) = a.behaviour {
-                c.behaviour = match b {
-                    BehaviourArg::Ppo => Behaviour::Ppo,
-                    BehaviourArg::Scripted => Behaviour::Scripted,
-                };
-            }
+            let mut c = PipelineConfig::for_preset(a.preset.into(), env);
+            a.data.apply(&mut c);
+            a.train.apply(&mut c);
             c
         })
         .collect();
     let mut cfg = ProtocolConfig::paper(core);
     cfg.percentiles = a.percentiles;
-    cfg.compositions = a
-        .compositions
-        .iter()
-        .map(|c| match c {
-            CompositionArg::Mixed => Composition::Mixed,
-            CompositionArg::Seeker => Composition::Seeker,
-            CompositionArg::Random => Composition::Random,
-        })
-        .collect();
+    cfg.compositions = a.compositions.iter().map(|&c| c.into()).collect();
     cfg.noise = a.noise;
     cfg.fresh_eval_episodes = a.fresh_eval_episodes;
     cfg.delta = a.delta;
     cfg.stack_runs = a.stack_runs;
     let out = a.out;
-    let result = rci_pipeline::protocol(&cfg, &out, &Bars::default(), &mut |cell| {
+    let mut result = rci_pipeline::protocol(&cfg, &out, &Bars::default(), &mut |cell| {
         rci_report::write_sweep_report(&cell.sweep, &cell.dir)?;
         tracing::info!(cell = %cell.name(), "cell done");
         Ok(())
     })?;
+    result.provenance = Some(crate::provenance());
     let md = rci_report::write_protocol_report(&result, &out)
         .with_context(|| format!("writing the protocol report into {}", out.display()))?;
     println!("{}", std::fs::read_to_string(&md)?);

@@ -7,34 +7,10 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use rci_costs::CostMethod;
 use rci_envs::EnvKind;
-use rci_pipeline::{Behaviour, Composition, PipelineConfig, Preset};
+use rci_pipeline::PipelineConfig;
 
+use crate::cmd::flags::{CompositionArg, DataFlags, PresetArg, TrainFlags};
 use crate::progress::Bars;
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum PresetArg {
-    /// About 10-20 minutes on 2 CPU cores.
-    Default,
-    /// The paper's Table 1/2 scale (GPU hours).
-    Paper,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum BehaviourArg {
-    Ppo,
-    Scripted,
-}
-
-/// Which behaviours make the dataset (the paper's Figure 5).
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum CompositionArg {
-    /// Goal-seeker and random, equal episodes (the default).
-    Mixed,
-    /// The goal-seeker only (`--behaviour`: PPO or scripted).
-    Seeker,
-    /// The random policy only.
-    Random,
-}
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -47,27 +23,16 @@ pub struct RunArgs {
     /// override it).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// The goal-seeking half of the dataset: ppo (trained first, the paper) or scripted.
-    #[arg(long, value_enum)]
-    pub behaviour: Option<BehaviourArg>,
     /// Which behaviours make the dataset: mixed (default), seeker or random.
     #[arg(long, value_enum)]
     pub composition: Option<CompositionArg>,
     /// Seed of the whole run.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// BCQ-L seeds per method.
-    #[arg(long)]
-    pub seeds: Option<usize>,
-    /// Episodes in the mixed dataset.
-    #[arg(long)]
-    pub episodes: Option<u64>,
-    /// BCQ-L gradient updates per run.
-    #[arg(long)]
-    pub updates: Option<usize>,
-    /// PPO env steps.
-    #[arg(long)]
-    pub ppo_steps: Option<usize>,
+    #[command(flatten)]
+    pub data: DataFlags,
+    #[command(flatten)]
+    pub train: TrainFlags,
     /// Budget: this percentile (0-100) of each method's per-trajectory costs.
     #[arg(long, allow_negative_numbers = true)]
     pub budget_percentile: Option<f64>,
@@ -82,9 +47,6 @@ pub struct RunArgs {
     /// Label noise K.
     #[arg(long)]
     pub label_noise: Option<u32>,
-    /// Final evaluation episodes per BCQ-L run.
-    #[arg(long)]
-    pub eval_episodes: Option<u64>,
     /// BCQ-L runs trained at once (CPU).
     #[arg(long)]
     pub parallel_runs: Option<usize>,
@@ -102,10 +64,6 @@ pub struct RunArgs {
     /// those N).
     #[arg(long, value_parser = parse_placement)]
     pub rci_placement: Option<rci_decomp::Placement>,
-    /// BCQ-L matmul operands [default: the preset's]: `auto` (bf16 where the CPU has bf16
-    /// matrix units), `f32` or `bf16`; master weights and Adam stay f32.
-    #[arg(long, value_enum)]
-    pub matmul: Option<MatmulArg>,
     /// Output directory (default: out/run/<env>).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -115,23 +73,6 @@ pub struct RunArgs {
 pub enum NegativeCostsArg {
     Keep,
     ClipRescale,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum MatmulArg {
-    Auto,
-    F32,
-    Bf16,
-}
-
-impl From<MatmulArg> for rci_nn::MatmulPrecision {
-    fn from(a: MatmulArg) -> Self {
-        match a {
-            MatmulArg::Auto => Self::Auto,
-            MatmulArg::F32 => Self::F32,
-            MatmulArg::Bf16 => Self::Bf16,
-        }
-    }
 }
 
 fn parse_placement(s: &str) -> Result<rci_decomp::Placement, String> {
@@ -162,41 +103,15 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             serde_json::from_str::<PipelineConfig>(&text)
                 .with_context(|| format!("{}: not a run config", p.display()))?
         }
-        None => PipelineConfig::for_preset(
-            match a.preset {
-                PresetArg::Default => Preset::Default,
-                PresetArg::Paper => Preset::Paper,
-            },
-            a.env,
-        ),
+        None => PipelineConfig::for_preset(a.preset.into(), a.env),
     };
-    if let Some(b) = a.behaviour {
-        cfg.behaviour = match b {
-            BehaviourArg::Ppo => Behaviour::Ppo,
-            BehaviourArg::Scripted => Behaviour::Scripted,
-        };
-    }
+    a.data.apply(&mut cfg);
+    a.train.apply(&mut cfg);
     if let Some(c) = a.composition {
-        cfg.composition = match c {
-            CompositionArg::Mixed => Composition::Mixed,
-            CompositionArg::Seeker => Composition::Seeker,
-            CompositionArg::Random => Composition::Random,
-        };
+        cfg.composition = c.into();
     }
     if let Some(v) = a.seed {
         cfg.seed = v;
-    }
-    if let Some(v) = a.seeds {
-        cfg.seeds = v;
-    }
-    if let Some(v) = a.episodes {
-        cfg.episodes = v;
-    }
-    if let Some(v) = a.updates {
-        cfg.bcql.updates = v;
-    }
-    if let Some(v) = a.ppo_steps {
-        cfg.ppo.total_timesteps = v;
     }
     if let Some(v) = a.budget_percentile {
         cfg.budget_percentile = v;
@@ -213,9 +128,6 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(v) = a.label_noise {
         cfg.label_noise = v;
     }
-    if let Some(v) = a.eval_episodes {
-        cfg.eval_episodes = v;
-    }
     if let Some(v) = a.parallel_runs {
         cfg.parallel_runs = v;
     }
@@ -231,15 +143,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(v) = a.rci_placement {
         cfg.costs.decomp.placement = v;
     }
-    if let Some(v) = a.matmul {
-        cfg.bcql.matmul = v.into();
-    }
     cfg.validate()?;
     let out = a
         .out
         .unwrap_or_else(|| PathBuf::from("out/run").join(cfg.env_kind().name()));
     let start = std::time::Instant::now();
-    let result = rci_pipeline::run(&cfg, &out.join("work"), &Bars::default())?;
+    let mut result = rci_pipeline::run(&cfg, &out.join("work"), &Bars::default())?;
+    result.provenance = Some(crate::provenance());
     let files = rci_report::write_report(&result, &out)
         .with_context(|| format!("writing the report into {}", out.display()))?;
     println!("\n{}", rci_report::results_table(&result));

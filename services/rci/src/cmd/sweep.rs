@@ -9,6 +9,7 @@ use anyhow::Context;
 use clap::Args;
 use rci_pipeline::{PipelineConfig, StoredDataset, SweepConfig};
 
+use crate::cmd::flags::TrainFlags;
 use crate::progress::Bars;
 
 #[derive(Debug, Args)]
@@ -19,15 +20,8 @@ pub struct SweepArgs {
     /// Budget percentiles, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "10,20,30,40,50")]
     pub percentiles: Vec<f64>,
-    /// BCQ-L seeds per (method, budget) [default: the run's].
-    #[arg(long)]
-    pub seeds: Option<usize>,
-    /// Gradient updates per run [default: the run's].
-    #[arg(long)]
-    pub updates: Option<usize>,
-    /// Evaluation episodes per run, for the selection [default: the run's].
-    #[arg(long)]
-    pub eval_episodes: Option<u64>,
+    #[command(flatten)]
+    pub train: TrainFlags,
     /// Evaluation episodes per seed of each selected budget, on fresh seeds.
     #[arg(long, default_value_t = 1000)]
     pub fresh_eval_episodes: u64,
@@ -44,7 +38,7 @@ pub struct SweepArgs {
 
 pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     let config_path = a.run.join("config.json");
-    let pc: PipelineConfig = serde_json::from_slice(
+    let mut pc: PipelineConfig = serde_json::from_slice(
         &std::fs::read(&config_path)
             .with_context(|| format!("{}: run `rci run` first", config_path.display()))?,
     )
@@ -61,16 +55,8 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
         );
         datasets.push(ds);
     }
+    a.train.apply(&mut pc);
     let mut cfg = SweepConfig::for_run(&pc, a.percentiles, a.fresh_eval_episodes, a.delta);
-    if let Some(u) = a.updates {
-        cfg.bcql.updates = u;
-    }
-    if let Some(s) = a.seeds {
-        cfg.seeds = s;
-    }
-    if let Some(e) = a.eval_episodes {
-        cfg.eval_episodes = e;
-    }
     cfg.stack_runs = a.stack_runs;
     let out = a.out.unwrap_or_else(|| a.run.join("sweep"));
     let result = rci_pipeline::sweep(&cfg, &datasets, &out.join("runs"), &Bars::default())?;

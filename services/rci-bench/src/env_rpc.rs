@@ -125,7 +125,7 @@ fn native_rows(t: &mut Table, quick: bool) -> anyhow::Result<()> {
 fn python_rows(t: &mut Table, quick: bool) -> anyhow::Result<()> {
     let episodes: u64 = if quick { 2 } else { 8 };
     let kwargs = serde_json::to_string(&serde_json::from_str::<serde_json::Value>(HIGHWAY_V0)?)?;
-    let out = super::bench_learners::python(
+    let out = crate::learners::python(
         "env_step.py",
         &[kwargs.clone(), episodes.to_string(), "1".into()],
     )?;
@@ -142,7 +142,7 @@ fn python_rows(t: &mut Table, quick: bool) -> anyhow::Result<()> {
         env!("CARGO_MANIFEST_DIR"),
         "/../../examples/python/env_server.py"
     );
-    let mut child = Command::new(super::bench::venv_python())
+    let mut child = Command::new(crate::venv_python())
         .arg(script)
         .args([
             "--listen",

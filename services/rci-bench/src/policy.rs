@@ -184,7 +184,7 @@ fn python_rows(t: &mut Table, dir: &std::path::Path, min: Duration, local: &[f64
         .map_err(anyhow::Error::from)
         .and_then(|()| {
             let args = [file.display().to_string(), min.as_secs_f64().to_string()];
-            let out = super::bench_learners::python("policy_act.py", &args)?;
+            let out = crate::learners::python("policy_act.py", &args)?;
             Ok(serde_json::from_str::<serde_json::Value>(out.trim())?)
         });
     for (i, n) in [1usize, 256].into_iter().enumerate() {
