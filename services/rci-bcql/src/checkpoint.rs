@@ -11,7 +11,7 @@
 //! * `state.json`: the full config (seed included), dimensions, budget, update counter, Adam
 //!   step counts and the training RNG's exact position.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -38,7 +38,8 @@ pub struct CheckpointState {
     pub budget_d: f64,
     pub q_thres: f64,
     pub updates_done: u64,
-    pub adam_steps: HashMap<String, u64>,
+    /// Ordered, so a checkpoint's bytes do not depend on the process's hash seed.
+    pub adam_steps: BTreeMap<String, u64>,
     pub rng: RngState,
     /// Informational (the exact value is in `optimizer.safetensors`).
     pub lambda: f64,

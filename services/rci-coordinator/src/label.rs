@@ -380,6 +380,18 @@ pub(crate) async fn label(
     mut stream: Streaming<v1::LabelRequest>,
 ) -> Result<mpsc::Receiver<Result<v1::LabelResponse, Status>>, Status> {
     let t0 = Instant::now();
+    // held until the answer's last message is sent (or the request fails)
+    let permit = state
+        .label_permits
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| {
+            Status::resource_exhausted(format!(
+                "label: {} label requests are in progress, the limit (label_max_concurrent); \
+             retry later",
+                state.cfg.label_max_concurrent.max(1)
+            ))
+        })?;
     let spooled = read_request(state, &mut stream).await?;
     let span = tracing::info_span!(
         "label_job",
@@ -405,6 +417,7 @@ pub(crate) async fn label(
     let state = state.clone();
     tokio::spawn(
         async move {
+            let _permit = permit;
             if let Err(s) = costs_and_store(&state, spooled, &tx, t0).await {
                 tracing::warn!(error = %s, "label job failed");
                 let _ = tx.send(Err(s)).await;

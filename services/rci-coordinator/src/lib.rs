@@ -63,6 +63,9 @@ rci_service::service_config! {
         label_fit_max_bytes: u64 = 1 << 30,
         /// Bytes of steps one label request may spool to disk in all.
         label_max_bytes: u64 = 64 << 30,
+        /// Label requests served at once; one more is answered RESOURCE_EXHAUSTED at once
+        /// (each holds a few windows in memory and a redistributor call).
+        label_max_concurrent: u32 = 4,
         /// Milliseconds between the driver's scans (and job watchers' polls).
         poll_ms: u64 = 200,
         /// Seconds in-flight work may run on after a shutdown signal.
@@ -266,6 +269,8 @@ pub(crate) struct State {
     /// gives every job a fresh budget.
     pub train_attempts: std::sync::Mutex<std::collections::HashMap<String, u32>>,
     pub metrics: CoordinatorMetrics,
+    /// One permit per label request in progress ([`CoordinatorConfig::label_max_concurrent`]).
+    pub label_permits: Arc<tokio::sync::Semaphore>,
 }
 
 /// Why a connection to another service was not made.
@@ -333,7 +338,11 @@ pub async fn serve(
     let metrics = rci_service::Metrics::new("coordinator");
     let coordinator_metrics = CoordinatorMetrics::register(&metrics)?;
     let metrics_listen = cfg.metrics_listen.clone();
+    let label_permits = Arc::new(tokio::sync::Semaphore::new(
+        cfg.label_max_concurrent.max(1) as usize
+    ));
     let state = Arc::new(State {
+        label_permits,
         store,
         cfg,
         wake: Notify::new(),

@@ -20,7 +20,9 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use crate::spool::{load_job, release, shard_path, write_spool};
+use crate::spool::{
+    MODELS, RELEASED, load_job, release, shard_path, tombstone, write_spool, write_tombstone,
+};
 use crate::{batcher, inbox};
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<v1::TrajectoryChunk, Status>> + Send>>;
@@ -59,6 +61,15 @@ impl Redistributor for Service {
             }
         };
         check_job_id("key.job_id", &key.job_id)?;
+        if key.job_id == MODELS || key.job_id == RELEASED {
+            return Err(Status::from(FieldError::new(
+                "key.job_id",
+                format!(
+                    "`{}` is a reserved name of the spool, not a job",
+                    key.job_id
+                ),
+            )));
+        }
         let span = tracing::info_span!("put_shard", job_id = %key.job_id, shard_id = key.shard_id);
         async move {
             let start = Instant::now();
@@ -75,10 +86,33 @@ impl Redistributor for Service {
             };
             check_episode_ids(&key, &batch)?;
             let path = shard_path(&self.spool, &key.job_id, key.shard_id);
-            let written = tokio::task::spawn_blocking(move || write_spool(&path, &chunks))
-                .await
-                .map_err(|e| Status::internal(e.to_string()))?
-                .map_err(|e| Status::internal(format!("spooling the shard: {e}")))?;
+            let (spool, job_id) = (self.spool.clone(), key.job_id.clone());
+            // Written, then checked against the job's release: whichever comes first, the
+            // shard of a released job does not stay (release writes its tombstone before it
+            // removes the job's directory).
+            let written = tokio::task::spawn_blocking(move || {
+                let n = write_spool(&path, &chunks)?;
+                if tombstone(&spool, &job_id).exists() {
+                    std::fs::remove_file(&path)?;
+                    let _ = std::fs::remove_dir(spool.join(&job_id)); // only if empty
+                    return Ok(None);
+                }
+                Ok::<_, std::io::Error>(Some(n))
+            })
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(|e| Status::internal(format!("spooling the shard: {e}")))?;
+            let Some(written) = written else {
+                tracing::info!(
+                    episodes = batch.num_episodes(),
+                    "shard of a released job arrived late; not kept"
+                );
+                return Err(Status::failed_precondition(format!(
+                    "key.job_id: job `{}` was released (finished, failed or cancelled); the \
+                     shard was not kept",
+                    key.job_id
+                )));
+            };
             let secs = start.elapsed().as_secs_f64().max(1e-9);
             let (grpc_bytes, shm_bytes) = match via {
                 BulkPath::Grpc => (path_bytes, 0),
@@ -258,22 +292,30 @@ impl Redistributor for Service {
     ) -> Result<Response<v1::ReleaseJobResponse>, Status> {
         let job_id = request.into_inner().job_id;
         check_job_id("job_id", &job_id)?;
-        if job_id == MODELS {
+        if job_id == MODELS || job_id == RELEASED {
             return Err(Status::from(FieldError::new(
                 "job_id",
-                "names the model store, not a job",
+                "names a store of the spool, not a job",
             )));
         }
         // a fitted model is released like a job's spool (the label path fits one per request)
-        let dir = if job_id.starts_with("model-") {
+        let model = job_id.starts_with("model-");
+        let dir = if model {
             self.spool.join(MODELS).join(&job_id)
         } else {
             self.spool.join(&job_id)
         };
-        let (shards, bytes) = tokio::task::spawn_blocking(move || release(&dir))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?
-            .map_err(|e| Status::internal(format!("removing the spool of {job_id}: {e}")))?;
+        let spool = self.spool.clone();
+        let id = job_id.clone();
+        let (shards, bytes) = tokio::task::spawn_blocking(move || {
+            if !model {
+                write_tombstone(&spool, &id)?;
+            }
+            release(&dir)
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(|e| Status::internal(format!("removing the spool of {job_id}: {e}")))?;
         tracing::info!(%job_id, shards, bytes, "spool released");
         Ok(Response::new(v1::ReleaseJobResponse {
             shards_removed: shards,
@@ -281,9 +323,6 @@ impl Redistributor for Service {
         }))
     }
 }
-
-/// Fitted models live under `<spool>/models/<model_id>/`.
-const MODELS: &str = "models";
 
 async fn read_header(
     stream: &mut Streaming<v1::RedistributeRequest>,

@@ -52,6 +52,16 @@ pub async fn serve(
     let mut server = cfg.security().server()?;
     std::fs::create_dir_all(&cfg.spool_dir)
         .map_err(|e| ServeError::Spool(cfg.spool_dir.clone(), e))?;
+    // what a crash or a shard landing after its job's release left behind
+    let swept =
+        spool::sweep(&cfg.spool_dir).map_err(|e| ServeError::Spool(cfg.spool_dir.clone(), e))?;
+    tracing::info!(
+        orphan_jobs = swept.orphan_jobs,
+        partial_files = swept.partial_files,
+        expired_tombstones = swept.expired_tombstones,
+        bytes = swept.bytes,
+        "spool swept"
+    );
     let addr: Option<SocketAddr> = listener.local_addr().ok();
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let inbox = match cfg.bulk_path {

@@ -397,3 +397,66 @@ async fn an_oversize_message_is_resource_exhausted() {
     coord.stop().await;
     red.stop().await;
 }
+
+/// A shard an actor was still uploading when its job ended (a cancel, or a duplicate lease
+/// finishing late) lands after the release and is not kept; a restarted redistributor
+/// sweeps what a crash left: released jobs' directories and half-written files.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shards_after_a_release_and_crash_leftovers_are_not_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let spool = dir.path().join("spool");
+    let red = redistributor(spool.clone()).await;
+    let mut r = RedistributorClient::new(channel(&red).await);
+    let chunk = {
+        let cfg = rci_env_rpc::spec::generate_config(&reach_spec(2, 1, 0), "g").unwrap();
+        rci_proto::batch_to_chunks(&rci_rollout::generate(&cfg, &|_| {}).unwrap()).remove(0)
+    };
+    let put = |job_id: &str, shard_id: u32| {
+        let key = v1::ShardKey {
+            job_id: job_id.into(),
+            shard_id,
+            shm_sequence: None,
+            episode_start: 0,
+            episode_end: 2,
+        };
+        tokio_stream::iter(rci_proto::stream_end::put_shard_messages(
+            key,
+            vec![chunk.clone()],
+        ))
+    };
+    r.put_shard(put("job-a", 0)).await.unwrap();
+    let released = r
+        .release_job(v1::ReleaseJobRequest {
+            job_id: "job-a".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(released.shards_removed, 1);
+    // the in-flight upload lands 0.2 s later: refused, and nothing of it stays
+    let e = r.put_shard(put("job-a", 1)).await.unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().starts_with("key.job_id: "), "{}", e.message());
+    assert!(!spool.join("job-a").exists(), "a late shard was kept");
+    for reserved in ["models", "released"] {
+        let e = r.put_shard(put(reserved, 0)).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{reserved}: {e:?}");
+    }
+    // other jobs are untouched
+    r.put_shard(put("job-b", 0)).await.unwrap();
+    red.stop().await;
+
+    // What a crash leaves: a released job's directory (crash between the tombstone and the
+    // removal) and a half-written shard of a live job.
+    std::fs::create_dir_all(spool.join("job-a")).unwrap();
+    std::fs::write(spool.join("job-a").join("shard-000003.pb"), b"late").unwrap();
+    std::fs::write(spool.join("job-b").join(".shard-000001.pb.tmp-77"), b"half").unwrap();
+    let red = redistributor(spool.clone()).await;
+    assert!(!spool.join("job-a").exists(), "the orphan was not swept");
+    assert!(!spool.join("job-b").join(".shard-000001.pb.tmp-77").exists());
+    assert!(
+        spool.join("job-b").join("shard-000000.pb").exists(),
+        "a live job's shard was swept"
+    );
+    red.stop().await;
+}

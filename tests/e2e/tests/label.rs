@@ -383,3 +383,73 @@ async fn wide_trajectories_come_back_or_are_refused_at_the_door() {
     coord.stop().await;
     red.stop().await;
 }
+
+/// Label requests past `label_max_concurrent` are answered RESOURCE_EXHAUSTED at once; the
+/// permit comes back when a request ends, so the next one is served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn label_requests_past_the_cap_are_refused_until_one_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let red = redistributor(dir.path().join("spool")).await;
+    let coord = rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
+        data_dir: dir.path().join("coord"),
+        redistributor: red.uri(),
+        poll_ms: 50,
+        grace_s: 5.0,
+        label_max_concurrent: 1,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let mut c = coordinator_client(&coord).await;
+    // the first request stays open: its trajectories come when the test says so
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    let mut held = c.clone();
+    let first = tokio::spawn(async move {
+        let mut s = held
+            .label_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        let mut n = 0u64;
+        while let Some(m) = s.message().await? {
+            if let Some(label_response::Msg::Summary(sum)) = m.msg {
+                n = sum.episodes;
+            }
+        }
+        Ok::<_, tonic::Status>(n)
+    });
+    let mut msgs = rci_proto::stream_end::label_messages(header("uniform"), trajectories());
+    tx.send(msgs.remove(0)).await.unwrap(); // the header
+    // wait until the coordinator holds the first request's permit
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let refused = loop {
+        match c
+            .label_trajectories(request(header("uniform"), trajectories()))
+            .await
+        {
+            Err(e) => break e,
+            Ok(_) => {
+                assert!(std::time::Instant::now() < deadline, "never refused");
+                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            }
+        }
+    };
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(
+        refused.message().starts_with("label: ")
+            && refused.message().contains("label_max_concurrent"),
+        "{}",
+        refused.message()
+    );
+    for m in msgs {
+        tx.send(m).await.unwrap();
+    }
+    drop(tx);
+    assert_eq!(first.await.unwrap().unwrap(), trajectories().len() as u64);
+    // the permit is back
+    let (_, summary) = label_all(&mut c, header("uniform"), trajectories())
+        .await
+        .expect("served after the first ended");
+    assert_eq!(summary.episodes, trajectories().len() as u64);
+    coord.stop().await;
+    red.stop().await;
+}
