@@ -3,7 +3,7 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement profile-check
+.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement profile-check dashboards-check
 
 image: setup
 	bash deploy/build-image.sh
@@ -58,6 +58,17 @@ osrl-agreement: setup
 	$(CARGO) build --release -p rci
 	"$${RCI_CACHE:-$${XDG_CACHE_HOME:-$$HOME/.cache}/rci}/venv-py/bin/python" tests/osrl/agreement.py \
 		--rci "$${CARGO_TARGET_DIR:-target}/release/rci" --work $(AGREE_WORK) $(AGREE_ARGS)
+
+# The Grafana dashboards against a real Prometheus (Debian's, installed when missing) and
+# the services' real JSON logs, on the compose cluster (tests/observability/check_dashboards.py).
+dashboards-check: setup
+	@command -v prometheus >/dev/null || { \
+		SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+		DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y --no-install-recommends prometheus \
+		|| { $$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y --no-install-recommends prometheus; }; }
+	RCI_IMAGE_PROFILE=dev bash deploy/build-image.sh
+	$(CARGO) build -p rci
+	python3 tests/observability/check_dashboards.py
 
 # Coverage-guided fuzzing of every parser of untrusted input (cargo-fuzz on nightly; says so
 # and stops without one). `fuzz` explores for FUZZ_SECONDS per target from a random seed;

@@ -25,8 +25,17 @@ fn main() {
     }
     let commit = match git(&["-C", root, "rev-parse", "--short=12", "HEAD"]) {
         Some(hash) if !hash.is_empty() => {
-            let dirty = git(&["-C", root, "status", "--porcelain", "--untracked-files=no"])
-                .is_some_and(|s| !s.is_empty());
+            // --no-optional-locks: `status` must not refresh .git/index, which would rerun
+            // this script on every build
+            let dirty = git(&[
+                "--no-optional-locks",
+                "-C",
+                root,
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+            ])
+            .is_some_and(|s| !s.is_empty());
             if dirty { format!("{hash}+dirty") } else { hash }
         }
         _ => "unknown".to_string(),

@@ -28,16 +28,7 @@ pub(crate) fn python(script: &str, args: &[String]) -> anyhow::Result<String> {
     if let Some(p) = torch_pythonpath() {
         cmd.env("PYTHONPATH", p);
     }
-    let out = cmd.output()?;
-    anyhow::ensure!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-            .lines()
-            .last()
-            .unwrap_or("failed")
-    );
-    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+    crate::stdout_of(cmd)
 }
 
 pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {

@@ -250,10 +250,14 @@ fn python_highway_steps(steps: usize) -> anyhow::Result<f64> {
         env!("CARGO_MANIFEST_DIR"),
         "/../../tests/parity/bench_highway_env.py"
     );
-    let out = Command::new(&py)
-        .arg(script)
-        .arg(steps.to_string())
-        .output()?;
+    let mut cmd = Command::new(&py);
+    cmd.arg(script).arg(steps.to_string());
+    Ok(stdout_of(cmd)?.trim().parse()?)
+}
+
+/// A reference script's standard output; its last line of stderr when it fails.
+pub(crate) fn stdout_of(mut cmd: Command) -> anyhow::Result<String> {
+    let out = cmd.output()?;
     anyhow::ensure!(
         out.status.success(),
         "{}",
@@ -262,5 +266,5 @@ fn python_highway_steps(steps: usize) -> anyhow::Result<f64> {
             .last()
             .unwrap_or("failed")
     );
-    Ok(String::from_utf8_lossy(&out.stdout).trim().parse()?)
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }

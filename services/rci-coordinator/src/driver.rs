@@ -175,6 +175,25 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         Err(e) => return Outcome::Fail(format!("stored spec: {e}")),
     };
     let id = &job.job_id;
+    // the writer task takes the spec; the training part stays here
+    let (train, train_many) = (spec.train.clone(), spec.train_many.clone());
+    let training = match (&train, &train_many) {
+        (Some(t), _) => Some(crate::Training::One(t)),
+        (None, many) if !many.is_empty() => Some(crate::Training::Many(many)),
+        _ => None,
+    };
+    // A retried job (its learner or this coordinator died mid-train) finds its dataset
+    // already written, atomically: it trains on that instead of costing and writing again.
+    let path = state.output_path(id);
+    if written_by(&path, id) == Some(spec.generate.episodes) {
+        tracing::info!(path = %path.display(), "dataset already written; reusing it");
+        if let Some(t) = training
+            && let Some(o) = train_on_learner(state, id, &path, t).await
+        {
+            return o;
+        }
+        return Outcome::Done(path.display().to_string());
+    }
     let _ = state.store.set_stage(id, "redistribute", now_ms());
     let t0 = Instant::now();
     let channel = match state.dial(&state.cfg.redistributor).await {
@@ -245,9 +264,7 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         ));
     }
     let _ = state.store.set_stage(id, "write", now_ms());
-    let path = state.output_path(id);
     let job_id = id.clone();
-    let train = (spec.train.clone(), spec.train_many.clone());
     let written = tokio::task::spawn_blocking(move || {
         let env_json = serde_json::to_value(&spec.generate.env).map_err(|e| e.to_string())?;
         let mut meta = DatasetMeta::new(
@@ -282,17 +299,19 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         Ok(Err(e)) => return Outcome::Fail(format!("writing the dataset: {e}")),
         Err(e) => return Outcome::Fail(format!("writer task: {e}")),
     };
-    let training = match &train {
-        (Some(t), _) => Some(crate::Training::One(t)),
-        (None, many) if !many.is_empty() => Some(crate::Training::Many(many)),
-        _ => None,
-    };
     if let Some(t) = training
         && let Some(o) = train_on_learner(state, id, &path, t).await
     {
         return o;
     }
     Outcome::Done(path.display().to_string())
+}
+
+/// Episodes of the dataset at `path` if this job wrote it (its metadata names the job; a
+/// dataset appears only whole, by rename).
+fn written_by(path: &std::path::Path, job_id: &str) -> Option<u64> {
+    let (meta, _) = rci_data::read_meta(path).ok()?;
+    (meta.extra.get("job_id")?.as_str()? == job_id).then_some(meta.episodes)
 }
 
 /// How long to wait before asking again a learner that is still training the job's run.

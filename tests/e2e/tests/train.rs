@@ -411,11 +411,25 @@ async fn a_coordinator_restarted_during_training_waits_for_it() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     act.stop().await;
     coord.kill().await;
+    let dataset = dir
+        .path()
+        .join("coord/jobs")
+        .join(&job.job_id)
+        .join("dataset.parquet");
+    let written = std::fs::metadata(&dataset)
+        .and_then(|m| m.modified())
+        .expect("the dataset is written before the train stage");
     let again = coordinator_with(dir.path().join("coord"), &red, 30.0, Some(&lrn)).await;
     let mut c = coordinator_client(&again).await;
     let done = wait_job(&mut c, &job.job_id, Duration::from_secs(300)).await;
     assert_eq!(done.state(), JobState::Succeeded, "{done:?}");
     assert!(done.train.is_some(), "{done:?}");
+    // the retry trained on the dataset already written: not costed and written again
+    assert_eq!(
+        std::fs::metadata(&dataset).unwrap().modified().unwrap(),
+        written,
+        "the retried job rewrote its dataset"
+    );
     again.stop().await;
     lrn.stop().await;
     red.stop().await;
