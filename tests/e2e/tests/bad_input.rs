@@ -452,6 +452,10 @@ async fn shards_after_a_release_and_crash_leftovers_are_not_kept() {
     std::fs::write(spool.join("job-a").join("shard-000003.pb"), b"late").unwrap();
     std::fs::write(spool.join("job-b").join(".shard-000001.pb.tmp-77"), b"half").unwrap();
     let red = redistributor(spool.clone()).await;
+    // the sweep runs before the server answers its first call
+    let mut r = RedistributorClient::new(channel(&red).await);
+    let e = r.put_shard(put("models", 0)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
     assert!(!spool.join("job-a").exists(), "the orphan was not swept");
     assert!(!spool.join("job-b").join(".shard-000001.pb.tmp-77").exists());
     assert!(
