@@ -38,19 +38,33 @@ pub async fn coordinator_with(
     lease_ttl_s: f64,
     learner: Option<&Server>,
 ) -> Server {
-    rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
-        data_dir,
-        redistributor: redistributor.uri(),
+    coordinator_from(rci_coordinator::CoordinatorConfig {
         learner: learner.map(Server::uri),
         lease_ttl_s,
         heartbeat_s: (lease_ttl_s / 4.0).min(1.0),
         shard_episodes: 16,
+        ..coordinator_config(data_dir, redistributor)
+    })
+    .await
+}
+
+/// The tests' coordinator settings (fast polls, a short grace) around `data_dir`, with the
+/// rest at the defaults, for a test that changes one more field.
+pub fn coordinator_config(
+    data_dir: PathBuf,
+    redistributor: &Server,
+) -> rci_coordinator::CoordinatorConfig {
+    rci_coordinator::CoordinatorConfig {
+        data_dir,
+        redistributor: redistributor.uri(),
         poll_ms: 50,
         grace_s: 5.0,
         ..Default::default()
-    })
-    .await
-    .expect("coordinator")
+    }
+}
+
+pub async fn coordinator_from(cfg: rci_coordinator::CoordinatorConfig) -> Server {
+    rci_cluster::coordinator(cfg).await.expect("coordinator")
 }
 
 pub async fn learner(data_dir: PathBuf, dataset_root: PathBuf) -> Server {

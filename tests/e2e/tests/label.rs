@@ -390,16 +390,11 @@ async fn wide_trajectories_come_back_or_are_refused_at_the_door() {
 async fn label_requests_past_the_cap_are_refused_until_one_ends() {
     let dir = tempfile::tempdir().unwrap();
     let red = redistributor(dir.path().join("spool")).await;
-    let coord = rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
-        data_dir: dir.path().join("coord"),
-        redistributor: red.uri(),
-        poll_ms: 50,
-        grace_s: 5.0,
+    let coord = coordinator_from(rci_coordinator::CoordinatorConfig {
         label_max_concurrent: 1,
-        ..Default::default()
+        ..coordinator_config(dir.path().join("coord"), &red)
     })
-    .await
-    .unwrap();
+    .await;
     let mut c = coordinator_client(&coord).await;
     // the first request stays open: its trajectories come when the test says so
     let (tx, rx) = tokio::sync::mpsc::channel(64);

@@ -85,16 +85,11 @@ async fn a_large_label_request_costs_the_services_a_few_windows() {
     }
     let dir = tempfile::tempdir().unwrap();
     let red = redistributor(dir.path().join("spool")).await;
-    let coord = rci_cluster::coordinator(rci_coordinator::CoordinatorConfig {
-        data_dir: dir.path().join("coord"),
-        redistributor: red.uri(),
-        poll_ms: 50,
-        grace_s: 5.0,
+    let coord = coordinator_from(rci_coordinator::CoordinatorConfig {
         label_window_bytes: WINDOW,
-        ..Default::default()
+        ..coordinator_config(dir.path().join("coord"), &red)
     })
-    .await
-    .unwrap();
+    .await;
     let mut c = coordinator_client(&coord).await;
     // a small request first: thread pools, connections and allocator arenas are then in the
     // baseline, not counted against the large one
