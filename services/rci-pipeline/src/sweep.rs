@@ -241,6 +241,10 @@ pub struct SweepResult {
     /// these were recorded count 0). Absent in older results: zeros.
     #[serde(default)]
     pub work: SweepTimes,
+    /// Which binary and machine made it (filled by the caller that knows its build; runs
+    /// found in the cache may have been trained by an earlier one).
+    #[serde(default)]
+    pub provenance: Option<rci_nn::Provenance>,
 }
 
 /// Wall time of a sweep's phases: in [`SweepResult::times`] this invocation's (cached runs
@@ -647,6 +651,7 @@ pub fn sweep(
         seconds: start.elapsed().as_secs_f64(),
         times,
         work,
+        provenance: None,
     })
 }
 

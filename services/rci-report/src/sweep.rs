@@ -18,6 +18,9 @@ pub fn sweep_markdown(r: &SweepResult) -> String {
     let mut s = String::new();
     let c = &r.config;
     let _ = writeln!(s, "# Budget sweep\n");
+    if let Some(p) = &r.provenance {
+        let _ = writeln!(s, "Provenance: {}.\n", p.line());
+    }
     let _ = writeln!(
         s,
         "{} BCQ-L seeds per (method, budget), {} updates each, {} evaluation episodes per run; \

@@ -88,7 +88,9 @@ pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
     cfg.stack_runs = a.stack_runs;
     let out = a.out;
     let mut result = rci_pipeline::protocol(&cfg, &out, &Bars::default(), &mut |cell| {
-        rci_report::write_sweep_report(&cell.sweep, &cell.dir)?;
+        let mut sweep = cell.sweep.clone();
+        sweep.provenance = Some(crate::provenance());
+        rci_report::write_sweep_report(&sweep, &cell.dir)?;
         tracing::info!(cell = %cell.name(), "cell done");
         Ok(())
     })?;

@@ -59,7 +59,8 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     let mut cfg = SweepConfig::for_run(&pc, a.percentiles, a.fresh_eval_episodes, a.delta);
     cfg.stack_runs = a.stack_runs;
     let out = a.out.unwrap_or_else(|| a.run.join("sweep"));
-    let result = rci_pipeline::sweep(&cfg, &datasets, &out.join("runs"), &Bars::default())?;
+    let mut result = rci_pipeline::sweep(&cfg, &datasets, &out.join("runs"), &Bars::default())?;
+    result.provenance = Some(crate::provenance());
     let md = rci_report::write_sweep_report(&result, &out)
         .with_context(|| format!("writing the sweep report into {}", out.display()))?;
     println!("{}", std::fs::read_to_string(&md)?);
