@@ -396,38 +396,55 @@ async fn label_requests_past_the_cap_are_refused_until_one_ends() {
     })
     .await;
     let mut c = coordinator_client(&coord).await;
-    // the first request stays open: its trajectories come when the test says so
-    let (tx, rx) = tokio::sync::mpsc::channel(64);
-    let mut held = c.clone();
-    let first = tokio::spawn(async move {
-        let mut s = held
-            .label_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await?
-            .into_inner();
-        let mut n = 0u64;
-        while let Some(m) = s.message().await? {
-            if let Some(label_response::Msg::Summary(sum)) = m.msg {
-                n = sum.episodes;
+    // A request held open (its trajectories come when the test says so) takes the one
+    // permit; a second is then refused. Which of two racing calls gets the permit is up to
+    // the server, so a round where the held one lost is played again.
+    let mut refused = None;
+    for _round in 0..20 {
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        let mut held = c.clone();
+        let first = tokio::spawn(async move {
+            let mut s = held
+                .label_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await?
+                .into_inner();
+            let mut n = 0u64;
+            while let Some(m) = s.message().await? {
+                if let Some(label_response::Msg::Summary(sum)) = m.msg {
+                    n = sum.episodes;
+                }
+            }
+            Ok::<_, tonic::Status>(n)
+        });
+        let mut msgs = rci_proto::stream_end::label_messages(header("uniform"), trajectories());
+        tx.send(msgs.remove(0)).await.unwrap(); // the header
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        let probe = label_all(&mut c, header("uniform"), trajectories()).await;
+        for m in msgs {
+            // the held call may have been refused, and its stream closed: nothing to send
+            let _ = tx.send(m).await;
+        }
+        drop(tx);
+        match (probe, first.await.unwrap()) {
+            (Err(e), Ok(n)) => {
+                assert_eq!(
+                    n,
+                    trajectories().len() as u64,
+                    "the held request was labeled"
+                );
+                refused = Some(e);
+                break;
+            }
+            // the probe took the permit first, or an earlier round's call still held it as
+            // it finished: a refusal is always RESOURCE_EXHAUSTED; play again
+            (probe, held) => {
+                for e in [probe.err(), held.err()].into_iter().flatten() {
+                    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+                }
             }
         }
-        Ok::<_, tonic::Status>(n)
-    });
-    let mut msgs = rci_proto::stream_end::label_messages(header("uniform"), trajectories());
-    tx.send(msgs.remove(0)).await.unwrap(); // the header
-    // wait until the coordinator holds the first request's permit
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-    let refused = loop {
-        match c
-            .label_trajectories(request(header("uniform"), trajectories()))
-            .await
-        {
-            Err(e) => break e,
-            Ok(_) => {
-                assert!(std::time::Instant::now() < deadline, "never refused");
-                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-            }
-        }
-    };
+    }
+    let refused = refused.expect("the held request never got the permit first in 20 rounds");
     assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
     assert!(
         refused.message().starts_with("label: ")
@@ -435,15 +452,21 @@ async fn label_requests_past_the_cap_are_refused_until_one_ends() {
         "{}",
         refused.message()
     );
-    for m in msgs {
-        tx.send(m).await.unwrap();
-    }
-    drop(tx);
-    assert_eq!(first.await.unwrap().unwrap(), trajectories().len() as u64);
-    // the permit is back
-    let (_, summary) = label_all(&mut c, header("uniform"), trajectories())
-        .await
-        .expect("served after the first ended");
+    // the permit comes back when the held request's task ends (just after its last message)
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    let summary = loop {
+        match label_all(&mut c, header("uniform"), trajectories()).await {
+            Ok((_, summary)) => break summary,
+            Err(e) if e.code() == Code::ResourceExhausted => {
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "the permit never came back"
+                );
+                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            }
+            Err(e) => panic!("{e:?}"),
+        }
+    };
     assert_eq!(summary.episodes, trajectories().len() as u64);
     coord.stop().await;
     red.stop().await;
