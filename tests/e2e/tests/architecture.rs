@@ -79,11 +79,10 @@ fn forbidden_dependency_edges() {
         "rci-shm",
         "iceoryx2",
     ];
-    let domain = [
-        "rci-core",
-        "rci-envs",
-        "rci-data",
+    // the learning layer: what rolls out, stores, fits, trains and evaluates
+    let learning = [
         "rci-rollout",
+        "rci-data",
         "rci-nn",
         "rci-decomp",
         "rci-bcql",
@@ -92,10 +91,14 @@ fn forbidden_dependency_edges() {
         "rci-eval",
         "rci-ppo",
         "rci-pipeline",
+    ];
+    let domain = learning.iter().copied().chain([
+        "rci-core",
+        "rci-envs",
         "rci-report",
         "rci-wire",
         "rci-interop",
-    ];
+    ]);
     let mut broken = Vec::new();
     for c in domain {
         assert!(crates.contains_key(c), "no crate `{c}` in the workspace");
@@ -115,18 +118,7 @@ fn forbidden_dependency_edges() {
     // The plumbing every service binary links (rci-service) knows no learner or rollout
     // type: turning a wire spec into a rollout config lives in rci-env-rpc.
     let plumbing = reach(&crates, "rci-service");
-    for l in [
-        "rci-rollout",
-        "rci-data",
-        "rci-nn",
-        "rci-decomp",
-        "rci-bcql",
-        "rci-bc",
-        "rci-costs",
-        "rci-eval",
-        "rci-ppo",
-        "rci-pipeline",
-    ] {
+    for l in learning {
         if plumbing.contains(l) {
             broken.push(format!("rci-service -> {l}"));
         }
