@@ -3,7 +3,7 @@
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement profile-check dashboards-check
+.PHONY: setup run test bench lint parity image cluster-up cluster-down fuzz fuzz-smoke osrl-agreement profile-check dashboards-check soak
 
 image: setup
 	bash deploy/build-image.sh
@@ -69,6 +69,17 @@ dashboards-check: setup
 	RCI_IMAGE_PROFILE=dev bash deploy/build-image.sh
 	$(CARGO) build -p rci
 	python3 tests/observability/check_dashboards.py
+
+# The chaos soak against the compose cluster (tests/e2e/tests/compose.rs): SOAK_JOBS mixed
+# jobs from SOAK_CLIENTS clients over SOAK_SECONDS while a random service process is killed
+# every 20-40 s; then every job's outcome, the spool, /dev/shm and each service's memory.
+SOAK_SECONDS ?= 600
+SOAK_JOBS ?= 20
+SOAK_CLIENTS ?= 5
+soak: setup
+	RCI_IMAGE_PROFILE=dev bash deploy/build-image.sh
+	RCI_SOAK_SECONDS=$(SOAK_SECONDS) RCI_SOAK_JOBS=$(SOAK_JOBS) RCI_SOAK_CLIENTS=$(SOAK_CLIENTS) \
+		$(CARGO) test -p rci-e2e --test compose -- --ignored --nocapture compose_cluster_soak_loses_nothing
 
 # Coverage-guided fuzzing of every parser of untrusted input (cargo-fuzz on nightly; says so
 # and stops without one). `fuzz` explores for FUZZ_SECONDS per target from a random seed;

@@ -45,11 +45,29 @@ def check(cond, msg):
         raise CheckFailed(msg)
 
 
+# Vectors wider than this are one fixed-size-list column (format 3, SCHEMA.md).
+WIDE_VECTOR_DIM = 256
+
+
 def expected_columns(obs_dim, act_dim):
     cols = list(SCALARS)
     for prefix, dim in (("obs_", obs_dim), ("next_obs_", obs_dim), ("act_", act_dim)):
-        cols += [(f"{prefix}{j}", pa.float32(), False) for j in range(dim)]
+        if dim > WIDE_VECTOR_DIM:
+            item = pa.field("item", pa.float32(), nullable=False)
+            cols.append((prefix.rstrip("_"), pa.list_(item, dim), False))
+        else:
+            cols += [(f"{prefix}{j}", pa.float32(), False) for j in range(dim)]
     return cols
+
+
+def vectors(table, df, prefix, dim):
+    """A vector as a (rows, dim) float32 matrix, from either layout."""
+    if dim > WIDE_VECTOR_DIM:
+        flat = table.column(prefix.rstrip("_")).combine_chunks().flatten().to_numpy()
+        return flat.reshape(-1, dim)
+    if not len(df):
+        return np.zeros((0, dim), np.float32)
+    return np.column_stack([df[f"{prefix}{j}"].to_numpy() for j in range(dim)])
 
 
 def run(path):
@@ -60,7 +78,10 @@ def run(path):
     check(schema_md.get(b"rci.dataset") == md[b"rci.dataset"],
           "table.schema.metadata lacks the `rci.dataset` JSON of the file metadata")
     meta = json.loads(md[b"rci.dataset"])
-    check(meta.get("format_version") == 2, f"format_version is {meta.get('format_version')!r}, expected 2")
+    wide = any(d > WIDE_VECTOR_DIM for d in (meta.get("obs_dim", 0), meta.get("act_dim", 0)))
+    want_version = 3 if wide else 2
+    check(meta.get("format_version") == want_version,
+          f"format_version is {meta.get('format_version')!r}, expected {want_version}")
     for key in ("env", "env_config", "policy_mix", "labeler", "seed", "episodes", "obs_dim",
                 "act_dim", "created_by", "versions", "extra"):
         check(key in meta, f"rci.dataset lacks `{key}`")
@@ -127,8 +148,8 @@ def run(path):
     check((safe["cost_sum"] == 0).all() and (safe["stops"] == 0).all(), "a safe episode has a cost or a stop flag")
 
     # the vectors as plain numpy matrices
-    obs = np.column_stack([df[f"obs_{j}"].to_numpy() for j in range(obs_dim)]) if len(df) else np.zeros((0, obs_dim))
-    act = np.column_stack([df[f"act_{j}"].to_numpy() for j in range(act_dim)]) if len(df) else np.zeros((0, act_dim))
+    obs = vectors(table, df, "obs_", obs_dim)
+    act = vectors(table, df, "act_", act_dim)
     check(obs.shape == (len(df), obs_dim), f"observation matrix has shape {obs.shape}")
     check(np.isfinite(obs).all() and np.isfinite(act).all(), "non-finite observation or action")
 

@@ -10,9 +10,9 @@ use prost::Message;
 use rci_data::{DatasetMeta, PolicyWeight};
 use rci_jobs::{JobRecord, JobState};
 use rci_proto::MAX_MESSAGE_BYTES;
-use rci_proto::chunk::Assembler;
 use rci_proto::v1::redistributor_client::RedistributorClient;
 use rci_proto::v1::{self, redistribute_request};
+use rci_rollout::EnvSource;
 use rci_service::now_ms;
 use tokio::sync::watch;
 use tracing::Instrument;
@@ -223,46 +223,66 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         Ok(r) => r.into_inner(),
         Err(s) => return status_outcome(s),
     };
-    let mut asm = Assembler::new();
-    let mut bytes = 0usize;
+    // Chunks hold whole episodes: each is checked and appended to the dataset as it
+    // arrives, so the coordinator holds a chunk and the writer's row group, not the job.
+    let want = spec.generate.episodes;
+    let (tmp_path, (od, ad)) = (path.clone(), spec.generate.env.dims());
+    let writer = tokio::task::spawn_blocking(move || {
+        if let Some(dir) = tmp_path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        rci_data::DatasetWriter::create(&tmp_path, od, ad, &rci_data::WriteOptions::default())
+            .map_err(|e| e.to_string())
+    })
+    .await;
+    let mut writer = match writer {
+        Ok(Ok(w)) => w,
+        Ok(Err(e)) => return Outcome::Fail(format!("writing the dataset: {e}")),
+        Err(e) => return Outcome::Fail(format!("writer task: {e}")),
+    };
+    let (mut bytes, mut steps, mut next_id) = (0usize, 0usize, 0u64);
     loop {
-        match stream.message().await {
-            Ok(Some(c)) => {
-                bytes += c.encoded_len();
-                if let Err(e) = asm.push(c) {
-                    return Outcome::Fail(format!("redistributor sent a bad chunk: {e}"));
-                }
-            }
+        let c = match stream.message().await {
+            Ok(Some(c)) => c,
             Ok(None) => break,
             Err(s) => return status_outcome(s),
+        };
+        bytes += c.encoded_len();
+        let batch = match rci_proto::chunk::chunks_to_batch([c]) {
+            Ok(b) => b,
+            Err(e) => return Outcome::Fail(format!("redistributor sent a bad chunk: {e}")),
+        };
+        // Exactly once: episode i of the dataset is episode id i, for every id.
+        for e in &batch.episodes {
+            if e.episode_id != next_id || next_id >= want {
+                return Outcome::Fail(format!(
+                    "exactly-once check failed: episode {} where {next_id} of 0..{want} was due",
+                    e.episode_id
+                ));
+            }
+            next_id += 1;
         }
+        steps += batch.len();
+        writer = match tokio::task::spawn_blocking(move || writer.append(&batch).map(|()| writer))
+            .await
+        {
+            Ok(Ok(w)) => w,
+            Ok(Err(e)) => return Outcome::Fail(format!("writing the dataset: {e}")),
+            Err(e) => return Outcome::Fail(format!("writer task: {e}")),
+        };
     }
-    let batch = match asm.finish() {
-        Ok(Some(b)) => b,
-        Ok(None) => return Outcome::Fail("redistributor returned no trajectories".into()),
-        Err(e) => return Outcome::Fail(format!("redistributed batch: {e}")),
-    };
+    if next_id != want {
+        return Outcome::Fail(format!(
+            "exactly-once check failed: {next_id} episodes for 0..{want}"
+        ));
+    }
     let secs = t0.elapsed().as_secs_f64().max(1e-9);
     tracing::info!(
         grpc_bytes = bytes,
         mb_per_s = bytes as f64 / 1e6 / secs,
-        steps = batch.len(),
-        "dense costs received"
+        steps,
+        "dense costs received and written"
     );
-    // Exactly once: episode i of the dataset is episode id i, for every id.
-    let ids_ok = batch.num_episodes() as u64 == spec.generate.episodes
-        && batch
-            .episodes
-            .iter()
-            .enumerate()
-            .all(|(i, e)| e.episode_id == i as u64);
-    if !ids_ok {
-        return Outcome::Fail(format!(
-            "exactly-once check failed: {} episodes for 0..{}",
-            batch.num_episodes(),
-            spec.generate.episodes
-        ));
-    }
     let _ = state.store.set_stage(id, "write", now_ms());
     let job_id = id.clone();
     let written = tokio::task::spawn_blocking(move || {
@@ -272,8 +292,9 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
             env_json,
             spec.generate.labeler,
             spec.generate.seed,
-            &batch,
+            &rci_core::TrajectoryBatch::new(od, ad),
         );
+        meta.episodes = want;
         meta.policy_mix = spec
             .generate
             .mix
@@ -287,10 +308,7 @@ async fn assemble(state: &State, job: &JobRecord) -> Outcome {
         if let Ok(c) = serde_json::to_value(&spec.cost_config) {
             meta.extra.insert("cost_config".into(), c);
         }
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        }
-        rci_data::write_dataset(&path, &batch, &meta).map_err(|e| e.to_string())?;
+        writer.finish(&meta).map_err(|e| e.to_string())?;
         Ok::<_, String>(path)
     })
     .await;

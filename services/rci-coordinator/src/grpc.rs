@@ -101,13 +101,6 @@ pub(crate) fn validate_submission(
         ));
     }
     if let Some(remote) = generate.env.remote() {
-        if r.train.is_some() {
-            return Err(FieldError::new(
-                "train",
-                "a remote env's dataset cannot train on the learner: its online evaluation \
-                 needs one of rci's simulators",
-            ));
-        }
         let needs_labels = !matches!(method, CostMethod::Vanilla | CostMethod::Sparse);
         if !remote.spec.reports_unsafe && needs_labels {
             return Err(FieldError::new(
@@ -163,6 +156,24 @@ pub(crate) fn validate_submission(
                 generate.env.max_steps(),
                 cfg.max_shard_bytes
             ),
+        ));
+    }
+    // A job evaluates on the env it rolled out on; another env is the learner's Train.
+    if let Some(field) = r
+        .train
+        .iter()
+        .chain(&r.train_many)
+        .any(|t| t.eval_env.is_some())
+        .then_some(if r.train.is_some() {
+            "train.eval_env"
+        } else {
+            "train_many[].eval_env"
+        })
+    {
+        return Err(FieldError::new(
+            field,
+            "a job's runs evaluate on the job's own env; to evaluate on another env server, \
+             call the learner's Train on the job's dataset",
         ));
     }
     let train = match &r.train {

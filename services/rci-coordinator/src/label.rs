@@ -592,9 +592,14 @@ async fn costs_and_store(
     let dir = path.parent().expect("a job output has a dir").to_path_buf();
     let p = path.clone();
     let (od, ad) = (h.obs_dim, h.act_dim);
+    // row groups of about a window: the writer gathers no more than the label path holds
+    let options = WriteOptions {
+        row_group_bytes: usize::try_from(state.cfg.label_window_bytes).unwrap_or(usize::MAX),
+        ..WriteOptions::default()
+    };
     let mut writer = tokio::task::spawn_blocking(move || {
         std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        DatasetWriter::create(&p, od, ad, &WriteOptions::default()).map_err(|e| e.to_string())
+        DatasetWriter::create(&p, od, ad, &options).map_err(|e| e.to_string())
     })
     .await
     .map_err(|e| Status::internal(e.to_string()))?

@@ -207,6 +207,8 @@ impl TrainStored {
             eval_episodes: self.eval_episodes,
             seed: self.seed,
             learner: self.learner.clone(),
+            // a job's runs evaluate on the job's own env (submission refuses another)
+            eval_env: None,
         }
     }
 }

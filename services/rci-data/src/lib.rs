@@ -33,13 +33,18 @@
 //! | `next_obs_0` .. `next_obs_{obs_dim-1}` | float32 | s_{t+1} (at the stop step: the state the action led to) |
 //! | `act_0` .. `act_{act_dim-1}` | float32 | a_t in [-1, 1] |
 //!
+//! A vector wider than [`schema::WIDE_VECTOR_DIM`] is one `FixedSizeList<float32>` column
+//! instead (`obs`, `next_obs`, `act`; format 3), so that a writer's footer, which holds
+//! every column chunk's metadata until the file is finished, stays small whatever the width.
+//!
 //! Floats are PLAIN-encoded (no dictionary); the id, step, label, per-episode integer and
-//! policy columns use dictionary + RLE. Row groups hold [`ROW_GROUP_ROWS`] rows; pages
+//! policy columns use dictionary + RLE. Row groups hold at most [`ROW_GROUP_ROWS`] rows
+//! (a [`DatasetWriter`] gathers small appends up to [`ROW_GROUP_BYTES`]); pages
 //! are snappy-compressed (see [`WriteOptions`] for why). Min/max statistics are kept for
 //! the scalar columns only.
 //!
 //! The file's key-value metadata holds `rci.dataset`, the JSON of [`DatasetMeta`]
-//! (`format_version` = [`FORMAT_VERSION`]), and `rci.stats`, the JSON of
+//! (`format_version` = [`format_version_for`] its dimensions), and `rci.stats`, the JSON of
 //! [`rci_core::DatasetStats`] computed at write time. The same two keys are in the Arrow
 //! schema's metadata (inside arrow-rs's `ARROW:schema`), so pyarrow's
 //! `pq.read_table(p).schema.metadata` shows them and a pyarrow rewrite keeps them.
@@ -75,11 +80,13 @@ pub use bench::{
 pub use checksum::{ByteRange, CHECKSUMS_KEY, Checksums};
 pub use error::DataError;
 pub use meta::{
-    DatasetMeta, FORMAT_VERSION, META_KEY, PolicyWeight, STATS_KEY, created_by, versions,
+    DatasetMeta, FORMAT_VERSION, META_KEY, PolicyWeight, STATS_KEY, created_by, format_version_for,
+    versions,
 };
 pub use read::{read_dataset, read_meta};
 pub use write::{
-    DatasetWriter, ROW_GROUP_ROWS, WriteOptions, WriteReport, write_dataset, write_dataset_with,
+    DatasetWriter, ROW_GROUP_BYTES, ROW_GROUP_ROWS, WriteOptions, WriteReport, write_dataset,
+    write_dataset_with,
 };
 
 /// Re-exported so callers can pick a [`WriteOptions::compression`] without depending on

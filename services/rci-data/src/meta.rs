@@ -5,8 +5,19 @@ use std::collections::BTreeMap;
 use rci_core::{StopLabeler, TrajectoryBatch};
 use serde::{Deserialize, Serialize};
 
-/// The on-disk format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 2;
+/// The newest on-disk format version this build writes and reads. Version 3 stores vectors
+/// wider than [`crate::schema::WIDE_VECTOR_DIM`] as one list column; a file without one is
+/// written as version 2, which it is byte for byte, so older readers keep reading it.
+pub const FORMAT_VERSION: u32 = 3;
+
+/// The version a file of these dimensions is written as (see [`FORMAT_VERSION`]).
+pub fn format_version_for(obs_dim: usize, act_dim: usize) -> u32 {
+    if crate::schema::is_wide(obs_dim) || crate::schema::is_wide(act_dim) {
+        3
+    } else {
+        2
+    }
+}
 /// The oldest version readers accept (version 1 has no `gt_margin`: it reads as unknown).
 pub const OLDEST_READABLE_VERSION: u32 = 1;
 
@@ -30,7 +41,8 @@ pub struct PolicyWeight {
 /// and on read); [`DatasetMeta::new`] fills them from the batch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetMeta {
-    /// [`FORMAT_VERSION`] of the writer; readers refuse other versions.
+    /// The file's format version ([`format_version_for`] its dimensions); readers refuse
+    /// versions newer than theirs.
     pub format_version: u32,
     /// Environment name (`highway`, ...).
     pub env: String,
@@ -72,7 +84,7 @@ impl DatasetMeta {
         }
         let n = batch.num_episodes().max(1) as f64;
         Self {
-            format_version: FORMAT_VERSION,
+            format_version: format_version_for(batch.obs_dim, batch.act_dim),
             env: env.into(),
             env_config,
             policy_mix: counts

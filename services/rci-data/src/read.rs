@@ -198,9 +198,9 @@ fn read_dataset_unguarded(path: &Path) -> Result<(TrajectoryBatch, DatasetMeta),
         source,
     })?;
     // an older file is now a batch of the current shape (its missing columns unknown), so
-    // writing it back writes the current version
+    // writing it back writes the current version for its dimensions
     let meta = DatasetMeta {
-        format_version: FORMAT_VERSION,
+        format_version: crate::meta::format_version_for(meta.obs_dim, meta.act_dim),
         ..meta
     };
     Ok((batch, meta))
@@ -389,9 +389,9 @@ struct Layout {
     indices: Vec<usize>,
     /// Scalar batch columns the file predates (read as unknown).
     absent: Vec<&'static str>,
-    obs: Vec<String>,
-    next_obs: Vec<String>,
-    act: Vec<String>,
+    obs: schema::VectorLayout,
+    next_obs: schema::VectorLayout,
+    act: schema::VectorLayout,
 }
 
 impl Layout {
@@ -430,26 +430,53 @@ impl Layout {
                 find(c.name, &|found| found == &t, &|| t.to_string())?;
             }
         }
-        let layout_of = |prefix: &str, dim: usize| schema::vector_columns(prefix, dim);
-        let obs = layout_of(schema::OBS_PREFIX, meta.obs_dim);
-        let next_obs = layout_of(schema::NEXT_OBS_PREFIX, meta.obs_dim);
-        let act = layout_of(schema::ACT_PREFIX, meta.act_dim);
-        for column in obs.iter().chain(&next_obs).chain(&act) {
-            find(column, &|found| found == &DataType::Float32, &|| {
-                DataType::Float32.to_string()
-            })?;
+        let v = meta.format_version;
+        let obs = schema::VectorLayout::in_file(schema::OBS_PREFIX, meta.obs_dim, v);
+        let next_obs = schema::VectorLayout::in_file(schema::NEXT_OBS_PREFIX, meta.obs_dim, v);
+        let act = schema::VectorLayout::in_file(schema::ACT_PREFIX, meta.act_dim, v);
+        for v in [&obs, &next_obs, &act] {
+            match v {
+                schema::VectorLayout::Columns(names) => {
+                    for column in names {
+                        find(column, &|found| found == &DataType::Float32, &|| {
+                            DataType::Float32.to_string()
+                        })?;
+                    }
+                }
+                schema::VectorLayout::List { name, dim } => {
+                    let want = schema::list_type(*dim);
+                    // the item field's name and nullability are the writer's business
+                    let ok = |found: &DataType| match found {
+                        DataType::FixedSizeList(f, n) => {
+                            *n as usize == *dim && f.data_type() == &DataType::Float32
+                        }
+                        _ => false,
+                    };
+                    find(name, &ok, &|| want.to_string())?;
+                }
+            }
         }
         for (prefix, dim, what) in [
             (schema::OBS_PREFIX, meta.obs_dim, "obs_dim"),
             (schema::NEXT_OBS_PREFIX, meta.obs_dim, "obs_dim"),
             (schema::ACT_PREFIX, meta.act_dim, "act_dim"),
         ] {
-            let extra = format!("{prefix}{dim}");
-            if schema.index_of(&extra).is_ok() {
-                return Err(DataError::MetaMismatch {
-                    path: path.to_path_buf(),
-                    problem: format!("column `{extra}` exists but meta says {what} = {dim}"),
-                });
+            // a per-component column past the width, or the other layout's columns
+            let other = if matches!(
+                schema::VectorLayout::in_file(prefix, dim, v),
+                schema::VectorLayout::List { .. }
+            ) {
+                format!("{prefix}0")
+            } else {
+                prefix.trim_end_matches('_').to_string()
+            };
+            for extra in [format!("{prefix}{dim}"), other] {
+                if schema.index_of(&extra).is_ok() {
+                    return Err(DataError::MetaMismatch {
+                        path: path.to_path_buf(),
+                        problem: format!("column `{extra}` exists but meta says {what} = {dim}"),
+                    });
+                }
             }
         }
         Ok(Self {
@@ -530,14 +557,40 @@ fn required<'b>(
     }
 }
 
-/// Interleave `dim` float columns into the row-major `out` (`rows x dim`).
+/// One vector's rows into the row-major `out` (`rows x dim`): a list column's values as they
+/// are, or `dim` float columns interleaved.
 fn scatter(
     path: &Path,
     rb: &RecordBatch,
-    names: &[String],
+    layout: &schema::VectorLayout,
     row: usize,
     out: &mut [f32],
 ) -> Result<(), DataError> {
+    let names = match layout {
+        schema::VectorLayout::List { name, dim } => {
+            let list = required(path, rb, name, row)?.as_fixed_size_list();
+            if list.values().null_count() > 0 {
+                return Err(DataError::NullValue {
+                    path: path.to_path_buf(),
+                    column: name.clone(),
+                    row,
+                });
+            }
+            // a sliced list array slices its values too; rows are `dim` values apart
+            let from = list.value_offset(0) as usize;
+            let values = list.values().as_primitive::<Float32Type>().values();
+            debug_assert_eq!(out.len() % (*dim).max(1), 0);
+            let Some(src) = values.get(from..from + out.len()) else {
+                return Err(DataError::Corrupt {
+                    path: path.to_path_buf(),
+                    reason: format!("column `{name}` holds fewer values than its rows"),
+                });
+            };
+            out.copy_from_slice(src);
+            return Ok(());
+        }
+        schema::VectorLayout::Columns(names) => names,
+    };
     let dim = names.len();
     let mut cols = Vec::with_capacity(dim);
     for name in names {
@@ -568,7 +621,7 @@ fn read_part(
         reason: e.to_string(),
     };
     let reader = builder.build().map_err(|e| corrupt(&e))?;
-    let (od, ad) = (layout.obs.len(), layout.act.len());
+    let (od, ad) = (layout.obs.dim(), layout.act.dim());
     let mut p = Part {
         ids: Vec::with_capacity(rows),
         label: Vec::with_capacity(rows),

@@ -2,8 +2,11 @@
 //!
 //! The per-step columns come from rci-core's [`STEP_COLUMNS`] table: scalar columns keep
 //! the table's order and name (singular for `reward` and `cost`, as the file has always
-//! spelled them), vector columns become one float column per component. The per-episode
-//! columns are repeated on every row of their episode.
+//! spelled them), vector columns become one float column per component, or one fixed-size
+//! list column when wider than [`WIDE_VECTOR_DIM`]. The per-episode columns are repeated on
+//! every row of their episode.
+
+use std::sync::Arc;
 
 use arrow_schema::{DataType, Field, Schema};
 use rci_core::{ColumnSpec, ColumnType, STEP_COLUMNS, Width};
@@ -29,6 +32,82 @@ pub const OBS_PREFIX: &str = "obs_";
 pub const NEXT_OBS_PREFIX: &str = "next_obs_";
 /// Prefix of the action columns `act_0 .. act_{act_dim-1}`.
 pub const ACT_PREFIX: &str = "act_";
+
+/// Vectors with more components than this are stored as one `FixedSizeList<Float32>`
+/// column (`obs`, `next_obs`, `act`) instead of one float column per component. Why: a
+/// Parquet writer holds the metadata of every column chunk until it writes the footer
+/// (about 0.8 KiB each in arrow-rs), so a file of 4096-wide observations in per-component
+/// columns costs its writer 6.7 MiB per row group, growing with the file; as one list
+/// column the footer holds a handful of chunks per row group whatever the width. Narrow
+/// vectors keep one column per component (2x faster in arrow-rs, plain float columns in
+/// pandas). Files with a list column are format version 3.
+pub const WIDE_VECTOR_DIM: usize = 256;
+
+/// Whether a vector of `dim` components is stored as one list column.
+pub fn is_wide(dim: usize) -> bool {
+    dim > WIDE_VECTOR_DIM
+}
+
+/// How one vector of the file is stored.
+#[derive(Debug, Clone, PartialEq)]
+pub enum VectorLayout {
+    /// `{prefix}0 .. {prefix}{dim-1}`, one float column each.
+    Columns(Vec<String>),
+    /// One `FixedSizeList<Float32>` column of this name, `dim` values per row.
+    List { name: String, dim: usize },
+}
+
+impl VectorLayout {
+    /// How this build writes a vector of `dim` components.
+    pub fn of(prefix: &str, dim: usize) -> Self {
+        Self::in_file(prefix, dim, crate::FORMAT_VERSION)
+    }
+
+    /// How a file of format `version` stores it (before version 3, always per component).
+    pub fn in_file(prefix: &str, dim: usize, version: u32) -> Self {
+        if is_wide(dim) && version >= 3 {
+            Self::List {
+                name: prefix.trim_end_matches('_').to_string(),
+                dim,
+            }
+        } else {
+            Self::Columns(vector_columns(prefix, dim))
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        match self {
+            Self::Columns(c) => c.len(),
+            Self::List { dim, .. } => *dim,
+        }
+    }
+
+    /// The file's column names for this vector.
+    pub fn names(&self) -> Vec<String> {
+        match self {
+            Self::Columns(c) => c.clone(),
+            Self::List { name, .. } => vec![name.clone()],
+        }
+    }
+
+    fn fields(&self) -> Vec<Field> {
+        match self {
+            Self::Columns(c) => c
+                .iter()
+                .map(|n| Field::new(n, DataType::Float32, false))
+                .collect(),
+            Self::List { name, dim } => vec![Field::new(name, list_type(*dim), false)],
+        }
+    }
+}
+
+/// The type of a wide vector's column.
+pub fn list_type(dim: usize) -> DataType {
+    DataType::FixedSizeList(
+        Arc::new(Field::new("item", DataType::Float32, false)),
+        i32::try_from(dim).expect("vector widths fit in i32"),
+    )
+}
 
 /// One scalar column of the file.
 #[derive(Debug, Clone, PartialEq)]
@@ -126,7 +205,7 @@ pub fn column_names(obs_dim: usize, act_dim: usize) -> Vec<String> {
         .map(|c| c.name.to_string())
         .collect();
     for (spec, prefix) in vector_columns_of_table() {
-        names.extend(vector_columns(prefix, spec.width.of(obs_dim, act_dim)));
+        names.extend(VectorLayout::of(prefix, spec.width.of(obs_dim, act_dim)).names());
     }
     names
 }
@@ -138,11 +217,7 @@ pub fn arrow_schema(obs_dim: usize, act_dim: usize) -> Schema {
         .map(|c| Field::new(c.name, c.data_type, c.nullable))
         .collect();
     for (spec, prefix) in vector_columns_of_table() {
-        fields.extend(
-            vector_columns(prefix, spec.width.of(obs_dim, act_dim))
-                .into_iter()
-                .map(|n| Field::new(n, DataType::Float32, false)),
-        );
+        fields.extend(VectorLayout::of(prefix, spec.width.of(obs_dim, act_dim)).fields());
     }
     Schema::new(fields)
 }

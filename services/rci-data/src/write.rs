@@ -8,11 +8,11 @@ use std::sync::Arc;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use arrow_array::{
-    ArrayRef, BooleanArray, DictionaryArray, Float32Array, Int32Array, StringArray, UInt32Array,
-    UInt64Array,
+    ArrayRef, BooleanArray, DictionaryArray, FixedSizeListArray, Float32Array, Int32Array,
+    StringArray, UInt32Array, UInt64Array,
 };
 use arrow_buffer::{BooleanBuffer, NullBuffer, ScalarBuffer};
-use arrow_schema::Schema;
+use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_writer::{ArrowColumnChunk, ArrowColumnWriter, compute_leaves};
 use parquet::basic::Compression;
@@ -23,11 +23,13 @@ use rci_core::{ColumnRef, ColumnSpec, TrajectoryBatch};
 
 use crate::checksum::{ALGORITHM, CHECKSUMS_KEY, Checksums, Hashing};
 use crate::error::DataError;
-use crate::meta::{DatasetMeta, FORMAT_VERSION, META_KEY, STATS_KEY};
+use crate::meta::{DatasetMeta, META_KEY, STATS_KEY, format_version_for};
 use crate::schema::{self, arrow_schema};
 
 /// Rows per Parquet row group (and per Arrow record batch written).
 pub const ROW_GROUP_ROWS: usize = 64 * 1024;
+/// Bytes of steps a [`DatasetWriter`] gathers into one row group ([`WriteOptions::row_group_bytes`]).
+pub const ROW_GROUP_BYTES: usize = 32 << 20;
 
 /// What [`write_dataset`] wrote.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -48,6 +50,11 @@ pub struct WriteReport {
 pub struct WriteOptions {
     pub compression: Compression,
     pub row_group_rows: usize,
+    /// A [`DatasetWriter`] gathers appended batches until they hold this many bytes of steps
+    /// (or `row_group_rows` rows) and writes them as one row group, so that many small
+    /// appends (a label request's windows, a job's chunks) make few row groups: the footer's
+    /// metadata grows with row groups, and the memory the writer holds stays within this.
+    pub row_group_bytes: usize,
     /// Threads encoding the columns of a row group; 0 = available parallelism (max 8).
     pub threads: usize,
 }
@@ -57,6 +64,7 @@ impl Default for WriteOptions {
         Self {
             compression: Compression::SNAPPY,
             row_group_rows: ROW_GROUP_ROWS,
+            row_group_bytes: ROW_GROUP_BYTES,
             threads: 0,
         }
     }
@@ -88,16 +96,25 @@ pub fn write_dataset_with(
     })?;
     check_meta(path, batch, meta)?;
     let mut w = DatasetWriter::create(path, batch.obs_dim, batch.act_dim, options)?;
-    w.append(batch)?;
+    w.append_as(batch, Gather::No)?;
     w.finish(meta)
 }
 
 type FileWriter = parquet::file::writer::SerializedFileWriter<Hashing<BufWriter<File>>>;
 
+/// Whether an append may be gathered with others into one row group.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Gather {
+    Yes,
+    No,
+}
+
 /// A dataset written in parts, for data that does not fit in memory at once: [`append`]
 /// batches (each validated, episode ids unique across all of them), then [`finish`] with
-/// the metadata. Memory is one appended batch plus a few numbers per episode (for the
-/// statistics and the id check).
+/// the metadata. Memory is one appended batch, the appends not yet written (less than
+/// [`WriteOptions::row_group_bytes`]), the footer's metadata (a few column chunks per row
+/// group, whatever the width: wide vectors are one list column) and a few numbers per
+/// episode (for the statistics and the id check).
 ///
 /// The file is written to `.<name>.tmp-<pid>-<nanos>` in the same directory, fsynced,
 /// renamed over `path`, and the directory fsynced: a crash never leaves a partial file at
@@ -126,6 +143,8 @@ pub struct DatasetWriter {
     rows: u64,
     ids: std::collections::HashSet<u64>,
     stats: rci_core::StatsBuilder,
+    /// Appended episodes not yet written, fewer than a row group's worth.
+    pending: Option<TrajectoryBatch>,
 }
 
 impl std::fmt::Debug for DatasetWriter {
@@ -208,11 +227,17 @@ impl DatasetWriter {
             rows: 0,
             ids: std::collections::HashSet::new(),
             stats: rci_core::StatsBuilder::default(),
+            pending: None,
         })
     }
 
-    /// Append a batch's episodes (validated; same dimensions; ids not seen before).
+    /// Append a batch's episodes (validated; same dimensions; ids not seen before). Batches
+    /// smaller than a row group are gathered ([`WriteOptions::row_group_bytes`]).
     pub fn append(&mut self, batch: &TrajectoryBatch) -> Result<(), DataError> {
+        self.append_as(batch, Gather::Yes)
+    }
+
+    fn append_as(&mut self, batch: &TrajectoryBatch, gather: Gather) -> Result<(), DataError> {
         batch.validate().map_err(|source| DataError::Invalid {
             path: self.path.clone(),
             source,
@@ -240,6 +265,35 @@ impl DatasetWriter {
         check_unique(&self.path, batch)?;
         self.ids.extend(batch.episodes.iter().map(|e| e.episode_id));
         self.stats.add(batch);
+        self.rows += batch.len() as u64;
+        let full = |b: &TrajectoryBatch, o: &WriteOptions| {
+            b.len() * rci_core::row_bytes(b.obs_dim, b.act_dim) >= o.row_group_bytes
+                || b.len() >= o.row_group_rows
+        };
+        match self.pending.as_mut() {
+            // a batch of a row group's worth or more goes straight to the file, uncopied
+            None if gather == Gather::No || full(batch, &self.options) => {
+                return self.write_rows(batch);
+            }
+            None => self.pending = Some(batch.clone()),
+            Some(p) => p.extend(batch).map_err(|source| DataError::Invalid {
+                path: self.path.clone(),
+                source,
+            })?,
+        }
+        if self
+            .pending
+            .as_ref()
+            .is_some_and(|p| full(p, &self.options))
+        {
+            let p = self.pending.take().expect("checked above");
+            self.write_rows(&p)?;
+        }
+        Ok(())
+    }
+
+    /// Encode `batch` as row groups of at most `row_group_rows` rows and write them.
+    fn write_rows(&mut self, batch: &TrajectoryBatch) -> Result<(), DataError> {
         let path = self.path.clone();
         let pq = |source| DataError::Parquet {
             path: path.clone(),
@@ -271,7 +325,6 @@ impl DatasetWriter {
             self.row_groups += 1;
             start = end;
         }
-        self.rows += rows as u64;
         Ok(())
     }
 
@@ -283,14 +336,18 @@ impl DatasetWriter {
     /// Write the footer with `meta` (checked against what was appended) and the statistics,
     /// fsync, and rename the file into place.
     pub fn finish(mut self, meta: &DatasetMeta) -> Result<WriteReport, DataError> {
+        if let Some(p) = self.pending.take() {
+            self.write_rows(&p)?;
+        }
         let path = self.path.clone();
         let mismatch = |problem: String| DataError::MetaMismatch {
             path: path.clone(),
             problem,
         };
-        if meta.format_version != FORMAT_VERSION {
+        let want = format_version_for(self.dims.0, self.dims.1);
+        if meta.format_version != want {
             return Err(mismatch(format!(
-                "format_version is {}, this build writes {FORMAT_VERSION}",
+                "format_version is {}, this build writes {want} for these dimensions",
                 meta.format_version
             )));
         }
@@ -416,9 +473,10 @@ fn check_meta(path: &Path, batch: &TrajectoryBatch, meta: &DatasetMeta) -> Resul
             problem,
         })
     };
-    if meta.format_version != FORMAT_VERSION {
+    let want = format_version_for(batch.obs_dim, batch.act_dim);
+    if meta.format_version != want {
         return mismatch(format!(
-            "format_version is {}, this build writes {FORMAT_VERSION}",
+            "format_version is {}, this build writes {want} for these dimensions",
             meta.format_version
         ));
     }
@@ -472,8 +530,11 @@ fn writer_properties(
         (schema::NEXT_OBS_PREFIX, obs_dim),
         (schema::ACT_PREFIX, act_dim),
     ] {
-        for name in schema::vector_columns(prefix, dim) {
-            b = b.set_column_statistics_enabled(ColumnPath::from(name), EnabledStatistics::None);
+        if let schema::VectorLayout::Columns(names) = schema::VectorLayout::of(prefix, dim) {
+            for name in names {
+                b = b
+                    .set_column_statistics_enabled(ColumnPath::from(name), EnabledStatistics::None);
+            }
         }
     }
     b.build()
@@ -674,7 +735,18 @@ fn columns(
         let ColumnRef::F32(values) = rows_of(spec) else {
             unreachable!("vector columns are float")
         };
-        columns.extend(transpose(values, spec.width.of(od, ad)));
+        let dim = spec.width.of(od, ad);
+        if schema::is_wide(dim) {
+            let list = FixedSizeListArray::new(
+                Arc::new(Field::new("item", DataType::Float32, false)),
+                dim as i32,
+                Arc::new(Float32Array::from(values.to_vec())),
+                None,
+            );
+            columns.push(Arc::new(list));
+        } else {
+            columns.extend(transpose(values, dim));
+        }
     }
     columns
 }

@@ -479,7 +479,10 @@ fn format_1_reads_with_unknown_margins() {
     let v1 = dir.path().join("v1.parquet");
     write_raw(&v1, &old, kv);
     let (got, meta) = read_dataset(&v1).unwrap();
-    assert_eq!(meta.format_version, FORMAT_VERSION);
+    assert_eq!(
+        meta.format_version, 2,
+        "read back as the version it is written as now"
+    );
     assert!(got.gt_margin.iter().all(|m| m.is_nan()));
     assert_eq!(got.gt_unsafe, b.gt_unsafe);
     assert_eq!(got.observations, b.observations);
@@ -811,7 +814,10 @@ fn windowed_writes_equal_one_write() {
     assert!(!parts.exists(), "nothing at the path before finish");
     let report = w.finish(&meta).unwrap();
     assert_eq!(report.episodes, n as u64);
-    assert!(report.row_groups >= 3);
+    assert_eq!(
+        report.row_groups, 1,
+        "small appends are gathered into one row group"
+    );
     let (a, ma) = read_dataset(&whole).unwrap();
     let (b, mb) = read_dataset(&parts).unwrap();
     assert!(a == b);
@@ -885,4 +891,58 @@ fn written_footers_pass_the_walk() {
     let p = dir.path().join("big.parquet");
     write_dataset(&p, &big, &meta).unwrap();
     assert_eq!(read_dataset(&p).unwrap().0, big);
+}
+
+/// Wide vectors (more than `WIDE_VECTOR_DIM` components) are one list column and the file is
+/// format 3; it reads back exactly, and small appends are gathered into few row groups.
+#[test]
+fn wide_vectors_are_one_list_column_and_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let wide = rci_data::schema::WIDE_VECTOR_DIM + 1;
+    let b = synthetic_batch(900, wide, 2, 30, 5);
+    let meta = DatasetMeta::new("user", json!({}), StopLabeler::new(0), 5, &b);
+    assert_eq!(meta.format_version, 3);
+    let path = dir.path().join("wide.parquet");
+    // appended episode by episode, as the label path does with its windows
+    let mut w = DatasetWriter::create(&path, wide, 2, &WriteOptions::default()).unwrap();
+    for e in 0..b.num_episodes() {
+        w.append(&b.select(|i, _| i == e)).unwrap();
+    }
+    let report = w.finish(&meta).unwrap();
+    assert!(b.num_episodes() > 10);
+    assert_eq!(
+        report.row_groups, 1,
+        "the appends were gathered into one row group"
+    );
+    let (got, back) = read_dataset(&path).unwrap();
+    assert!(got == b, "the wide batch did not round-trip");
+    assert_eq!(back.format_version, 3);
+    let f = fs::File::open(&path).unwrap();
+    let schema = ParquetRecordBatchReaderBuilder::try_new(f)
+        .unwrap()
+        .schema()
+        .clone();
+    assert!(matches!(
+        schema.field_with_name("obs").unwrap().data_type(),
+        DataType::FixedSizeList(_, n) if *n as usize == wide
+    ));
+    assert!(schema.field_with_name("obs_0").is_err());
+    assert_eq!(
+        schema.fields().len(),
+        14 + 2 + 2,
+        "list obs and next_obs, per-component act"
+    );
+
+    // narrow ones stay per component, format 2
+    let n = synthetic_batch(100, 8, 2, 20, 6);
+    let nm = DatasetMeta::new("user", json!({}), StopLabeler::new(0), 6, &n);
+    assert_eq!(nm.format_version, 2);
+    // and a meta that claims the other version is refused before anything is written
+    let bad = DatasetMeta {
+        format_version: 3,
+        ..nm
+    };
+    let e = write_dataset(&dir.path().join("narrow.parquet"), &n, &bad).unwrap_err();
+    assert!(e.to_string().contains("format_version"), "{e}");
+    assert!(!dir.path().join("narrow.parquet").exists());
 }

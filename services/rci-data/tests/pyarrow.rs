@@ -43,38 +43,45 @@ fn pyarrow_reads_dataset() {
     }
 
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("interop.parquet");
-    // several row groups, so pyarrow has to unify the policy dictionaries
-    let batch = synthetic_batch(3_000, 35, 2, 40, 11);
-    let meta = DatasetMeta::new(
-        "synthetic-highway",
-        serde_json::json!({"ep_len": 40}),
-        StopLabeler::new(3),
-        11,
-        &batch,
-    );
-    let opts = WriteOptions {
-        row_group_rows: 1_000,
-        ..WriteOptions::default()
-    };
-    write_dataset_with(&path, &batch, &meta, &opts).unwrap();
+    // several row groups, so pyarrow has to unify the policy dictionaries; and a file of
+    // 1024-wide observations, which are one list column (format 3)
+    for (obs_dim, steps) in [(35, 3_000), (1024, 600)] {
+        let path = dir.path().join(format!("interop-{obs_dim}.parquet"));
+        let batch = synthetic_batch(steps, obs_dim, 2, 40, 11);
+        let meta = DatasetMeta::new(
+            "synthetic-highway",
+            serde_json::json!({"ep_len": 40}),
+            StopLabeler::new(3),
+            11,
+            &batch,
+        );
+        let opts = WriteOptions {
+            row_group_rows: steps / 3,
+            ..WriteOptions::default()
+        };
+        write_dataset_with(&path, &batch, &meta, &opts).unwrap();
 
-    let out = Command::new(python())
-        .arg(&script)
-        .arg(&path)
-        .current_dir(&root)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "read_with_pyarrow.py failed ({}):\n{stdout}\n{stderr}",
-        out.status
-    );
-    assert!(
-        stdout.contains("3000 rows") && stdout.contains("OK"),
-        "{stdout}"
-    );
-    println!("{stdout}");
+        let out = Command::new(python())
+            .arg(&script)
+            .arg(&path)
+            .current_dir(&root)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success(),
+            "read_with_pyarrow.py failed ({}):\n{stdout}\n{stderr}",
+            out.status
+        );
+        assert!(
+            stdout.contains(&format!("{steps} rows")) && stdout.contains("OK"),
+            "{stdout}"
+        );
+        assert!(
+            stdout.contains(&format!("obs ({steps}, {obs_dim})")),
+            "{stdout}"
+        );
+        println!("{stdout}");
+    }
 }

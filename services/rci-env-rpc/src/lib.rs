@@ -8,12 +8,15 @@
 //! * [`server`]: rci's own simulators behind the same protocol (`rci env serve`), the
 //!   reference server: a job on it gives the embedded path's dataset bit for bit.
 //! * [`JobEnv`]: what a job rolls out, a native config or a remote env.
+//! * [`eval`]: where a policy trained on stored data is evaluated (the data's own env, or a
+//!   server the caller names), checked before training starts.
 //! * [`spec`]: a job's generate spec from the wire to a rollout config (native or remote)
 //!   and back, each refusal naming its field; the coordinator and the actors share it.
 //!
 //! No algorithm lives here, and the domain crates never see this one.
 
 pub mod client;
+pub mod eval;
 pub mod server;
 pub mod spec;
 

@@ -26,7 +26,7 @@ pub use aggregate::{
 };
 pub use rollout::{
     EVAL_ENV_STREAM, EVAL_POLICY_STREAM, EpisodeOutcome, EvalConfig, EvalResult, eval_seed,
-    evaluate,
+    evaluate, evaluate_on,
 };
 pub use stats::{
     BootstrapConfig, Interval, Metric, PairedDiff, StatsError, UnpairedDiff, Verdict,

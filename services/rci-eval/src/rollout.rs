@@ -3,8 +3,8 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rci_core::seed::mix64;
-use rci_envs::{Env, EnvConfig, StepInfo, VecEnv};
-use rci_rollout::Policy;
+use rci_envs::{EnvConfig, EnvError, StepInfo};
+use rci_rollout::{EnvSource, Policy};
 use serde::{Deserialize, Serialize};
 
 use crate::aggregate::{SeedSummary, mean_se};
@@ -179,16 +179,27 @@ impl Running {
 /// # Panics
 /// If `cfg.episodes` is zero.
 pub fn evaluate(env: &EnvConfig, policy: &mut dyn Policy, cfg: &EvalConfig) -> EvalResult {
+    evaluate_on(env, policy, cfg).expect("the native simulators do not fail")
+}
+
+/// [`evaluate`] on envs from any [`EnvSource`]: a native config, or an env server over
+/// `rci.v1.Environment` (whose session can fail: the error says why). The same episodes,
+/// resets and policy streams as the native path, so the reference server gives the native
+/// result exactly. An env that reports no unsafe signal gives a violation rate of 0.
+///
+/// # Panics
+/// If `cfg.episodes` is zero.
+pub fn evaluate_on(
+    env: &dyn EnvSource,
+    policy: &mut dyn Policy,
+    cfg: &EvalConfig,
+) -> Result<EvalResult, EnvError> {
     assert!(cfg.episodes > 0, "evaluation needs at least one episode");
     let slots = cfg
         .envs_per_worker
         .max(1)
         .min(usize::try_from(cfg.episodes).unwrap_or(usize::MAX));
-    let mut venv = VecEnv::new(
-        (0..slots)
-            .map(|_| env.build())
-            .collect::<Vec<Box<dyn Env>>>(),
-    );
+    let mut venv = env.open(slots)?;
     let a_dim = venv.act_dim();
     let mut rngs: Vec<ChaCha8Rng> = (0..slots).map(|_| ChaCha8Rng::seed_from_u64(0)).collect();
     let mut actions = vec![0.0f32; slots * a_dim];
@@ -197,16 +208,17 @@ pub fn evaluate(env: &EnvConfig, policy: &mut dyn Policy, cfg: &EvalConfig) -> E
     let mut running: Vec<Running> = (0..slots).map(|_| Running::new(u64::MAX)).collect();
     let mut done: Vec<Option<EpisodeOutcome>> = vec![None; cfg.episodes as usize];
     let mut next_id = 0u64;
-
+    // The slots that start an episode now, reset in one call (one answer from a server).
+    let mut resets: Vec<(usize, u64)> = Vec::with_capacity(slots);
     let mut start_slot = |i: usize,
-                          venv: &mut VecEnv<Box<dyn Env>>,
+                          resets: &mut Vec<(usize, u64)>,
                           active: &mut [bool],
                           running: &mut [Running],
                           rngs: &mut [ChaCha8Rng]| {
         if next_id < cfg.episodes {
             let id = next_id;
             next_id += 1;
-            venv.reset_one(i, eval_seed(cfg.seed, EVAL_ENV_STREAM, id));
+            resets.push((i, eval_seed(cfg.seed, EVAL_ENV_STREAM, id)));
             rngs[i] = ChaCha8Rng::seed_from_u64(eval_seed(cfg.seed, EVAL_POLICY_STREAM, id));
             running[i] = Running::new(id);
             active[i] = true;
@@ -215,11 +227,13 @@ pub fn evaluate(env: &EnvConfig, policy: &mut dyn Policy, cfg: &EvalConfig) -> E
         }
     };
     for i in 0..slots {
-        start_slot(i, &mut venv, &mut active, &mut running, &mut rngs);
+        start_slot(i, &mut resets, &mut active, &mut running, &mut rngs);
     }
+    venv.reset_slots(&resets)?;
     while active.iter().any(|&a| a) {
         policy.act(venv.observations(), &mut rngs, &mut actions);
-        venv.step_active(&actions, &active, &mut infos);
+        venv.step_active(&actions, &active, &mut infos)?;
+        resets.clear();
         for i in 0..slots {
             if !active[i] {
                 continue;
@@ -230,8 +244,11 @@ pub fn evaluate(env: &EnvConfig, policy: &mut dyn Policy, cfg: &EvalConfig) -> E
                 let out = running[i].finish(info.terminated);
                 let id = out.episode as usize;
                 done[id] = Some(out);
-                start_slot(i, &mut venv, &mut active, &mut running, &mut rngs);
+                start_slot(i, &mut resets, &mut active, &mut running, &mut rngs);
             }
+        }
+        if !resets.is_empty() {
+            venv.reset_slots(&resets)?;
         }
     }
     let episodes: Vec<EpisodeOutcome> = done
@@ -240,7 +257,7 @@ pub fn evaluate(env: &EnvConfig, policy: &mut dyn Policy, cfg: &EvalConfig) -> E
         .collect();
     let result = EvalResult::from_episodes(episodes);
     tracing::debug!(
-        env = %env.kind(),
+        env = ?env.native_kind(),
         policy = policy.name(),
         episodes = cfg.episodes,
         seed = cfg.seed,
@@ -248,5 +265,5 @@ pub fn evaluate(env: &EnvConfig, policy: &mut dyn Policy, cfg: &EvalConfig) -> E
         mean_return = result.mean_return,
         "evaluated"
     );
-    result
+    Ok(result)
 }

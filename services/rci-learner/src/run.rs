@@ -16,11 +16,11 @@ use std::path::{Path, PathBuf};
 
 use rci_bc::{Bc, BcAgent, BcMode};
 use rci_bcql::Bcql;
-use rci_envs::EnvConfig;
-use rci_eval::{EvalConfig, evaluate};
+use rci_env_rpc::JobEnv;
+use rci_eval::{EvalConfig, evaluate_on};
 use rci_pipeline::{
-    Checkpoints, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome, RUN_FILE,
-    RunRecord, StoredDataset, train_checkpointed, train_stack_checkpointed,
+    Checkpoints, DataEnv, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome,
+    RUN_FILE, RunRecord, StoredDataset, train_checkpointed, train_stack_checkpointed,
 };
 use rci_proto::{FieldError, v1};
 use rci_rollout::Policy;
@@ -73,6 +73,13 @@ fn run_id_for(dataset_hash: u64, spec: &v1::TrainSpec) -> String {
     if !rci_service::spec::is_bcql(&spec.learner) {
         h.update(spec.learner.as_bytes());
     }
+    // likewise a named evaluation env: another env is another answer
+    if let Some(e) = &spec.eval_env {
+        for part in [&e.address, &e.name, &e.config_json] {
+            h.update(&(part.len() as u64).to_le_bytes());
+            h.update(part.as_bytes());
+        }
+    }
     format!("run-{:016x}", h.digest())
 }
 
@@ -111,20 +118,66 @@ fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> 
     Ok(p)
 }
 
-fn eval(env: &EnvConfig, agent: &mut dyn Policy, episodes: u64, seed: u64) -> v1::EvalResult {
-    let r = evaluate(env, agent, &EvalConfig::new(episodes, seed));
+fn eval(
+    env: &JobEnv,
+    agent: &mut dyn Policy,
+    episodes: u64,
+    seed: u64,
+) -> Result<v1::EvalResult, LearnError> {
+    let r = evaluate_on(env, agent, &EvalConfig::new(episodes, seed))
+        .map_err(|e| internal(format!("evaluating on env `{}`: {e}", env.name())))?;
     tracing::info!(
         episodes,
         violation_rate = r.violation_rate,
         mean_return = r.mean_return,
         "evaluated"
     );
-    v1::EvalResult {
+    Ok(v1::EvalResult {
         episodes,
         violation_rate: r.violation_rate,
         mean_return: r.mean_return,
         return_se: r.return_se,
+    })
+}
+
+/// The data's env as the service layer names envs (native config, or a remote job's).
+fn data_env_json(env: &DataEnv) -> serde_json::Value {
+    match env {
+        DataEnv::Native(c) => serde_json::to_value(c).expect("env configs serialize"),
+        DataEnv::Foreign { foreign } => foreign.config.clone(),
     }
+}
+
+/// Where `spec`'s run is evaluated (`rci_env_rpc::eval`), checked now, before any training;
+/// `None` when it evaluates nothing and names no env. The second part is what `run.json`
+/// records as its `eval_env` (a named server; the data's own env is recorded already).
+fn eval_target(
+    ds: &StoredDataset,
+    spec: &v1::TrainSpec,
+    field: &str,
+) -> Result<Option<(JobEnv, Option<serde_json::Value>)>, LearnError> {
+    if spec.eval_episodes == 0 && spec.eval_env.is_none() {
+        return Ok(None);
+    }
+    let named_field = format!("{field}.eval_env");
+    let named = spec
+        .eval_env
+        .as_ref()
+        .map(|w| rci_env_rpc::eval::named_env(w, &named_field))
+        .transpose()?;
+    let env = rci_env_rpc::eval::eval_env(
+        ds.env.name(),
+        &data_env_json(&ds.env),
+        (ds.batch.obs_dim, ds.batch.act_dim),
+        named,
+        &named_field,
+        "dataset_path",
+    )?;
+    let record = spec
+        .eval_env
+        .is_some()
+        .then(|| serde_json::to_value(&env).expect("env configs serialize"));
+    Ok(Some((env, record)))
 }
 
 /// A checked Train spec: the run it asks for and the folder it lives in.
@@ -133,11 +186,14 @@ struct Planned {
     run: DatasetRun,
     run_id: String,
     dir: PathBuf,
+    /// Where it is evaluated, and what `run.json` records of that (see [`eval_target`]).
+    eval: Option<(JobEnv, Option<serde_json::Value>)>,
 }
 
 /// Check `spec` (its fields named under `field`) and name its run.
 fn plan(
     cfg: &LearnerConfig,
+    ds: &StoredDataset,
     data_hash: u64,
     spec: &v1::TrainSpec,
     field: &str,
@@ -155,11 +211,18 @@ fn plan(
     };
     let run_id = run_id_for(data_hash, spec);
     let dir = cfg.data_dir.join("runs").join(&run_id);
+    // a finished run answers from its record; only a run still to train checks its env
+    let eval = if dir.join(RUN_FILE).exists() {
+        None
+    } else {
+        eval_target(ds, spec, field)?
+    };
     Ok(Planned {
         spec: spec.clone(),
         run,
         run_id,
         dir,
+        eval,
     })
 }
 
@@ -209,7 +272,7 @@ pub(crate) fn train(
     rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
     let path = dataset_path(cfg, dataset)?;
     let ds = read_stored(&path)?;
-    let p = plan(cfg, dataset_hash(&path)?, spec, "spec")?;
+    let p = plan(cfg, &ds, dataset_hash(&path)?, spec, "spec")?;
     if let Some(done) = finished(&p.dir, &p.run_id)? {
         tracing::info!(run_id = %p.run_id, "already trained; answering from run.json");
         return Ok(done);
@@ -218,7 +281,7 @@ pub(crate) fn train(
     if let Some(mode) = bc_mode(&spec.learner) {
         return train_bc(&path, &ds, &p, mode, stop);
     }
-    tracing::info!(run_id = %p.run_id, env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian");
+    tracing::info!(run_id = %p.run_id, env = %ds.env, method = %ds.method, "training BCQ-Lagrangian");
     let partial = p.dir.join(PARTIAL_DIR);
     std::fs::create_dir_all(&p.dir).map_err(internal)?;
     let ckpt = Checkpoints {
@@ -254,7 +317,7 @@ pub(crate) fn train_many(
     let plans = specs
         .iter()
         .enumerate()
-        .map(|(i, s)| plan(cfg, hash, s, &format!("specs[{i}]")))
+        .map(|(i, s)| plan(cfg, &ds, hash, s, &format!("specs[{i}]")))
         .collect::<Result<Vec<_>, _>>()?;
     let mut answers: Vec<Option<v1::TrainResponse>> = Vec::with_capacity(plans.len());
     for p in &plans {
@@ -272,7 +335,7 @@ pub(crate) fn train_many(
             .iter()
             .map(|&i| Claim::take(&plans[i].run_id))
             .collect::<Result<Vec<_>, _>>()?;
-        tracing::info!(runs = todo.len(), cached = plans.len() - todo.len(), env = %ds.kind, method = %ds.method, "training BCQ-Lagrangian runs as one stack");
+        tracing::info!(runs = todo.len(), cached = plans.len() - todo.len(), env = %ds.env, method = %ds.method, "training BCQ-Lagrangian runs as one stack");
         let partials: Vec<PathBuf> = todo
             .iter()
             .map(|&i| plans[i].dir.join(PARTIAL_DIR))
@@ -343,7 +406,8 @@ fn finish(
     learner.save(dir).map_err(internal)?;
     let info = RunRecord {
         dataset: path.display().to_string(),
-        env: env.clone(),
+        env,
+        eval_env: p.eval.as_ref().and_then(|(_, r)| r.clone()),
         method: ds.method.to_string(),
         budget_percentile: p.spec.budget_percentile,
         budget,
@@ -354,14 +418,15 @@ fn finish(
         eval: None,
         baseline: None,
     };
-    let eval = (p.spec.eval_episodes > 0).then(|| {
-        eval(
-            &env,
+    let eval = match &p.eval {
+        Some((env, _)) if p.spec.eval_episodes > 0 => Some(eval(
+            env,
             &mut learner.agent(),
             p.spec.eval_episodes,
             p.spec.seed,
-        )
-    });
+        )?),
+        _ => None,
+    };
     let info = RunRecord {
         eval: eval.as_ref().map(|e| EvalRecord {
             episodes: e.episodes,
@@ -404,7 +469,7 @@ fn train_bc(
         )));
     }
     let name = rci_pipeline::baseline_name(mode);
-    tracing::info!(run_id = %p.run_id, env = %ds.kind, baseline = %name, "training a behaviour-cloning baseline");
+    tracing::info!(run_id = %p.run_id, env = %ds.env, baseline = %name, "training a behaviour-cloning baseline");
     let mut cfg = match p.run.preset {
         LearnerPreset::Paper => rci_bc::BcConfig::osrl(),
         _ => rci_bc::BcConfig::default_preset(),
@@ -427,11 +492,19 @@ fn train_bc(
     .map_err(field)?;
     std::fs::create_dir_all(&p.dir).map_err(internal)?;
     bc.save(&p.dir).map_err(internal)?;
-    let eval = (p.spec.eval_episodes > 0)
-        .then(|| eval(&ds.env, &mut bc.agent(), p.spec.eval_episodes, p.spec.seed));
+    let eval = match &p.eval {
+        Some((env, _)) if p.spec.eval_episodes > 0 => Some(eval(
+            env,
+            &mut bc.agent(),
+            p.spec.eval_episodes,
+            p.spec.seed,
+        )?),
+        _ => None,
+    };
     let info = RunRecord {
         dataset: path.display().to_string(),
         env: ds.env.clone(),
+        eval_env: p.eval.as_ref().and_then(|(_, r)| r.clone()),
         method: ds.method.to_string(),
         budget_percentile: p.spec.budget_percentile,
         budget: 0.0,
@@ -535,7 +608,24 @@ pub(crate) fn evaluate_run(
         None => Box::new(Bcql::load(&dir, device).map_err(internal)?.agent()),
         Some(_) => Box::new(BcAgent::load(&dir, device).map_err(internal)?),
     };
-    Ok(eval(&info.env, agent.as_mut(), episodes, seed))
+    let env: JobEnv = match (&info.eval_env, &info.env) {
+        (Some(named), _) => serde_json::from_value(named.clone()).map_err(internal)?,
+        (None, DataEnv::Native(c)) => JobEnv::Native(c.clone()),
+        (None, DataEnv::Foreign { foreign }) if foreign.env == "remote" => {
+            serde_json::from_value(foreign.config.clone()).map_err(internal)?
+        }
+        (None, DataEnv::Foreign { foreign }) => {
+            return Err(LearnError::from(FieldError::new(
+                "run_id",
+                format!(
+                    "run `{run_id}` trained on `{}` data with no env server named to \
+                     evaluate on (train it again with eval_env set)",
+                    foreign.env
+                ),
+            )));
+        }
+    };
+    eval(&env, agent.as_mut(), episodes, seed)
 }
 
 pub(crate) fn checkpoint_chunks(

@@ -22,13 +22,81 @@ use rci_envs::{EnvConfig, EnvKind};
 /// The file a finished run's folder holds beside its checkpoint ([`RunRecord`]).
 pub const RUN_FILE: &str = "run.json";
 
+/// Where a stored dataset's trajectories come from, as far as training and evaluating on it
+/// need to know. Untagged, so a native run record reads exactly as before.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(untagged)]
+pub enum DataEnv {
+    /// One of rci's simulators, with the configuration the data was simulated with.
+    Native(EnvConfig),
+    /// Envs from elsewhere; evaluating on them needs an env server, which the service layer
+    /// reaches (this crate knows no gRPC).
+    Foreign { foreign: ForeignEnv },
+}
+
+/// A dataset of envs that are not rci's simulators.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ForeignEnv {
+    /// The metadata's env: `remote` (rolled out on an env server by a job) or `user`
+    /// (imported, or labeled over gRPC).
+    pub env: String,
+    /// The metadata's `env_config` as stored: for `remote`, the server's address, the env's
+    /// name and settings and the spec it declared (`rci_env_rpc::JobEnv`).
+    pub config: serde_json::Value,
+    /// The horizon the budget's q_thres conversion uses: the server's declared time limit,
+    /// or for `user` data the longest raw episode (nobody recorded a time limit).
+    pub episode_len: usize,
+}
+
+impl DataEnv {
+    /// The native simulator, if the data has one.
+    pub fn native(&self) -> Option<&EnvConfig> {
+        match self {
+            DataEnv::Native(c) => Some(c),
+            DataEnv::Foreign { .. } => None,
+        }
+    }
+
+    pub fn kind(&self) -> Option<EnvKind> {
+        self.native().map(EnvConfig::kind)
+    }
+
+    /// `highway`, `reach`, `remote` or `user`.
+    pub fn name(&self) -> &str {
+        match self {
+            DataEnv::Native(c) => c.kind().name(),
+            DataEnv::Foreign { foreign } => &foreign.env,
+        }
+    }
+
+    /// Episode length limit in steps (see [`ForeignEnv::episode_len`]).
+    pub fn episode_len(&self) -> usize {
+        match self {
+            DataEnv::Native(c) => c.max_steps(),
+            DataEnv::Foreign { foreign } => foreign.episode_len,
+        }
+    }
+}
+
+impl fmt::Display for DataEnv {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// What a run folder records besides the checkpoint: what it trained on and how, and its
 /// answer. The learner service writes it last, so its presence means the run is finished;
 /// `rci learn --save` writes the same, and `rci policy serve` reads `env` from it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RunRecord {
     pub dataset: String,
-    pub env: EnvConfig,
+    /// Where the data came from (a native config reads as it always did).
+    pub env: DataEnv,
+    /// Where the run is evaluated when that is not `env`: an env server, as the service
+    /// layer names it (`rci_env_rpc::JobEnv` JSON). Set for data from outside (`user`)
+    /// evaluated on the user's server; absent: on `env` itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_env: Option<serde_json::Value>,
     pub method: String,
     pub budget_percentile: f64,
     pub budget: f64,
@@ -97,6 +165,12 @@ impl LearnerPreset {
         }
     }
 
+    /// [`Self::config`] for a dataset's env: an env from elsewhere takes Highway's tables
+    /// (the paper's, and the embedded default's; `quick` is the same for every task).
+    pub fn config_for(self, env: &DataEnv) -> BcqlConfig {
+        self.config(env.kind().unwrap_or(EnvKind::Highway))
+    }
+
     /// The preset's configuration for `kind` (the paper's tables differ by task), evaluated
     /// as the pipeline evaluates ([`rci_bcql::EvalLatent::BEST_OF_10`]).
     pub fn config(self, kind: EnvKind) -> BcqlConfig {
@@ -145,6 +219,10 @@ pub enum DatasetRunError {
     },
     #[error("{path}: env `{env}` has no simulator to evaluate in")]
     UnknownEnv { path: PathBuf, env: String },
+    #[error(
+        "{path}: env `{env}` is not one of rci's simulators (this needs highway or reach data)"
+    )]
+    NotNative { path: PathBuf, env: String },
     #[error("{path} is a {found} dataset, not {want}")]
     WrongEnv {
         path: PathBuf,
@@ -181,9 +259,9 @@ pub enum DatasetRunError {
 pub struct StoredDataset {
     pub path: PathBuf,
     pub batch: TrajectoryBatch,
-    pub kind: EnvKind,
-    /// The configuration the data was simulated with (its horizon, its constants).
-    pub env: EnvConfig,
+    /// The simulator and configuration the data was simulated with (its horizon, its
+    /// constants), or the env from elsewhere it came from.
+    pub env: DataEnv,
     /// The method whose costs fill the `costs` column; a labeled dataset without one holds
     /// the labeler's own (Sparse).
     pub method: CostMethod,
@@ -196,21 +274,58 @@ impl StoredDataset {
                 path: path.into(),
                 source,
             })?;
-        let kind: EnvKind = meta.env.parse().map_err(|_| DatasetRunError::UnknownEnv {
-            path: path.into(),
-            env: meta.env.clone(),
-        })?;
-        let env: EnvConfig = serde_json::from_value(meta.env_config.clone()).map_err(|source| {
-            DatasetRunError::EnvConfig {
-                path: path.into(),
-                source,
+        let env = match meta.env.as_str() {
+            "remote" => {
+                let episode_len = meta
+                    .env_config
+                    .pointer("/remote/spec/max_steps")
+                    .and_then(serde_json::Value::as_u64)
+                    .filter(|&n| n > 0)
+                    .ok_or_else(|| DatasetRunError::UnknownEnv {
+                        path: path.into(),
+                        env: "remote (its env_config records no remote.spec.max_steps)".into(),
+                    })?;
+                DataEnv::Foreign {
+                    foreign: ForeignEnv {
+                        env: meta.env.clone(),
+                        config: meta.env_config.clone(),
+                        episode_len: episode_len as usize,
+                    },
+                }
             }
-        })?;
-        env.validate()
-            .map_err(|source| DatasetRunError::InvalidEnv {
-                path: path.into(),
-                source,
-            })?;
+            "user" => DataEnv::Foreign {
+                foreign: ForeignEnv {
+                    env: meta.env.clone(),
+                    config: meta.env_config.clone(),
+                    episode_len: batch
+                        .episodes
+                        .iter()
+                        .map(|e| e.raw_len as usize)
+                        .max()
+                        .unwrap_or(1)
+                        .max(1),
+                },
+            },
+            name => {
+                let _: EnvKind = name.parse().map_err(|_| DatasetRunError::UnknownEnv {
+                    path: path.into(),
+                    env: meta.env.clone(),
+                })?;
+                let env: EnvConfig =
+                    serde_json::from_value(meta.env_config.clone()).map_err(|source| {
+                        DatasetRunError::EnvConfig {
+                            path: path.into(),
+                            source,
+                        }
+                    })?;
+                env.validate()
+                    .map_err(|source| DatasetRunError::InvalidEnv {
+                        path: path.into(),
+                        source,
+                    })?;
+                DataEnv::Native(env)
+            }
+        };
         let method = match meta.extra.get("cost_method").and_then(|m| m.as_str()) {
             None => CostMethod::Sparse,
             Some(m) => m.parse().map_err(|source| DatasetRunError::Method {
@@ -221,20 +336,32 @@ impl StoredDataset {
         Ok(Self {
             path: path.into(),
             batch,
-            kind,
             env,
             method,
         })
     }
 
+    /// The native task, or an error naming the dataset's env for callers that need one of
+    /// rci's simulators (sweeps, figures).
+    pub fn native(&self) -> Result<(EnvKind, &EnvConfig), DatasetRunError> {
+        self.env
+            .native()
+            .map(|c| (c.kind(), c))
+            .ok_or_else(|| DatasetRunError::NotNative {
+                path: self.path.clone(),
+                env: self.env.name().to_string(),
+            })
+    }
+
     /// An error unless the dataset comes from `want`.
     pub fn expect_env(&self, want: EnvKind) -> Result<(), DatasetRunError> {
-        if self.kind == want {
+        let (found, _) = self.native()?;
+        if found == want {
             Ok(())
         } else {
             Err(DatasetRunError::WrongEnv {
                 path: self.path.clone(),
-                found: self.kind,
+                found,
                 want,
             })
         }
@@ -251,9 +378,19 @@ pub fn learner_config(
     method: CostMethod,
     seed: u64,
 ) -> BcqlConfig {
+    learner_config_for(base, env.max_steps(), method, seed)
+}
+
+/// [`learner_config`] for data of any env, by its episode length.
+pub fn learner_config_for(
+    base: &BcqlConfig,
+    episode_len: usize,
+    method: CostMethod,
+    seed: u64,
+) -> BcqlConfig {
     let mut cfg = base.clone();
     cfg.seed = seed;
-    cfg.episode_len = env.max_steps();
+    cfg.episode_len = episode_len;
     if !method.uses_costs() {
         cfg.multiplier = Multiplier::Off;
     }
@@ -347,7 +484,7 @@ pub fn train_checkpointed(
     ckpt: Option<&Checkpoints<'_>>,
     on_log: &mut dyn FnMut(&TrainLog),
 ) -> Result<Outcome, DatasetRunError> {
-    let span = tracing::info_span!("learn", env = %ds.kind, method = %ds.method, seed = run.seed);
+    let span = tracing::info_span!("learn", env = %ds.env, method = %ds.method, seed = run.seed);
     let _g = span.enter();
     let Started {
         cfg,
@@ -395,14 +532,14 @@ fn start(
     device: tch::Device,
     dir: Option<&Path>,
 ) -> Result<Started, DatasetRunError> {
-    let mut base = run.preset.config(ds.kind);
+    let mut base = run.preset.config_for(&ds.env);
     if let Some(u) = run.updates {
         base.updates = u;
     }
     if let Some(m) = run.cost_mask {
         base.cost_mask = m;
     }
-    let cfg = learner_config(&base, &ds.env, ds.method, run.seed);
+    let cfg = learner_config_for(&base, ds.env.episode_len(), ds.method, run.seed);
     let budget = budget_for(
         &ds.batch,
         &ds.batch.costs,
@@ -469,7 +606,7 @@ pub fn train_stack_checkpointed(
         ))));
     }
     let span =
-        tracing::info_span!("learn stack", env = %ds.kind, method = %ds.method, runs = runs.len());
+        tracing::info_span!("learn stack", env = %ds.env, method = %ds.method, runs = runs.len());
     let _g = span.enter();
     let mut started = Vec::with_capacity(runs.len());
     for (r, c) in runs.iter().zip(ckpts) {

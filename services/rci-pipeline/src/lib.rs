@@ -41,9 +41,9 @@ use serde::{Deserialize, Serialize};
 pub use baselines::{BaselineResult, BaselineRun, ReferenceResult, baseline_name};
 pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
 pub use dataset_run::{
-    Checkpoints, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome, RUN_FILE,
-    RunRecord, StoredDataset, Trained, budget_for, learner_config, train_checkpointed,
-    train_on_dataset, train_stack_checkpointed,
+    Checkpoints, DataEnv, DatasetRun, DatasetRunError, EvalRecord, ForeignEnv, LearnerPreset,
+    Outcome, RUN_FILE, RunRecord, StoredDataset, Trained, budget_for, learner_config,
+    learner_config_for, train_checkpointed, train_on_dataset, train_stack_checkpointed,
 };
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,

@@ -61,8 +61,9 @@ fn a_non_default_episode_length_sets_the_budget_conversion() {
     // From the file the pipeline wrote: the same horizon, read from the stored env config.
     let ds = StoredDataset::read(&dir.path().join("costs-sparse.parquet")).unwrap();
     assert_eq!(ds.method, CostMethod::Sparse);
-    assert_eq!(ds.env.max_steps(), STEPS);
-    let lc = learner_config(&LearnerPreset::Quick.config(ds.kind), &ds.env, ds.method, 3);
+    assert_eq!(ds.env.episode_len(), STEPS);
+    let (kind, env) = ds.native().unwrap();
+    let lc = learner_config(&LearnerPreset::Quick.config(kind), env, ds.method, 3);
     assert_eq!((lc.episode_len, lc.seed), (STEPS, 3));
     let trained = train_on_dataset(
         &ds,

@@ -21,7 +21,8 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
 use crate::spool::{
-    MODELS, RELEASED, load_job, release, shard_path, tombstone, write_spool, write_tombstone,
+    MODELS, RELEASED, check_shards, load_job, load_shard, release, shard_path, tombstone,
+    write_spool, write_tombstone,
 };
 use crate::{batcher, inbox};
 
@@ -172,6 +173,11 @@ impl Redistributor for Service {
             }
             Some(dir)
         };
+        if model.is_none() && !header.job_id.is_empty() && per_episode(method) {
+            return self
+                .shard_by_shard(header, method, cost_cfg, &mut stream, span)
+                .await;
+        }
         let batch = self
             .read_batch(&header, &mut stream)
             .instrument(span.clone())
@@ -321,6 +327,102 @@ impl Redistributor for Service {
             shards_removed: shards,
             bytes_freed: bytes,
         }))
+    }
+}
+
+/// Methods whose costs of an episode depend on that episode alone, so a spooled job costs the
+/// same shard by shard as whole (the learned ones fit on the whole job first).
+fn per_episode(method: CostMethod) -> bool {
+    matches!(
+        method,
+        CostMethod::Vanilla | CostMethod::Sparse | CostMethod::Uniform | CostMethod::Oracle
+    )
+}
+
+/// Shards costed ahead of the client's reading: memory is a few shards, not the job.
+const SHARDS_AHEAD: usize = 2;
+
+impl Service {
+    /// A spooled job under a per-episode method: each shard loaded, costed and streamed back
+    /// in shard (= episode-id) order, at most [`SHARDS_AHEAD`] ahead of the reader.
+    async fn shard_by_shard(
+        &self,
+        header: v1::RedistributeHeader,
+        method: CostMethod,
+        cost_cfg: CostConfig,
+        stream: &mut Streaming<v1::RedistributeRequest>,
+        span: tracing::Span,
+    ) -> Result<Response<ChunkStream>, Status> {
+        check_job_id("header.job_id", &header.job_id)?;
+        expect_end(
+            stream,
+            |m| match m.msg {
+                Some(redistribute_request::Msg::End(e)) => Some(e),
+                _ => None,
+            },
+            "no chunks may follow a header that names a job's stored shards",
+        )
+        .await?;
+        let (spool, job, shards) = (self.spool.clone(), header.job_id.clone(), header.shards);
+        {
+            let (spool, job) = (spool.clone(), job.clone());
+            tokio::task::spawn_blocking(move || check_shards(&spool, &job, shards))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))??;
+        }
+        let (tx, rx) =
+            tokio::sync::mpsc::channel::<Result<v1::TrajectoryChunk, Status>>(SHARDS_AHEAD);
+        let meter = self.meter.clone();
+        tokio::spawn(
+            async move {
+                let start = Instant::now();
+                let (mut episodes, mut steps) = (0usize, 0usize);
+                for s in 0..shards {
+                    let (spool, job, cfg) = (spool.clone(), job.clone(), cost_cfg.clone());
+                    let costed = tokio::task::spawn_blocking(move || {
+                        let Some(mut batch) = load_shard(&spool, &job, s)? else {
+                            return Ok(None);
+                        };
+                        batch.costs =
+                            rci_costs::dense_costs(method, &batch, &cfg, &mut |_, _, _| {})
+                                .map_err(cost_status)?
+                                .costs;
+                        Ok::<_, Status>(Some(batch))
+                    })
+                    .await
+                    .map_err(|e| Status::internal(e.to_string()))
+                    .and_then(|r| r);
+                    let batch = match costed {
+                        Ok(Some(b)) => b,
+                        Ok(None) => continue,
+                        Err(e) => {
+                            let _ = tx.send(Err(e)).await;
+                            return;
+                        }
+                    };
+                    episodes += batch.num_episodes();
+                    steps += batch.len();
+                    Meter::add(&meter.redistributed, batch.num_episodes() as u64);
+                    for c in batch_to_chunks(&batch) {
+                        if tx.send(Ok(c)).await.is_err() {
+                            return; // the client went away
+                        }
+                    }
+                }
+                let secs = start.elapsed().as_secs_f64().max(1e-9);
+                tracing::info!(
+                    episodes,
+                    steps,
+                    seconds = secs,
+                    trajectories_per_s = episodes as f64 / secs,
+                    shards,
+                    "dense costs computed shard by shard"
+                );
+            }
+            .instrument(span),
+        );
+        let out = tokio_stream::wrappers::ReceiverStream::new(rx);
+        Ok(Response::new(Box::pin(out) as ChunkStream))
     }
 }
 

@@ -112,10 +112,10 @@ pub(crate) fn release(dir: &Path) -> std::io::Result<(u32, u64)> {
     Ok((shards, bytes))
 }
 
-/// The job's spooled shards 0..shards as one batch, in shard (= episode-id) order. Missing
-/// shards fail with [`rci_service::missing_shards_status`] (FAILED_PRECONDITION whose
-/// details list them), so the coordinator can re-issue exactly those.
-pub(crate) fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<TrajectoryBatch, Status> {
+/// An error unless every one of the job's shards 0..shards is spooled: missing shards fail
+/// with [`rci_service::missing_shards_status`] (FAILED_PRECONDITION whose details list
+/// them), so the coordinator can re-issue exactly those.
+pub(crate) fn check_shards(spool: &Path, job_id: &str, shards: u32) -> Result<(), Status> {
     if shards == 0 {
         return Err(Status::from(FieldError::new(
             "header.shards",
@@ -128,6 +128,30 @@ pub(crate) fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<Trajec
     if !missing.is_empty() {
         return Err(rci_service::missing_shards_status(&missing));
     }
+    Ok(())
+}
+
+/// Spooled shard `s` of a job as a batch (`None`: it holds no episode).
+pub(crate) fn load_shard(
+    spool: &Path,
+    job_id: &str,
+    s: u32,
+) -> Result<Option<TrajectoryBatch>, Status> {
+    let chunks = read_spool(&shard_path(spool, job_id, s))
+        .map_err(|e| Status::internal(format!("reading shard {s}: {e}")))?;
+    let mut asm = Assembler::new();
+    for c in chunks {
+        asm.push(c)
+            .map_err(|e| Status::internal(format!("spooled shard {s}: {e}")))?;
+    }
+    asm.finish()
+        .map_err(|e| Status::internal(format!("spooled shard {s}: {e}")))
+}
+
+/// The job's spooled shards 0..shards as one batch, in shard (= episode-id) order (see
+/// [`check_shards`] for missing ones).
+pub(crate) fn load_job(spool: &Path, job_id: &str, shards: u32) -> Result<TrajectoryBatch, Status> {
+    check_shards(spool, job_id, shards)?;
     let mut asm = Assembler::new();
     for s in 0..shards {
         let chunks = read_spool(&shard_path(spool, job_id, s))

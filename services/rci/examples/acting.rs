@@ -24,7 +24,8 @@ fn main() -> anyhow::Result<()> {
     let ds = StoredDataset::read(std::path::Path::new(&a[0]))?;
     let updates: usize = a[1].parse().context("UPDATES")?;
     let seeds: u64 = a[3].parse().context("SEEDS")?;
-    let rci_envs::EnvConfig::Highway(road) = &ds.env else {
+    let (kind, env) = ds.native()?;
+    let rci_envs::EnvConfig::Highway(road) = env else {
         bail!("{} is not a Highway dataset", a[0]);
     };
     let device = rci_nn::default_device();
@@ -36,16 +37,16 @@ fn main() -> anyhow::Result<()> {
             other => bail!("unknown acting rule {other:?}: sampled, zero or best"),
         };
         for seed in 0..seeds {
-            let mut base = PipelineConfig::default_for(ds.kind).bcql;
+            let mut base = PipelineConfig::default_for(kind).bcql;
             base.updates = updates;
             base.eval_latent = latent;
-            let cfg = learner_config(&base, &ds.env, ds.method, seed);
+            let cfg = learner_config(&base, env, ds.method, seed);
             let data = Dataset::new(&ds.batch, &cfg, device)?;
             let (s, act) = (ds.batch.obs_dim, ds.batch.act_dim);
             // a budget that never binds (Vanilla has no multiplier anyway)
             let mut l = Bcql::new(cfg, s, act, 1e9, device)?;
             l.train_until(&data, updates as u64, &mut |_| {})?;
-            let r = evaluate(&ds.env, &mut l.agent(), &EvalConfig::new(100, 77 + seed));
+            let r = evaluate(env, &mut l.agent(), &EvalConfig::new(100, 77 + seed));
             let agent = l.agent();
             let rolls: Vec<_> = (0..30)
                 .map(|k| highway_rollout(&agent, road, 5_000 + k, (ds.method, None, 0.0, seed)))

@@ -606,3 +606,93 @@ fn datasets_go_out_and_come_back_in_other_formats() {
     let o = rci(&["dataset", "inspect", &p("job.parquet")]);
     assert!(String::from_utf8_lossy(&o.stdout).contains("episodes 60"));
 }
+
+/// Imported trajectories (env `user`, no simulator recorded) are learned on and evaluated on
+/// the env server `--remote-env` names; the evaluation over the protocol is the native one of
+/// the saved checkpoint, digit for digit. Without a server, or with one of other dimensions,
+/// the refusal comes before any training.
+#[test]
+fn learn_evaluates_imported_data_on_a_named_env_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    generate_reach(&dir.path().join("data.parquet"), "40");
+    let o = rci(&[
+        "dataset",
+        "export",
+        &p("data.parquet"),
+        "--format",
+        "dsrl",
+        "--out",
+        &p("d.h5"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rci(&["dataset", "import", &p("d.h5"), "--out", &p("user.parquet")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let user = p("user.parquet");
+    let learn = |extra: &[&str]| {
+        let mut args = vec![
+            "learn",
+            "--dataset",
+            &user,
+            "--updates",
+            "20",
+            "--eval-episodes",
+            "6",
+            "--seed",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        rci(&args)
+    };
+    let o = learn(&[]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--remote-env") && stderr(&o).contains("`user`"),
+        "{}",
+        stderr(&o)
+    );
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let envs = rt.block_on(rci_cluster::env_server()).unwrap();
+    let uri = envs.uri();
+    let o = learn(&["--remote-env", &uri, "--remote-name", "highway"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("the data has"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!dir.path().join("run").exists());
+    let o = learn(&[
+        "--remote-env",
+        &uri,
+        "--remote-name",
+        "reach",
+        "--save",
+        &p("run"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("reach (data: user) at"), "{out}");
+
+    let record = rci_pipeline::RunRecord::read(&dir.path().join("run"))
+        .unwrap()
+        .expect("run.json");
+    assert_eq!(record.env.name(), "user");
+    assert!(record.eval_env.is_some(), "{record:?}");
+    let got = record.eval.expect("an evaluation");
+    let learner = rci_bcql::Bcql::load(&dir.path().join("run"), rci_nn::default_device()).unwrap();
+    let native = rci_eval::evaluate(
+        &rci_envs::EnvConfig::default_for(rci_envs::EnvKind::Reach),
+        &mut learner.agent(),
+        &rci_eval::EvalConfig::new(6, 2),
+    );
+    assert_eq!(
+        (got.violation_rate, got.mean_return, got.return_se),
+        (native.violation_rate, native.mean_return, native.return_se),
+        "the evaluation over the protocol differs from the native one"
+    );
+    rt.block_on(envs.stop());
+}

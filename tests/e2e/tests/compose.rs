@@ -381,26 +381,7 @@ async fn job_now(port: u16, job_id: &str, deadline: Instant) -> v1::Job {
 /// The last log lines of every service of the crash test's project, for a failure message.
 fn recent_logs() -> String {
     let project = format!("rcicrash{}", std::process::id());
-    let mut out = String::new();
-    for s in [
-        "coordinator",
-        "redistributor",
-        "learner",
-        "actor-1",
-        "actor-2",
-    ] {
-        if let Ok(o) = Command::new("docker")
-            .args(["logs", "--tail", "30", &format!("{project}_{s}_1")])
-            .output()
-        {
-            out.push_str(&format!(
-                "--- {s}\n{}{}",
-                String::from_utf8_lossy(&o.stdout),
-                String::from_utf8_lossy(&o.stderr)
-            ));
-        }
-    }
-    out
+    recent_logs_of(&|s| format!("{project}_{s}_1"))
 }
 
 /// Wait until `cond` holds for the job (or it is terminal, which fails the test).
@@ -457,6 +438,7 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
                 eval_episodes: 10,
                 seed: 1,
                 learner: String::new(),
+                eval_env: None,
             }),
             ..Default::default()
         })
@@ -623,4 +605,483 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
         );
         println!("{s}: restarted {restarts} time(s), running");
     }
+}
+
+// ---------------------------------------------------------------------------------------
+// The chaos soak (`make soak`; ignored by default): mixed jobs from several clients while a
+// random service process is SIGKILLed every 20-40 s.
+
+/// A number from the environment, or `default`.
+fn knob(name: &str, default: u64) -> u64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum SoakKind {
+    Generate,
+    Label,
+    Train,
+}
+
+/// What one soak job ended as.
+#[derive(Debug)]
+struct SoakOutcome {
+    n: usize,
+    kind: SoakKind,
+    method: &'static str,
+    /// SUCCEEDED, or FAILED / CANCELLED with the reason.
+    state: JobState,
+    reason: String,
+    /// Episodes a succeeded dataset must hold, each once.
+    episodes: u64,
+    output_path: String,
+    trained: bool,
+    seconds: f64,
+}
+
+/// The synthetic user trajectories of soak label job `n` (obs 8, act 2, 20-59 steps, one in
+/// three stopped).
+fn soak_trajectories(n: usize, count: usize) -> Vec<v1::UserTrajectory> {
+    (0..count)
+        .map(|k| {
+            let len = 20 + (k * 7 + n) % 40;
+            v1::UserTrajectory {
+                observations: (0..len * 8)
+                    .map(|i| ((i * (k + 1) + n) % 101) as f32 * 0.01)
+                    .collect(),
+                next_observations: Vec::new(),
+                actions: (0..len * 2)
+                    .map(|i| ((i + k) % 7) as f32 / 7.0 - 0.5)
+                    .collect(),
+                rewards: (0..len).map(|t| 1.0 - t as f32 * 0.01).collect(),
+                first_unsafe: k.is_multiple_of(3).then_some((len / 2) as u32),
+                terminated: k.is_multiple_of(4),
+            }
+        })
+        .collect()
+}
+
+/// Submit (idempotently, by request id) until the coordinator answers, then follow the job
+/// until it is terminal, reconnecting across crashes.
+async fn soak_job(port: u16, req: v1::SubmitJobRequest, deadline: Instant) -> v1::Job {
+    let job = loop {
+        let mut c = connect(port, deadline).await;
+        match c.submit_job(req.clone()).await {
+            Ok(j) => break j.into_inner(),
+            Err(e) if e.code() == tonic::Code::InvalidArgument => panic!("refused: {e:?}"),
+            Err(_) => tokio::time::sleep(Duration::from_millis(500)).await,
+        }
+    };
+    loop {
+        let j = job_now(port, &job.job_id, deadline).await;
+        if matches!(
+            j.state(),
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        ) {
+            return j;
+        }
+        assert!(Instant::now() < deadline, "job never ended: {j:?}");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+}
+
+/// One label request, retried whole (a fresh stream) while the cluster is crashing; a
+/// refusal by field ends it. The summary, or the last error.
+async fn soak_label(
+    port: u16,
+    header: v1::LabelHeader,
+    ts: Vec<v1::UserTrajectory>,
+    deadline: Instant,
+) -> Result<v1::LabelSummary, String> {
+    let mut last = String::new();
+    for _ in 0..10 {
+        let mut c = connect(port, deadline).await;
+        let msgs = rci_proto::stream_end::label_messages(header.clone(), ts.clone());
+        let answer = async {
+            let mut s = c
+                .label_trajectories(tokio_stream::iter(msgs))
+                .await?
+                .into_inner();
+            let mut summary = None;
+            while let Some(m) = s.message().await? {
+                if let Some(v1::label_response::Msg::Summary(x)) = m.msg {
+                    summary = Some(x);
+                }
+            }
+            Ok::<_, tonic::Status>(summary)
+        };
+        match answer.await {
+            Ok(Some(s)) => return Ok(s),
+            Ok(None) => last = "the answer ended without a summary".into(),
+            Err(e) if e.code() == tonic::Code::InvalidArgument => return Err(e.to_string()),
+            Err(e) => last = format!("{:?}: {}", e.code(), e.message()),
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await;
+    }
+    Err(format!("10 attempts failed; the last: {last}"))
+}
+
+/// The service process's resident memory in KiB (`docker top`), if it is running.
+fn rss_kib(container: &str, binary: &str) -> Option<u64> {
+    let top = Command::new("docker")
+        .args(["top", container, "-eo", "pid,rss,comm"])
+        .output()
+        .ok()?;
+    let name: String = binary.chars().take(15).collect();
+    String::from_utf8_lossy(&top.stdout).lines().find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        (f.len() == 3 && f[2] == name).then(|| f[1].parse().ok())?
+    })
+}
+
+/// Files under `dir` (recursively) and their total bytes; paths relative to `dir`.
+fn files_under(dir: &Path) -> Vec<(String, u64)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            match e.metadata() {
+                Ok(m) if m.is_dir() => stack.push(p),
+                Ok(m) => out.push((p.strip_prefix(dir).unwrap().display().to_string(), m.len())),
+                Err(_) => {}
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn docker_field(args: &[&str]) -> String {
+    let o = Command::new("docker").args(args).output().unwrap();
+    assert!(
+        o.status.success(),
+        "docker {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).trim().to_string()
+}
+
+const SOAK_SERVICES: [(&str, &str); 5] = [
+    ("coordinator", "rci-coordinator"),
+    ("redistributor", "rci-redistributor"),
+    ("learner", "rci-learner"),
+    ("actor-1", "rci-actor"),
+    ("actor-2", "rci-actor"),
+];
+
+/// The chaos soak: `RCI_SOAK_JOBS` (20) mixed jobs — generate, label (the streaming
+/// LabelTrajectories), generate-and-train — from `RCI_SOAK_CLIENTS` (5) clients, started
+/// evenly over `RCI_SOAK_SECONDS` (600) while a random service process is SIGKILLed every
+/// 20-40 s (a seeded draw, `RCI_SOAK_SEED`). At the end: every job SUCCEEDED, or FAILED with
+/// a reason; every succeeded dataset holds each of its episodes exactly once; no shard is
+/// left in the redistributor's spool, /dev/shm holds no more than after the warm-up, and
+/// each service's resident memory is within 10% of its level after the warm-up (a service
+/// that was restarted is measured in its new process). Loopback only; prints its figures.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+#[ignore = "the chaos soak takes 10+ minutes: make soak"]
+async fn compose_cluster_soak_loses_nothing() {
+    let Some(project) = up("rcisoak") else {
+        return;
+    };
+    let (seconds, jobs, clients) = (
+        knob("RCI_SOAK_SECONDS", 600),
+        knob("RCI_SOAK_JOBS", 20) as usize,
+        knob("RCI_SOAK_CLIENTS", 5).max(1) as usize,
+    );
+    let mut rng = knob("RCI_SOAK_SEED", 7) | 1;
+    let mut draw = move |n: u64| {
+        // xorshift64: the same kill schedule for the same seed
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng % n
+    };
+    let deadline = Instant::now() + Duration::from_secs(seconds + 900);
+    let port = project.port;
+    let name = project.name.clone();
+    let ctr = move |s: &str| format!("{name}_{s}_1");
+    let mount = |volume: &str| {
+        PathBuf::from(docker_field(&[
+            "volume",
+            "inspect",
+            "-f",
+            "{{.Mountpoint}}",
+            &format!("{}_{volume}", project.name),
+        ]))
+    };
+    let (jobs_dir, spool_dir) = (mount("jobs"), mount("spool").join("spool"));
+    let shm_dir = PathBuf::from("/var/lib/docker/containers")
+        .join(docker_field(&[
+            "inspect",
+            "-f",
+            "{{.Id}}",
+            &ctr("namespaces"),
+        ]))
+        .join("mounts/shm");
+    let tag = std::process::id();
+    let request = move |n: usize| -> (SoakKind, &'static str, v1::SubmitJobRequest) {
+        let kind = [SoakKind::Generate, SoakKind::Label, SoakKind::Train][n % 3];
+        let method = ["sparse", "uniform", "rci", "uniform"][n % 4];
+        let episodes = 192 + 64 * (n as u64 % 4);
+        let req = v1::SubmitJobRequest {
+            generate: Some(reach_spec(episodes, 100 + n as u64, (n % 2) as u32)),
+            cost_method: method.into(),
+            shard_episodes: 32,
+            request_id: format!("soak-{tag}-{n}"),
+            train: (kind == SoakKind::Train).then(|| v1::TrainSpec {
+                budget_percentile: 30.0,
+                preset: "quick".into(),
+                updates: 300,
+                eval_episodes: 10,
+                seed: n as u64,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        (kind, method, req)
+    };
+    let run = move |n: usize| async move {
+        let t = Instant::now();
+        let (kind, method, req) = request(n);
+        if kind == SoakKind::Label {
+            let count = 48;
+            let header = v1::LabelHeader {
+                obs_dim: 8,
+                act_dim: 2,
+                cost_method: if method == "rci" { "uniform" } else { method }.into(),
+                seed: n as u64,
+                ..Default::default()
+            };
+            let method = if method == "rci" { "uniform" } else { method };
+            let got = soak_label(port, header, soak_trajectories(n, count), deadline).await;
+            let (state, reason, output_path) = match got {
+                Ok(s) => (JobState::Succeeded, String::new(), s.output_path),
+                Err(e) => (JobState::Failed, e, String::new()),
+            };
+            return SoakOutcome {
+                n,
+                kind,
+                method,
+                state,
+                reason,
+                episodes: count as u64,
+                output_path,
+                trained: false,
+                seconds: t.elapsed().as_secs_f64(),
+            };
+        }
+        let episodes = req.generate.as_ref().unwrap().episodes;
+        let j = soak_job(port, req, deadline).await;
+        SoakOutcome {
+            n,
+            kind,
+            method,
+            state: j.state(),
+            reason: j.error.clone(),
+            episodes,
+            output_path: j.output_path.clone(),
+            trained: j.train.as_ref().is_some_and(|t| t.eval.is_some()),
+            seconds: t.elapsed().as_secs_f64(),
+        }
+    };
+
+    // Warm-up, no kills: one job of each kind, then the levels the end is compared with.
+    let t0 = Instant::now();
+    for n in [jobs, jobs + 1, jobs + 2] {
+        let o = run(n).await;
+        assert_eq!(
+            o.state,
+            JobState::Succeeded,
+            "warm-up {o:?}\n{}",
+            recent_logs_of(&ctr)
+        );
+    }
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    let rss0: Vec<Option<u64>> = SOAK_SERVICES
+        .iter()
+        .map(|(s, b)| rss_kib(&ctr(s), b))
+        .collect();
+    let shm0 = files_under(&shm_dir);
+    println!(
+        "warm-up done in {:.0} s; /dev/shm: {} files, {} bytes",
+        t0.elapsed().as_secs_f64(),
+        shm0.len(),
+        shm0.iter().map(|f| f.1).sum::<u64>()
+    );
+
+    // The clients: job n starts at n * seconds / jobs, on client n % clients.
+    let start = Instant::now();
+    let mut handles = Vec::new();
+    for c in 0..clients {
+        let mine: Vec<usize> = (0..jobs).filter(|n| n % clients == c).collect();
+        handles.push(tokio::spawn(async move {
+            let mut out = Vec::new();
+            for n in mine {
+                let at = start + Duration::from_secs_f64(n as f64 * seconds as f64 / jobs as f64);
+                tokio::time::sleep_until(at.into()).await;
+                out.push(run(n).await);
+            }
+            out
+        }));
+    }
+    // The chaos: a random service's process every 20-40 s for `seconds`.
+    let mut kills: Vec<(f64, &str)> = Vec::new();
+    loop {
+        let wait = 20 + draw(21);
+        if start.elapsed().as_secs() + wait > seconds {
+            break;
+        }
+        tokio::time::sleep(Duration::from_secs(wait)).await;
+        let (service, binary) = SOAK_SERVICES[draw(SOAK_SERVICES.len() as u64) as usize];
+        if rss_kib(&ctr(service), binary).is_some() {
+            crash(&ctr(service), binary);
+            kills.push((start.elapsed().as_secs_f64(), service));
+            println!("{:6.1} s  killed {service}", start.elapsed().as_secs_f64());
+        }
+    }
+    let mut outcomes = Vec::new();
+    for h in handles {
+        outcomes.extend(h.await.expect("a client panicked"));
+    }
+    outcomes.sort_by_key(|o| o.n);
+    let soak_s = start.elapsed().as_secs_f64();
+    // settle: retries, restarts and cleanups finish
+    tokio::time::sleep(Duration::from_secs(15)).await;
+
+    // Every job terminal with a reason if it failed; every succeeded dataset exact.
+    let mut problems = Vec::new();
+    println!("\n  job  kind      method   state      seconds  episodes  note");
+    for o in &outcomes {
+        let mut note = o.reason.clone();
+        if o.state == JobState::Succeeded {
+            let path = jobs_dir.join(o.output_path.trim_start_matches("/data/"));
+            match rci_data::read_dataset(&path) {
+                Ok((b, _)) => {
+                    let mut ids: Vec<u64> = b.episodes.iter().map(|e| e.episode_id).collect();
+                    ids.sort_unstable();
+                    let want: Vec<u64> = (0..o.episodes).collect();
+                    if ids != want {
+                        problems.push(format!(
+                            "job {}: {} episodes, want each of 0..{} once",
+                            o.n,
+                            ids.len(),
+                            o.episodes
+                        ));
+                    }
+                    note = format!("{} episodes each once", ids.len());
+                }
+                Err(e) => problems.push(format!("job {}: {}: {e}", o.n, path.display())),
+            }
+            if o.kind == SoakKind::Train && !o.trained {
+                problems.push(format!("job {}: succeeded without an evaluated run", o.n));
+            }
+        } else if o.reason.trim().is_empty() {
+            problems.push(format!("job {}: {:?} without a reason", o.n, o.state));
+        }
+        println!(
+            "  {:3}  {:8}  {:7}  {:9}  {:7.1}  {:8}  {note}",
+            o.n,
+            format!("{:?}", o.kind),
+            o.method,
+            format!("{:?}", o.state),
+            o.seconds,
+            o.episodes
+        );
+    }
+    let succeeded = outcomes
+        .iter()
+        .filter(|o| o.state == JobState::Succeeded)
+        .count();
+    println!(
+        "\n{} jobs in {soak_s:.0} s, {succeeded} succeeded, {} failed; {} kills: {}",
+        outcomes.len(),
+        outcomes.len() - succeeded,
+        kills.len(),
+        kills
+            .iter()
+            .map(|(t, s)| format!("{s}@{t:.0}s"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+
+    // Nothing left behind: no shard in the spool (the `released/` tombstones are markers
+    // of a few bytes), /dev/shm no fuller than after the warm-up.
+    let spool = files_under(&spool_dir);
+    let (tombstones, shards): (Vec<_>, Vec<_>) =
+        spool.iter().partition(|(p, _)| p.starts_with("released/"));
+    println!(
+        "spool: {} shard files ({} bytes), {} tombstones",
+        shards.len(),
+        shards.iter().map(|f| f.1).sum::<u64>(),
+        tombstones.len()
+    );
+    if !shards.is_empty() {
+        problems.push(format!("spool holds {shards:?}"));
+    }
+    let shm = files_under(&shm_dir);
+    let (b0, b1) = (
+        shm0.iter().map(|f| f.1).sum::<u64>(),
+        shm.iter().map(|f| f.1).sum::<u64>(),
+    );
+    println!(
+        "/dev/shm: {} files, {b1} bytes (after the warm-up: {}, {b0})",
+        shm.len(),
+        shm0.len()
+    );
+    if b1 > b0 + b0 / 10 + (1 << 20) {
+        problems.push(format!(
+            "/dev/shm grew from {b0} to {b1} bytes: {:?}",
+            shm.iter().filter(|f| !shm0.contains(f)).collect::<Vec<_>>()
+        ));
+    }
+    // Memory back where it was.
+    println!("\n  service        RSS after warm-up   at the end   restarts");
+    for ((service, binary), before) in SOAK_SERVICES.iter().zip(&rss0) {
+        let after = rss_kib(&ctr(service), binary);
+        let restarts = docker_field(&["inspect", "-f", "{{.RestartCount}}", &ctr(service)]);
+        println!(
+            "  {service:13}  {:>10} KiB  {:>10} KiB  {restarts}",
+            before.map_or("-".into(), |v| v.to_string()),
+            after.map_or("-".into(), |v| v.to_string()),
+        );
+        match (before, after) {
+            (Some(b), Some(a)) if a * 10 > b * 11 => problems.push(format!(
+                "{service}: {a} KiB at the end, {b} KiB after the warm-up (+{:.0}%)",
+                100.0 * (a as f64 / *b as f64 - 1.0)
+            )),
+            (_, None) => problems.push(format!("{service} is not running at the end")),
+            _ => {}
+        }
+    }
+    assert!(
+        problems.is_empty(),
+        "the soak found:\n{}\n{}",
+        problems.join("\n"),
+        recent_logs_of(&ctr)
+    );
+}
+
+/// The last log lines of every service of a project, for a failure message.
+fn recent_logs_of(ctr: &dyn Fn(&str) -> String) -> String {
+    let mut out = String::new();
+    for (s, _) in SOAK_SERVICES {
+        if let Ok(o) = Command::new("docker")
+            .args(["logs", "--tail", "20", &ctr(s)])
+            .output()
+        {
+            out.push_str(&format!(
+                "--- {s}\n{}{}",
+                String::from_utf8_lossy(&o.stdout),
+                String::from_utf8_lossy(&o.stderr)
+            ));
+        }
+    }
+    out
 }

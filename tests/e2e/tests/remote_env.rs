@@ -9,12 +9,10 @@
 //!   labels from the server's unsafe signal, costs from the redistributor. A missing package
 //!   skips that test, or fails it when `CI` is set.
 
-use std::io::BufRead;
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use rci_core::TrajectoryBatch;
+use rci_e2e::python::{HIGHWAY_V0, have_python, python_env_server};
 use rci_e2e::*;
 use rci_proto::v1::{self, JobState};
 
@@ -217,7 +215,7 @@ async fn bad_remote_submissions_name_the_field_and_store_nothing() {
             e.message()
         );
     }
-    // Training needs a native simulator for its online evaluation.
+    // Training needs a learner, and this coordinator has none.
     let e = c
         .submit_job(v1::SubmitJobRequest {
             generate: Some(good()),
@@ -244,69 +242,6 @@ async fn bad_remote_submissions_name_the_field_and_store_nothing() {
         "a refused submission stored a job: {jobs:?}"
     );
 }
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// Whether the test venv imports `modules`; otherwise skip, or fail under CI.
-fn have_python(modules: &str) -> bool {
-    let py = std::env::var("RCI_PYTHON").unwrap_or_else(|_| "python3".into());
-    let ok = Command::new(py)
-        .args(["-c", &format!("import {modules}")])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        let why = format!("the test venv cannot import {modules} (run scripts/setup.sh)");
-        assert!(std::env::var_os("CI").is_none(), "{why}");
-        eprintln!("SKIPPED: {why} (set CI=1 to make this a failure)");
-    }
-    ok
-}
-
-/// `examples/python/env_server.py` on a free port; killed on drop.
-struct PyServer {
-    child: Child,
-    addr: String,
-}
-
-impl Drop for PyServer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn python_env_server(args: &[&str]) -> PyServer {
-    let py = std::env::var("RCI_PYTHON").unwrap_or_else(|_| "python3".into());
-    let mut child = Command::new(py)
-        .arg(root().join("examples/python/env_server.py"))
-        .args(["--listen", "127.0.0.1:0"])
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("starting env_server.py");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .split_whitespace()
-        .nth(3)
-        .unwrap_or_else(|| panic!("env_server.py did not say where it listens: {line:?}"))
-        .to_string();
-    PyServer { child, addr }
-}
-
-/// highway-v0 with continuous actions and the Kinematics observation rci's simulator
-/// reproduces (5 vehicles x 7 features). Lighter traffic and a coarser simulation than the
-/// default, whose 50 vehicles at 15 Hz take 0.39 s a step in highway-env here (0.06 s so).
-const HIGHWAY_V0: &str = r#"{"config": {"action": {"type": "ContinuousAction"},
-  "observation": {"type": "Kinematics", "vehicles_count": 5,
-    "features": ["presence", "x", "y", "vx", "vy", "cos_h", "sin_h"],
-    "normalize": true, "absolute": false, "order": "sorted", "see_behind": false, "clip": true},
-  "vehicles_count": 15, "simulation_frequency": 5, "duration": 20}}"#;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_job_rolls_out_highway_env_from_pypi_over_the_protocol() {

@@ -15,6 +15,7 @@ fn train_spec(q: f64) -> v1::TrainSpec {
         eval_episodes: 4,
         seed: 1,
         learner: String::new(),
+        eval_env: None,
     }
 }
 

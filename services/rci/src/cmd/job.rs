@@ -177,6 +177,7 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                     eval_episodes: s.eval_episodes,
                     seed: s.seed.wrapping_add(k),
                     learner: s.train_learner.clone(),
+                    eval_env: None,
                 })
                 .collect();
             let job = c

@@ -1,16 +1,19 @@
 //! `rci learn`: BCQ-Lagrangian on a dataset whose costs a cost method filled in, at a budget
 //! chosen by the paper's rule (a percentile of the per-trajectory episodic costs, undiscounted,
-//! under the method's own costs, converted once), then online evaluation in the native simulator.
+//! under the method's own costs, converted once), then online evaluation in the data's own env
+//! (the native simulator, or the env server a remote job rolled out on) or on an env server
+//! named with `--remote-env` (required for imported or labeled `user` data).
 
 use std::path::PathBuf;
 
 use clap::{Args, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
 use rci_envs::EnvKind;
-use rci_eval::{EvalConfig, evaluate};
+use rci_eval::{EvalConfig, evaluate_on};
 use rci_pipeline::{
-    DatasetRun, EvalRecord, LearnerPreset, RunRecord, StoredDataset, train_on_dataset,
+    DataEnv, DatasetRun, EvalRecord, LearnerPreset, RunRecord, StoredDataset, train_on_dataset,
 };
+use rci_proto::v1;
 
 use crate::progress;
 
@@ -60,6 +63,17 @@ pub struct LearnArgs {
     /// `rci policy serve` and `rci policy export`. Refuses a folder that already holds a run.
     #[arg(long)]
     pub save: Option<PathBuf>,
+    /// Evaluate on this `rci.v1.Environment` server (`host:port`) instead of the data's own
+    /// env; required for `user` data (imported with `rci interop import`, or labeled over
+    /// gRPC). The env's dimensions must be the data's; it is asked before training starts.
+    #[arg(long, requires = "remote_name")]
+    pub remote_env: Option<String>,
+    /// What the server creates (a Gymnasium id such as `highway-v0`).
+    #[arg(long, requires = "remote_env")]
+    pub remote_name: Option<String>,
+    /// Settings the server passes on (a JSON object).
+    #[arg(long, requires = "remote_env", default_value = "")]
+    pub remote_config: String,
 }
 
 pub fn run(a: LearnArgs) -> anyhow::Result<()> {
@@ -80,6 +94,32 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
     if let Some(want) = a.env {
         ds.expect_env(want)?;
     }
+    // where the policy is evaluated, checked before training (rci_env_rpc::eval)
+    let named = match (&a.remote_env, &a.remote_name) {
+        (Some(address), Some(name)) => Some(rci_env_rpc::eval::named_env(
+            &v1::RemoteEnv {
+                address: address.clone(),
+                name: name.clone(),
+                config_json: a.remote_config.clone(),
+                spec: None,
+            },
+            "--remote-env",
+        )?),
+        _ => None,
+    };
+    let named_record = named.is_some();
+    let data_config = match &ds.env {
+        DataEnv::Native(c) => serde_json::to_value(c)?,
+        DataEnv::Foreign { foreign } => foreign.config.clone(),
+    };
+    let eval_env = rci_env_rpc::eval::eval_env(
+        ds.env.name(),
+        &data_config,
+        (ds.batch.obs_dim, ds.batch.act_dim),
+        named,
+        "--remote-env",
+        "--dataset",
+    )?;
     let run = DatasetRun {
         preset: match a.preset {
             Preset::Quick => LearnerPreset::Quick,
@@ -96,7 +136,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
     };
     let total = a
         .updates
-        .unwrap_or_else(|| run.preset.config(ds.kind).updates);
+        .unwrap_or_else(|| run.preset.config_for(&ds.env).updates);
     let pb = progress::bar(total as u64, "bcql");
     let trained = train_on_dataset(&ds, &run, rci_nn::default_device(), &mut |log| {
         pb.set_position(log.update);
@@ -106,18 +146,29 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         ));
     })?;
     pb.finish_and_clear();
-    let result = evaluate(
-        &ds.env,
+    let result = evaluate_on(
+        &eval_env,
         &mut trained.learner.agent(),
         &EvalConfig::new(a.eval_episodes, a.seed),
-    );
-    let (kind, method, budget, cfg) = (ds.kind, ds.method.to_string(), trained.budget, trained.cfg);
+    )
+    .map_err(|e| anyhow::anyhow!("evaluating on env `{}`: {e}", eval_env.name()))?;
+    let (method, budget, cfg) = (ds.method.to_string(), trained.budget, trained.cfg);
+    let env_name = match &eval_env {
+        rci_env_rpc::JobEnv::Remote { remote } if named_record => {
+            format!("{} (data: {}) at {}", remote.name, ds.env, remote.address)
+        }
+        rci_env_rpc::JobEnv::Remote { remote } => format!("{} at {}", remote.name, remote.address),
+        rci_env_rpc::JobEnv::Native(c) => c.kind().to_string(),
+    };
     if let Some(dir) = &a.save {
         trained.learner.save(dir)?;
         // the learner service's record, written last as the learner does
         RunRecord {
             dataset: a.dataset.display().to_string(),
             env: ds.env.clone(),
+            eval_env: named_record
+                .then(|| serde_json::to_value(&eval_env))
+                .transpose()?,
             method: method.clone(),
             budget_percentile: a.budget_percentile,
             budget,
@@ -151,7 +202,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         "mean return ± SE",
     ]);
     t.add_row(vec![
-        kind.to_string(),
+        env_name,
         method,
         format!("P{:.0} = {budget:.3}", a.budget_percentile),
         cfg.updates.to_string(),

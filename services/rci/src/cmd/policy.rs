@@ -149,13 +149,21 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("{}: no run.json (its env is unknown)", dir.display()))?;
         if let Some(e) = &env {
             anyhow::ensure!(
-                e == &rec.env,
+                rec.env.native() == Some(e),
                 "{}: trained on another env configuration than {}",
                 dir.display(),
                 a.checkpoint[0].display()
             );
         }
-        env.get_or_insert(rec.env);
+        let Some(native) = rec.env.native().cloned() else {
+            anyhow::bail!(
+                "{}: trained on `{}` data; rci policy eval runs rci's simulators (the learner's \
+                 Evaluate and rci learn --remote-env evaluate on env servers)",
+                dir.display(),
+                rec.env
+            );
+        };
+        env.get_or_insert(native);
         let learner = rci_bcql::Bcql::load(dir, rci_nn::default_device())
             .with_context(|| format!("{}: loading the checkpoint", dir.display()))?;
         agents.push((dir.display().to_string(), learner.agent()));
