@@ -31,6 +31,15 @@ x-service: &service
     # process fell from tens of updates/s to under 2 (measured in the compose crash test).
     OMP_WAIT_POLICY: PASSIVE
     OMP_NUM_THREADS: ${RCI_TORCH_THREADS:-1}
+    # glibc gives every thread that allocates its own malloc arena (up to 8 per core) and
+    # rarely returns their free pages: a service's RSS then depends on which threads did the
+    # work, not on what it holds. Two arenas keep it a function of the work (chaos soak).
+    MALLOC_ARENA_MAX: "2"
+    # oneDNN (libtorch's CPU kernels) caches one primitive per LSTM and GEMM shape, 1024 by
+    # default: a redistributor fitting RCI on jobs of new episode lengths grew by about 1 MiB
+    # a job (180 -> 255 MiB over 54 jobs, the soak found it). 16 holds one fit's shapes:
+    # 30 fits took 37 s against 36 s with the default, and RSS stayed flat.
+    ONEDNN_PRIMITIVE_CACHE_CAPACITY: "16"
   volumes:
     - iceoryx2:/tmp/iceoryx2
 

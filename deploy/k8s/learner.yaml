@@ -48,6 +48,10 @@ spec:
             # the pod's quota), sleeping rather than spinning at barriers
             - {name: OMP_NUM_THREADS, value: "2"}
             - {name: OMP_WAIT_POLICY, value: PASSIVE}
+            # oneDNN keeps one primitive per LSTM/GEMM shape (1024 by default): RSS grew ~1 MiB
+            # per RCI job of new lengths (chaos soak); 16 holds a fit's shapes at the same speed
+            - {name: ONEDNN_PRIMITIVE_CACHE_CAPACITY, value: "16"}
+            - {name: MALLOC_ARENA_MAX, value: "2"}
             - {name: RCI_LISTEN, value: "0.0.0.0:50054"}
             - {name: RCI_DATA_DIR, value: /learner}
             # datasets the learner may read: the coordinator's job outputs

@@ -782,8 +782,9 @@ const SOAK_SERVICES: [(&str, &str); 5] = [
 /// 20-40 s (a seeded draw, `RCI_SOAK_SEED`). At the end: every job SUCCEEDED, or FAILED with
 /// a reason; every succeeded dataset holds each of its episodes exactly once; no shard is
 /// left in the redistributor's spool, /dev/shm holds no more than after the warm-up, and
-/// each service's resident memory is within 10% of its level after the warm-up (a service
-/// that was restarted is measured in its new process). Loopback only; prints its figures.
+/// each service's resident memory after the warm-up's three jobs run once more is within
+/// 10% of its level after the warm-up (a service that was restarted is measured in its new
+/// process). Loopback only; prints its figures.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 #[ignore = "the chaos soak takes 10+ minutes: make soak"]
 async fn compose_cluster_soak_loses_nothing() {
@@ -826,15 +827,23 @@ async fn compose_cluster_soak_loses_nothing() {
         ]))
         .join("mounts/shm");
     let tag = std::process::id();
-    let request = move |n: usize| -> (SoakKind, &'static str, v1::SubmitJobRequest) {
+    // `again`: the same job under another request id (the cool-down's rerun of the warm-up)
+    let request = move |n: usize, again: bool| -> (SoakKind, &'static str, v1::SubmitJobRequest) {
         let kind = [SoakKind::Generate, SoakKind::Label, SoakKind::Train][n % 3];
-        let method = ["sparse", "uniform", "rci", "uniform"][n % 4];
+        // the warm-up (n >= jobs) costs with RCI twice, so that libtorch is initialized in
+        // the redistributor and its two malloc arenas have held a fit (its steady state:
+        // 117 MiB fresh, 170 after one fit, 197 after two and flat after, measured)
+        let method = match (n >= jobs, kind) {
+            (true, SoakKind::Label) => "uniform",
+            (true, _) => "rci",
+            (false, _) => ["sparse", "uniform", "rci", "uniform"][n % 4],
+        };
         let episodes = 192 + 64 * (n as u64 % 4);
         let req = v1::SubmitJobRequest {
             generate: Some(reach_spec(episodes, 100 + n as u64, (n % 2) as u32)),
             cost_method: method.into(),
             shard_episodes: 32,
-            request_id: format!("soak-{tag}-{n}"),
+            request_id: format!("soak-{tag}-{n}{}", if again { "-again" } else { "" }),
             train: (kind == SoakKind::Train).then(|| v1::TrainSpec {
                 budget_percentile: 30.0,
                 preset: "quick".into(),
@@ -847,9 +856,9 @@ async fn compose_cluster_soak_loses_nothing() {
         };
         (kind, method, req)
     };
-    let run = move |n: usize| async move {
+    let run = move |n: usize, again: bool| async move {
         let t = Instant::now();
-        let (kind, method, req) = request(n);
+        let (kind, method, req) = request(n, again);
         if kind == SoakKind::Label {
             let count = 48;
             let header = v1::LabelHeader {
@@ -895,7 +904,7 @@ async fn compose_cluster_soak_loses_nothing() {
     // Warm-up, no kills: one job of each kind, then the levels the end is compared with.
     let t0 = Instant::now();
     for n in [jobs, jobs + 1, jobs + 2] {
-        let o = run(n).await;
+        let o = run(n, false).await;
         assert_eq!(
             o.state,
             JobState::Succeeded,
@@ -926,7 +935,7 @@ async fn compose_cluster_soak_loses_nothing() {
             for n in mine {
                 let at = start + Duration::from_secs_f64(n as f64 * seconds as f64 / jobs as f64);
                 tokio::time::sleep_until(at.into()).await;
-                out.push(run(n).await);
+                out.push(run(n, false).await);
             }
             out
         }));
@@ -940,10 +949,20 @@ async fn compose_cluster_soak_loses_nothing() {
         }
         tokio::time::sleep(Duration::from_secs(wait)).await;
         let (service, binary) = SOAK_SERVICES[draw(SOAK_SERVICES.len() as u64) as usize];
+        // every service's RSS just before the kill: the memory over the soak, in MiB
+        let now: Vec<String> = SOAK_SERVICES
+            .iter()
+            .map(|(s, b)| rss_kib(&ctr(s), b).map_or("-".into(), |k| format!("{}", k / 1024)))
+            .collect();
         if rss_kib(&ctr(service), binary).is_some() {
             crash(&ctr(service), binary);
             kills.push((start.elapsed().as_secs_f64(), service));
-            println!("{:6.1} s  killed {service}", start.elapsed().as_secs_f64());
+            println!(
+                "{:6.1} s  killed {service:13}  RSS MiB before (coordinator redistributor \
+                 learner actor-1 actor-2): {}",
+                start.elapsed().as_secs_f64(),
+                now.join(" ")
+            );
         }
     }
     let mut outcomes = Vec::new();
@@ -952,6 +971,12 @@ async fn compose_cluster_soak_loses_nothing() {
     }
     outcomes.sort_by_key(|o| o.n);
     let soak_s = start.elapsed().as_secs_f64();
+    // The warm-up's jobs once more, so that the memory at the end is measured after the same
+    // work as the memory it is compared with (a service restarted by a kill starts afresh).
+    for n in [jobs, jobs + 1, jobs + 2] {
+        let o = run(n, true).await;
+        assert_eq!(o.state, JobState::Succeeded, "cool-down {o:?}\n{}", recent_logs_of(&ctr));
+    }
     // settle: retries, restarts and cleanups finish
     tokio::time::sleep(Duration::from_secs(15)).await;
 
@@ -1042,7 +1067,7 @@ async fn compose_cluster_soak_loses_nothing() {
         ));
     }
     // Memory back where it was.
-    println!("\n  service        RSS after warm-up   at the end   restarts");
+    println!("\n  service        RSS after warm-up   after the same jobs at the end   restarts");
     for ((service, binary), before) in SOAK_SERVICES.iter().zip(&rss0) {
         let after = rss_kib(&ctr(service), binary);
         let restarts = docker_field(&["inspect", "-f", "{{.RestartCount}}", &ctr(service)]);
