@@ -827,12 +827,12 @@ async fn compose_cluster_soak_loses_nothing() {
         ]))
         .join("mounts/shm");
     let tag = std::process::id();
-    // `again`: the same job under another request id (the cool-down's rerun of the warm-up)
-    let request = move |n: usize, again: bool| -> (SoakKind, &'static str, v1::SubmitJobRequest) {
+    // `pass` 0: soak job n; 1, 2, ...: warm-up or cool-down rounds of the same job with other
+    // seeds (other episode lengths, as new jobs have) under their own request ids
+    let request = move |n: usize, pass: u64| -> (SoakKind, &'static str, v1::SubmitJobRequest) {
         let kind = [SoakKind::Generate, SoakKind::Label, SoakKind::Train][n % 3];
-        // the warm-up (n >= jobs) costs with RCI twice, so that libtorch is initialized in
-        // the redistributor and its two malloc arenas have held a fit (its steady state:
-        // 117 MiB fresh, 170 after one fit, 197 after two and flat after, measured)
+        // the warm-up and cool-down jobs (n >= jobs) cost with RCI, the path that takes the
+        // redistributor's memory to its steady state (libtorch's caches and arenas)
         let method = match (n >= jobs, kind) {
             (true, SoakKind::Label) => "uniform",
             (true, _) => "rci",
@@ -840,10 +840,14 @@ async fn compose_cluster_soak_loses_nothing() {
         };
         let episodes = 192 + 64 * (n as u64 % 4);
         let req = v1::SubmitJobRequest {
-            generate: Some(reach_spec(episodes, 100 + n as u64, (n % 2) as u32)),
+            generate: Some(reach_spec(
+                episodes,
+                100 + n as u64 + 1000 * pass,
+                (n % 2) as u32,
+            )),
             cost_method: method.into(),
             shard_episodes: 32,
-            request_id: format!("soak-{tag}-{n}{}", if again { "-again" } else { "" }),
+            request_id: format!("soak-{tag}-{n}-{pass}"),
             train: (kind == SoakKind::Train).then(|| v1::TrainSpec {
                 budget_percentile: 30.0,
                 preset: "quick".into(),
@@ -856,9 +860,9 @@ async fn compose_cluster_soak_loses_nothing() {
         };
         (kind, method, req)
     };
-    let run = move |n: usize, again: bool| async move {
+    let run = move |n: usize, pass: u64| async move {
         let t = Instant::now();
-        let (kind, method, req) = request(n, again);
+        let (kind, method, req) = request(n, pass);
         if kind == SoakKind::Label {
             let count = 48;
             let header = v1::LabelHeader {
@@ -901,22 +905,48 @@ async fn compose_cluster_soak_loses_nothing() {
         }
     };
 
-    // Warm-up, no kills: one job of each kind, then the levels the end is compared with.
+    // Warm-up, no kills: rounds of one job of each kind (learned costs on the redistributor,
+    // training on the learner) until every service's memory is at its steady state (no
+    // service moved more than 3% in a round; at most 8 rounds), the levels the end is
+    // compared with. libtorch's caches and arenas fill over the first few fits (the
+    // redistributor: 117 MiB fresh, 170 after one fit, about 200 after three and flat after).
     let t0 = Instant::now();
-    for n in [jobs, jobs + 1, jobs + 2] {
-        let o = run(n, false).await;
-        assert_eq!(
-            o.state,
-            JobState::Succeeded,
-            "warm-up {o:?}\n{}",
-            recent_logs_of(&ctr)
+    let rss_all = || -> Vec<Option<u64>> {
+        SOAK_SERVICES
+            .iter()
+            .map(|(s, b)| rss_kib(&ctr(s), b))
+            .collect()
+    };
+    let mut rss0: Vec<Option<u64>> = Vec::new();
+    for pass in 1..=8u64 {
+        for n in [jobs, jobs + 1, jobs + 2] {
+            let o = run(n, pass).await;
+            assert_eq!(
+                o.state,
+                JobState::Succeeded,
+                "warm-up {o:?}\n{}",
+                recent_logs_of(&ctr)
+            );
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let now = rss_all();
+        println!(
+            "warm-up round {pass}: RSS MiB {}",
+            now.iter()
+                .map(|v| v.map_or("-".into(), |k| (k / 1024).to_string()))
+                .collect::<Vec<_>>()
+                .join(" ")
         );
+        let steady = !rss0.is_empty()
+            && now.iter().zip(&rss0).all(|(a, b)| match (a, b) {
+                (Some(a), Some(b)) => a.abs_diff(*b) * 100 <= 3 * b,
+                _ => false,
+            });
+        rss0 = now;
+        if steady {
+            break;
+        }
     }
-    tokio::time::sleep(Duration::from_secs(5)).await;
-    let rss0: Vec<Option<u64>> = SOAK_SERVICES
-        .iter()
-        .map(|(s, b)| rss_kib(&ctr(s), b))
-        .collect();
     let shm0 = files_under(&shm_dir);
     println!(
         "warm-up done in {:.0} s; /dev/shm: {} files, {} bytes",
@@ -935,7 +965,7 @@ async fn compose_cluster_soak_loses_nothing() {
             for n in mine {
                 let at = start + Duration::from_secs_f64(n as f64 * seconds as f64 / jobs as f64);
                 tokio::time::sleep_until(at.into()).await;
-                out.push(run(n, false).await);
+                out.push(run(n, 0).await);
             }
             out
         }));
@@ -971,11 +1001,17 @@ async fn compose_cluster_soak_loses_nothing() {
     }
     outcomes.sort_by_key(|o| o.n);
     let soak_s = start.elapsed().as_secs_f64();
-    // The warm-up's jobs once more, so that the memory at the end is measured after the same
-    // work as the memory it is compared with (a service restarted by a kill starts afresh).
+    // One more round of the warm-up's jobs, so that the memory at the end is measured after
+    // the same work as the memory it is compared with (a service restarted by a kill starts
+    // afresh, and is measured after that round).
     for n in [jobs, jobs + 1, jobs + 2] {
-        let o = run(n, true).await;
-        assert_eq!(o.state, JobState::Succeeded, "cool-down {o:?}\n{}", recent_logs_of(&ctr));
+        let o = run(n, 100).await;
+        assert_eq!(
+            o.state,
+            JobState::Succeeded,
+            "cool-down {o:?}\n{}",
+            recent_logs_of(&ctr)
+        );
     }
     // settle: retries, restarts and cleanups finish
     tokio::time::sleep(Duration::from_secs(15)).await;
