@@ -339,6 +339,23 @@ fn per_episode(method: CostMethod) -> bool {
     )
 }
 
+/// A header that names a job's stored shards: its id checked, and nothing but the end after it.
+async fn job_stream_end(
+    header: &v1::RedistributeHeader,
+    stream: &mut Streaming<v1::RedistributeRequest>,
+) -> Result<(), Status> {
+    check_job_id("header.job_id", &header.job_id)?;
+    expect_end(
+        stream,
+        |m| match m.msg {
+            Some(redistribute_request::Msg::End(e)) => Some(e),
+            _ => None,
+        },
+        "no chunks may follow a header that names a job's stored shards",
+    )
+    .await
+}
+
 /// Shards costed ahead of the client's reading: memory is a few shards, not the job.
 const SHARDS_AHEAD: usize = 2;
 
@@ -353,16 +370,7 @@ impl Service {
         stream: &mut Streaming<v1::RedistributeRequest>,
         span: tracing::Span,
     ) -> Result<Response<ChunkStream>, Status> {
-        check_job_id("header.job_id", &header.job_id)?;
-        expect_end(
-            stream,
-            |m| match m.msg {
-                Some(redistribute_request::Msg::End(e)) => Some(e),
-                _ => None,
-            },
-            "no chunks may follow a header that names a job's stored shards",
-        )
-        .await?;
+        job_stream_end(&header, stream).await?;
         let (spool, job, shards) = (self.spool.clone(), header.job_id.clone(), header.shards);
         {
             let (spool, job) = (spool.clone(), job.clone());
@@ -661,16 +669,7 @@ impl Service {
             check_unique_ids(&batch)?;
             Ok(batch)
         } else {
-            check_job_id("header.job_id", &header.job_id)?;
-            expect_end(
-                stream,
-                |m| match m.msg {
-                    Some(redistribute_request::Msg::End(e)) => Some(e),
-                    _ => None,
-                },
-                "no chunks may follow a header that names a job's stored shards",
-            )
-            .await?;
+            job_stream_end(header, stream).await?;
             let spool = self.spool.clone();
             let (job, shards) = (header.job_id.clone(), header.shards);
             tokio::task::spawn_blocking(move || load_job(&spool, &job, shards))

@@ -7,8 +7,9 @@
 //!   env `user` needs one; a server that is gone or describes other dimensions is refused by
 //!   field before any training.
 //! * On highway-env from PyPI behind `examples/python/env_server.py` (the test venv that
-//!   scripts/setup.sh makes, `RCI_PYTHON`), a generate-and-train job succeeds. A missing
-//!   package skips that test, or fails it when `CI` is set.
+//!   scripts/setup.sh makes, `RCI_PYTHON`), a generate-and-train job succeeds, and the same
+//!   trajectories as imported (`user`) data train and are evaluated on that server. A
+//!   missing package skips that test, or fails it when `CI` is set.
 
 use std::path::Path;
 use std::time::Duration;
@@ -260,6 +261,30 @@ async fn a_job_on_highway_env_from_pypi_trains_and_evaluates_there() {
     println!(
         "highway-env over rci.v1.Environment: trained {} updates, violation rate {:.2}, return {:.2} ± {:.2}",
         t.updates, eval.violation_rate, eval.mean_return, eval.return_se
+    );
+    // The same trajectories as imported data (env `user`, as `rci dataset import` writes a
+    // DSRL file): trained on the learner and evaluated on the user's highway-env server.
+    let (batch, mut meta) = rci_data::read_dataset(Path::new(&done.output_path)).unwrap();
+    meta.env = "user".into();
+    meta.env_config = serde_json::json!({ "obs_dim": batch.obs_dim, "act_dim": batch.act_dim });
+    let user = dir.path().join("imported.parquet");
+    rci_data::write_dataset(&user, &batch, &meta).unwrap();
+    let imported = l
+        .train(v1::TrainRequest {
+            dataset_path: user.display().to_string(),
+            spec: Some(v1::TrainSpec {
+                eval_env: Some(remote(&server.addr, "highway-v0", HIGHWAY_V0)),
+                ..train_spec(4)
+            }),
+        })
+        .await
+        .expect("user data trains and is evaluated on the named server")
+        .into_inner();
+    let e = imported.eval.expect("an evaluation on highway-env");
+    assert_eq!(e.episodes, 4);
+    assert!(
+        e.mean_return.is_finite() && (0.0..=20.0).contains(&e.mean_return),
+        "{e:?}"
     );
     act.stop().await;
     drop((red, coord));
