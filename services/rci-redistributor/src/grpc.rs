@@ -35,6 +35,8 @@ pub(crate) struct Service {
     pub(crate) inbox: Option<Arc<inbox::Inbox>>,
     pub(crate) shm_wait: Duration,
     pub(crate) batcher: batcher::Batcher,
+    /// Where fits and the learned methods' costs run ([`crate::torch`]).
+    pub(crate) torch: crate::torch::TorchThread,
     pub(crate) meter: Arc<Meter>,
 }
 
@@ -188,7 +190,7 @@ impl Redistributor for Service {
             Some(dir) => self.batcher.redistribute(dir, batch).await?,
             None => {
                 let span = span.clone();
-                tokio::task::spawn_blocking(move || {
+                let work = move || {
                     let _g = span.enter();
                     let mut batch = batch;
                     batch.costs =
@@ -198,9 +200,15 @@ impl Redistributor for Service {
                         .map_err(cost_status)?
                         .costs;
                     Ok::<_, Status>(batch)
-                })
-                .await
-                .map_err(|e| Status::internal(e.to_string()))??
+                };
+                // libtorch work on its one thread; the rest does not wait behind a fit
+                if per_episode(method) {
+                    tokio::task::spawn_blocking(work)
+                        .await
+                        .map_err(|e| Status::internal(e.to_string()))??
+                } else {
+                    self.torch.run(work).await??
+                }
             }
         };
         let secs = start.elapsed().as_secs_f64().max(1e-9);
@@ -246,49 +254,50 @@ impl Redistributor for Service {
             .await?;
         let dir = self.spool.join(MODELS).join(&model_id);
         let seed = header.seed;
-        let out = tokio::task::spawn_blocking(move || {
-            let _g = span.enter();
-            let start = Instant::now();
-            let dc = rci_decomp::DecompConfig {
-                seed,
-                ..cost_cfg.decomp
-            };
-            let model = rci_decomp::fit(&batch, &dc, &mut |p| {
-                tracing::debug!(epoch = p.epoch, epochs = p.epochs, "fit progress")
+        let out = self
+            .torch
+            .run(move || {
+                let _g = span.enter();
+                let start = Instant::now();
+                let dc = rci_decomp::DecompConfig {
+                    seed,
+                    ..cost_cfg.decomp
+                };
+                let model = rci_decomp::fit(&batch, &dc, &mut |p| {
+                    tracing::debug!(epoch = p.epoch, epochs = p.epochs, "fit progress")
+                })
+                .map_err(|e| match e {
+                    rci_decomp::DecompError::Batch(_) | rci_decomp::DecompError::Empty => {
+                        Status::invalid_argument(format!("trajectories: {e}"))
+                    }
+                    rci_decomp::DecompError::Config(_) => {
+                        Status::from(FieldError::new("header.cost_config_json", e))
+                    }
+                    other => Status::internal(other.to_string()),
+                })?;
+                let check = model
+                    .redistribute(&batch)
+                    .map_err(|e| Status::internal(e.to_string()))?;
+                model
+                    .save(&dir)
+                    .map_err(|e| Status::internal(format!("saving the model: {e}")))?;
+                let seconds = start.elapsed().as_secs_f64();
+                tracing::info!(
+                    episodes = batch.num_episodes(),
+                    steps = batch.len(),
+                    seconds,
+                    max_return_error = check.max_return_error,
+                    "decomposition fitted"
+                );
+                Ok::<_, Status>(v1::FitResponse {
+                    model_id: String::new(),
+                    episodes: batch.num_episodes() as u64,
+                    steps: batch.len() as u64,
+                    seconds,
+                    max_return_error: check.max_return_error,
+                })
             })
-            .map_err(|e| match e {
-                rci_decomp::DecompError::Batch(_) | rci_decomp::DecompError::Empty => {
-                    Status::invalid_argument(format!("trajectories: {e}"))
-                }
-                rci_decomp::DecompError::Config(_) => {
-                    Status::from(FieldError::new("header.cost_config_json", e))
-                }
-                other => Status::internal(other.to_string()),
-            })?;
-            let check = model
-                .redistribute(&batch)
-                .map_err(|e| Status::internal(e.to_string()))?;
-            model
-                .save(&dir)
-                .map_err(|e| Status::internal(format!("saving the model: {e}")))?;
-            let seconds = start.elapsed().as_secs_f64();
-            tracing::info!(
-                episodes = batch.num_episodes(),
-                steps = batch.len(),
-                seconds,
-                max_return_error = check.max_return_error,
-                "decomposition fitted"
-            );
-            Ok::<_, Status>(v1::FitResponse {
-                model_id: String::new(),
-                episodes: batch.num_episodes() as u64,
-                steps: batch.len() as u64,
-                seconds,
-                max_return_error: check.max_return_error,
-            })
-        })
-        .await
-        .map_err(|e| Status::internal(e.to_string()))??;
+            .await??;
         Ok(Response::new(v1::FitResponse { model_id, ..out }))
     }
 

@@ -13,6 +13,7 @@ mod config;
 mod grpc;
 mod inbox;
 mod spool;
+mod torch;
 
 pub use config::{RedistributorConfig, RedistributorFlags};
 use grpc::Service;
@@ -39,6 +40,8 @@ pub enum ServeError {
     Security(#[from] rci_service::SecurityError),
     #[error("metrics: {0}")]
     Metrics(#[from] rci_service::metrics::MetricError),
+    #[error("starting the libtorch thread: {0}")]
+    TorchThread(std::io::Error),
 }
 
 /// Serve on `listener` until `shutdown` completes; then in-flight requests get
@@ -104,6 +107,7 @@ pub async fn serve(
         spool: cfg.spool_dir.clone(),
         inbox,
         shm_wait: Duration::from_secs_f64(cfg.shm_wait_s.max(0.0)),
+        torch: torch::TorchThread::start().map_err(ServeError::TorchThread)?,
         batcher: batcher::Batcher::start_observed(
             batcher::BatchPolicy {
                 max_trajectories: cfg.batch_max_trajectories.max(1),

@@ -818,6 +818,14 @@ async fn compose_cluster_soak_loses_nothing() {
         ]))
     };
     let (jobs_dir, spool_dir) = (mount("jobs"), mount("spool").join("spool"));
+    // the checks read docker's volumes and the shared /dev/shm from the host
+    if std::fs::read_dir(&jobs_dir).is_err() {
+        eprintln!(
+            "SKIPPED: the soak reads docker's volumes on the host ({}), which needs root",
+            jobs_dir.display()
+        );
+        return;
+    }
     let shm_dir = PathBuf::from("/var/lib/docker/containers")
         .join(docker_field(&[
             "inspect",
