@@ -846,7 +846,13 @@ async fn compose_cluster_soak_loses_nothing() {
             (true, _) => "rci",
             (false, _) => ["sparse", "uniform", "rci", "uniform"][n % 4],
         };
-        let episodes = 192 + 64 * (n as u64 % 4);
+        // the warm-up and cool-down run the largest of the soak's jobs: a fit's memory grows
+        // with its data, so the steady state is the largest job's
+        let episodes = if n >= jobs {
+            384
+        } else {
+            192 + 64 * (n as u64 % 4)
+        };
         let req = v1::SubmitJobRequest {
             generate: Some(reach_spec(
                 episodes,
