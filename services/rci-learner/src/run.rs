@@ -140,6 +140,16 @@ fn eval(
     })
 }
 
+/// A finished run's evaluation as its spec asks (none for `eval_episodes = 0`).
+fn planned_eval(p: &Planned, agent: &mut dyn Policy) -> Result<Option<v1::EvalResult>, LearnError> {
+    match &p.eval {
+        Some((env, _)) if p.spec.eval_episodes > 0 => {
+            eval(env, agent, p.spec.eval_episodes, p.spec.seed).map(Some)
+        }
+        _ => Ok(None),
+    }
+}
+
 /// The data's env as the service layer names envs (native config, or a remote job's).
 fn data_env_json(env: &DataEnv) -> serde_json::Value {
     match env {
@@ -418,15 +428,7 @@ fn finish(
         eval: None,
         baseline: None,
     };
-    let eval = match &p.eval {
-        Some((env, _)) if p.spec.eval_episodes > 0 => Some(eval(
-            env,
-            &mut learner.agent(),
-            p.spec.eval_episodes,
-            p.spec.seed,
-        )?),
-        _ => None,
-    };
+    let eval = planned_eval(p, &mut learner.agent())?;
     let info = RunRecord {
         eval: eval.as_ref().map(|e| EvalRecord {
             episodes: e.episodes,
@@ -492,15 +494,7 @@ fn train_bc(
     .map_err(field)?;
     std::fs::create_dir_all(&p.dir).map_err(internal)?;
     bc.save(&p.dir).map_err(internal)?;
-    let eval = match &p.eval {
-        Some((env, _)) if p.spec.eval_episodes > 0 => Some(eval(
-            env,
-            &mut bc.agent(),
-            p.spec.eval_episodes,
-            p.spec.seed,
-        )?),
-        _ => None,
-    };
+    let eval = planned_eval(p, &mut bc.agent())?;
     let info = RunRecord {
         dataset: path.display().to_string(),
         env: ds.env.clone(),
