@@ -297,13 +297,7 @@ impl StoredDataset {
                 foreign: ForeignEnv {
                     env: meta.env.clone(),
                     config: meta.env_config.clone(),
-                    episode_len: batch
-                        .episodes
-                        .iter()
-                        .map(|e| e.raw_len as usize)
-                        .max()
-                        .unwrap_or(1)
-                        .max(1),
+                    episode_len: recorded_horizon(&batch),
                 },
             },
             name => {
@@ -366,6 +360,18 @@ impl StoredDataset {
             })
         }
     }
+}
+
+/// The horizon of trajectories from outside (`user`: imported or labeled over gRPC), whose
+/// time limit nobody recorded: the longest raw episode, the best stand-in (at least 1).
+pub fn recorded_horizon(batch: &TrajectoryBatch) -> usize {
+    batch
+        .episodes
+        .iter()
+        .map(|e| e.raw_len as usize)
+        .max()
+        .unwrap_or(1)
+        .max(1)
 }
 
 /// BCQ-L's configuration for one run on data simulated with `env` under `method`'s costs:

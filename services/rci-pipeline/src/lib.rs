@@ -43,7 +43,8 @@ pub use config::{Behaviour, Composition, PipelineConfig, Preset, episode_len};
 pub use dataset_run::{
     Checkpoints, DataEnv, DatasetRun, DatasetRunError, EvalRecord, ForeignEnv, LearnerPreset,
     Outcome, RUN_FILE, RunRecord, StoredDataset, Trained, budget_for, learner_config,
-    learner_config_for, train_checkpointed, train_on_dataset, train_stack_checkpointed,
+    learner_config_for, recorded_horizon, train_checkpointed, train_on_dataset,
+    train_stack_checkpointed,
 };
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,

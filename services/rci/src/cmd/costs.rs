@@ -317,12 +317,7 @@ fn episode_len(
     path: &std::path::Path,
 ) -> anyhow::Result<usize> {
     if meta.env == "user" {
-        return Ok(batch
-            .episodes
-            .iter()
-            .map(|e| e.raw_len as usize)
-            .max()
-            .unwrap_or(1));
+        return Ok(rci_pipeline::recorded_horizon(batch));
     }
     let env: rci_env_rpc::JobEnv = serde_json::from_value(meta.env_config.clone())
         .with_context(|| format!("{}: the stored env config does not parse", path.display()))?;
