@@ -2,8 +2,8 @@
 //! [`rci_policy_server`]): BCQ-Lagrangian on a costed dataset at a percentile budget, by the one
 //! way to train on a dataset ([`rci_pipeline::train_on_dataset`]), a checkpoint per run
 //! ([`rci_bcql::Bcql::save`]), and online evaluation ([`rci_eval::evaluate`]). The
-//! algorithms are the library crates'; this crate validates, runs them off the async
-//! threads and keeps the runs' folders.
+//! algorithms are the library crates'; this crate validates, runs them on a few long-lived
+//! threads off the async ones ([`rci_service::TorchWorkers`]) and keeps the runs' folders.
 
 mod run;
 
@@ -43,6 +43,10 @@ rci_service::service_config! {
         /// ... waiting this many milliseconds after the first call for more (0: only the calls
         /// already queued, which is what arrived during the previous pass).
         policy_batch_max_wait_ms: f64 = 0.0,
+        /// Trainings and evaluations that run at once, each on a thread that lives as long as
+        /// the service (libtorch's per-thread state is built once per thread, so memory stays
+        /// flat); more wait their turn. Each uses libtorch's intra-op threads.
+        torch_threads: usize = 4,
     }
 }
 
@@ -58,6 +62,8 @@ pub enum ServeError {
     Metrics(#[from] rci_service::metrics::MetricError),
     #[error("policy service: {0}")]
     Policy(#[from] rci_policy_server::ServeError),
+    #[error("starting the libtorch threads: {0}")]
+    TorchThreads(std::io::Error),
 }
 
 /// `InvalidArgument` -> `invalid_argument`: gRPC code names as Prometheus label values.
@@ -135,6 +141,8 @@ struct Service {
     /// Set by the shutdown signal: running trainings checkpoint and answer UNAVAILABLE.
     stopping: Arc<AtomicBool>,
     metrics: LearnerMetrics,
+    /// Where trainings and evaluations run ([`LearnerConfig::torch_threads`]).
+    torch: rci_service::TorchWorkers,
 }
 
 impl From<LearnError> for Status {
@@ -149,6 +157,7 @@ impl From<LearnError> for Status {
     }
 }
 
+/// File work (no libtorch) off the async threads.
 async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, LearnError> + Send + 'static,
 ) -> Result<T, Status> {
@@ -157,6 +166,16 @@ async fn blocking<T: Send + 'static>(
         .await
         .map_err(|e| Status::internal(e.to_string()))?
         .map_err(Status::from)
+}
+
+impl Service {
+    /// libtorch work (trainings, evaluations) on the service's long-lived threads.
+    async fn torch<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> Result<T, LearnError> + Send + 'static,
+    ) -> Result<T, Status> {
+        self.torch.run(f).await?.map_err(Status::from)
+    }
 }
 
 type CkptStream = Pin<Box<dyn Stream<Item = Result<v1::CheckpointChunk, Status>> + Send>>;
@@ -181,7 +200,7 @@ impl Learner for Service {
                 budget_percentile = spec.budget_percentile
             );
             let stop = move || stopping.load(Ordering::SeqCst);
-            blocking(move || run::train(&cfg, &r.dataset_path, &spec, &stop))
+            self.torch(move || run::train(&cfg, &r.dataset_path, &spec, &stop))
                 .instrument(span)
                 .await
         };
@@ -198,7 +217,8 @@ impl Learner for Service {
         let span =
             tracing::info_span!("train_many", dataset = %r.dataset_path, runs = r.specs.len());
         let stop = move || stopping.load(Ordering::SeqCst);
-        let work = blocking(move || run::train_many(&cfg, &r.dataset_path, &r.specs, &stop))
+        let work = self
+            .torch(move || run::train_many(&cfg, &r.dataset_path, &r.specs, &stop))
             .instrument(span);
         let runs = self.metrics.observe("train", work).await?;
         Ok(Response::new(v1::TrainManyResponse { runs }))
@@ -211,7 +231,8 @@ impl Learner for Service {
         let r = request.into_inner();
         let span = tracing::info_span!("evaluate", run_id = %r.run_id, seed = r.seed);
         let cfg = self.cfg.clone();
-        let work = blocking(move || run::evaluate_run(&cfg, &r.run_id, r.episodes, r.seed))
+        let work = self
+            .torch(move || run::evaluate_run(&cfg, &r.run_id, r.episodes, r.seed))
             .instrument(span);
         let out = self.metrics.observe("evaluate", work).await?;
         Ok(Response::new(out))
@@ -279,10 +300,13 @@ pub async fn serve(
     reporter
         .set_serving::<rci_proto::v1::policy_server::PolicyServer<rci_policy_server::PolicyService>>()
         .await;
+    let torch = rci_service::TorchWorkers::start("rci-torch", cfg.torch_threads)
+        .map_err(ServeError::TorchThreads)?;
     let svc = LearnerServer::new(Service {
         cfg: Arc::new(cfg),
         stopping,
         metrics: learner_metrics,
+        torch,
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);

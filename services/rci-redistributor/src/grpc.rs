@@ -35,8 +35,9 @@ pub(crate) struct Service {
     pub(crate) inbox: Option<Arc<inbox::Inbox>>,
     pub(crate) shm_wait: Duration,
     pub(crate) batcher: batcher::Batcher,
-    /// Where fits and the learned methods' costs run ([`crate::torch`]).
-    pub(crate) torch: crate::torch::TorchThread,
+    /// Where fits and the learned methods' costs run: one long-lived thread
+    /// ([`rci_service::TorchWorkers`]), so fits queue behind each other.
+    pub(crate) torch: rci_service::TorchWorkers,
     pub(crate) meter: Arc<Meter>,
 }
 

@@ -13,7 +13,6 @@ mod config;
 mod grpc;
 mod inbox;
 mod spool;
-mod torch;
 
 pub use config::{RedistributorConfig, RedistributorFlags};
 use grpc::Service;
@@ -107,7 +106,7 @@ pub async fn serve(
         spool: cfg.spool_dir.clone(),
         inbox,
         shm_wait: Duration::from_secs_f64(cfg.shm_wait_s.max(0.0)),
-        torch: torch::TorchThread::start().map_err(ServeError::TorchThread)?,
+        torch: rci_service::TorchWorkers::start("rci-torch", 1).map_err(ServeError::TorchThread)?,
         batcher: batcher::Batcher::start_observed(
             batcher::BatchPolicy {
                 max_trajectories: cfg.batch_max_trajectories.max(1),

@@ -14,6 +14,7 @@ pub mod otlp;
 pub mod oversize;
 pub mod security;
 pub mod spec;
+pub mod torch_workers;
 
 pub use config::{
     __private, ConfigError, ENV_PREFIX, LAYERS_HELP, ServiceArgs, load_layered, load_toml,
@@ -22,6 +23,7 @@ pub use meter::Meter;
 pub use metrics::Metrics;
 pub use oversize::{OversizeLayer, oversize_is_resource_exhausted};
 pub use security::{Audience, AuthChannel, Security, SecurityError};
+pub use torch_workers::TorchWorkers;
 
 /// The layers every service's server carries: the token check outside, then the
 /// over-size remap.
