@@ -7,46 +7,103 @@
 //! thread. Work beyond the number of threads queues; each job still runs on libtorch's own
 //! intra-op threads.
 
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, mpsc};
 
 use tonic::Status;
 
-type Job = Box<dyn FnOnce() + Send>;
+/// A job computes and returns how to hand its answer over; the thread hands it over only after
+/// it is back on the idle stack, so a caller that submits its next job on the answer finds
+/// the same thread free.
+type Job = Box<dyn FnOnce() -> Deliver + Send>;
+type Deliver = Box<dyn FnOnce() + Send>;
 
-#[derive(Debug, Clone)]
+/// Who is free and what waits. A job goes to the thread that became idle last, so work that
+/// comes one job at a time always runs on the same thread and only real concurrency warms a
+/// second one (with a shared queue any idle thread took the next job, and sequential jobs
+/// built libtorch's state on every thread in turn).
+#[derive(Default)]
+struct Board {
+    /// Idle threads, the most recently idle last.
+    idle: Vec<usize>,
+    /// Jobs that came while every thread was busy, oldest first.
+    waiting: VecDeque<Job>,
+}
+
+#[derive(Clone)]
 pub struct TorchWorkers {
-    tx: mpsc::Sender<Job>,
-    threads: usize,
+    board: Arc<Mutex<Board>>,
+    inboxes: Arc<Vec<mpsc::Sender<Job>>>,
+}
+
+impl std::fmt::Debug for TorchWorkers {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TorchWorkers")
+            .field("threads", &self.inboxes.len())
+            .finish()
+    }
 }
 
 impl TorchWorkers {
     /// Start `threads` (at least one) threads named `<name>-<i>`.
     pub fn start(name: &str, threads: usize) -> std::io::Result<Self> {
         let threads = threads.max(1);
-        let (tx, rx) = mpsc::channel::<Job>();
-        let rx = Arc::new(Mutex::new(rx));
+        // thread 0 on top: the first job goes to `<name>-0`
+        let board = Arc::new(Mutex::new(Board {
+            idle: (0..threads).rev().collect(),
+            waiting: VecDeque::new(),
+        }));
+        let mut inboxes = Vec::with_capacity(threads);
         for i in 0..threads {
-            let rx = rx.clone();
+            let (tx, rx) = mpsc::channel::<Job>();
+            inboxes.push(tx);
+            let board = board.clone();
             std::thread::Builder::new()
                 .name(format!("{name}-{i}"))
                 .spawn(move || {
-                    loop {
-                        // the lock is held only while waiting for the next job, never while
-                        // running one
-                        let job = match rx.lock().unwrap_or_else(|e| e.into_inner()).recv() {
-                            Ok(job) => job,
-                            Err(_) => return, // every sender dropped: the service is gone
-                        };
-                        job();
+                    // every sender dropped: the service is gone
+                    while let Ok(mut job) = rx.recv() {
+                        loop {
+                            let deliver = job();
+                            let next = {
+                                let mut b = board.lock().unwrap_or_else(|e| e.into_inner());
+                                let next = b.waiting.pop_front();
+                                if next.is_none() {
+                                    b.idle.push(i);
+                                }
+                                next
+                            };
+                            deliver();
+                            match next {
+                                Some(n) => job = n,
+                                None => break,
+                            }
+                        }
                     }
                 })?;
         }
-        Ok(Self { tx, threads })
+        Ok(Self {
+            board,
+            inboxes: Arc::new(inboxes),
+        })
+    }
+
+    fn submit(&self, job: Job) -> Result<(), Status> {
+        let mut b = self.board.lock().unwrap_or_else(|e| e.into_inner());
+        match b.idle.pop() {
+            Some(i) => self.inboxes[i]
+                .send(job)
+                .map_err(|_| Status::internal("the libtorch threads have stopped")),
+            None => {
+                b.waiting.push_back(job);
+                Ok(())
+            }
+        }
     }
 
     /// How many jobs run at once.
     pub fn threads(&self) -> usize {
-        self.threads
+        self.inboxes.len()
     }
 
     /// Run `f` on one of the threads, in the caller's tracing span, and wait for its answer
@@ -60,11 +117,11 @@ impl TorchWorkers {
         let span = tracing::Span::current();
         let job: Job = Box::new(move || {
             let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| span.in_scope(f)));
-            let _ = done.send(out);
+            Box::new(move || {
+                let _ = done.send(out);
+            })
         });
-        self.tx
-            .send(job)
-            .map_err(|_| Status::internal("the libtorch threads have stopped"))?;
+        self.submit(job)?;
         match answer.await {
             Ok(Ok(v)) => Ok(v),
             Ok(Err(_)) => Err(Status::internal("the libtorch work panicked")),
@@ -103,6 +160,41 @@ mod tests {
             let n = workers.run(name).await.unwrap();
             assert!(first.contains(&n), "{n} is a new thread");
         }
+    }
+
+    #[tokio::test]
+    async fn jobs_one_at_a_time_all_run_on_the_first_thread() {
+        let workers = TorchWorkers::start("t", 4).unwrap();
+        for _ in 0..20 {
+            let n = workers
+                .run(|| std::thread::current().name().unwrap().to_string())
+                .await
+                .unwrap();
+            assert_eq!(n, "t-0");
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn more_jobs_than_threads_wait_and_all_run() {
+        let workers = TorchWorkers::start("t", 2).unwrap();
+        let mut set = tokio::task::JoinSet::new();
+        for i in 0..16u64 {
+            let w = workers.clone();
+            set.spawn(async move {
+                let sq = w
+                    .run(move || {
+                        std::thread::sleep(std::time::Duration::from_millis(2));
+                        i * i
+                    })
+                    .await
+                    .unwrap();
+                (i, sq)
+            });
+        }
+        let mut out: Vec<(u64, u64)> = set.join_all().await;
+        out.sort();
+        let out: Vec<u64> = out.into_iter().map(|(_, sq)| sq).collect();
+        assert_eq!(out, (0..16u64).map(|i| i * i).collect::<Vec<_>>());
     }
 
     #[tokio::test]
