@@ -70,6 +70,23 @@ pub fn flops_per_update(cfg: &BcqlConfig, s: usize, a: usize) -> f64 {
     2.0 * f
 }
 
+/// Matmul FLOPs of one update of a [`crate::StackedBcql`] run (the Fused update with the
+/// target pass's first layers factored: the next state's part of the decoder's, the target
+/// actor's and every target critic's first product once per state, not once per candidate).
+pub fn stacked_flops_per_update(cfg: &BcqlConfig, s: usize, a: usize) -> f64 {
+    let fused = BcqlConfig {
+        implementation: Implementation::Fused,
+        ..cfg.clone()
+    };
+    let first = |hidden: &[usize]| hidden.first().copied().unwrap_or(a) as f64;
+    let nets = (cfg.reward_nets() + cfg.cost_nets()) as f64;
+    let per_state = s as f64
+        * (cfg.vae_hidden as f64 + first(&cfg.actor_hidden) + nets * first(&cfg.critic_hidden));
+    let b = cfg.batch_size as f64;
+    let saved_rows = b * (cfg.sample_action_num as f64 - 1.0);
+    flops_per_update(&fused, s, a) - 2.0 * saved_rows * per_state
+}
+
 /// Time `updates` updates of `cfg` (its `implementation`) on random data of the given shape,
 /// on [`rci_nn::default_device`], after 3 warm-up updates.
 pub fn bench_updates(

@@ -75,7 +75,7 @@ use serde::Serialize;
 pub use agent::BcqlAgent;
 pub use bench::{
     BenchResult, bench_side_by_side, bench_stacked, bench_stacks_side_by_side, bench_updates,
-    flops_per_update,
+    flops_per_update, stacked_flops_per_update,
 };
 pub use config::{BcqlConfig, CostMask, EvalLatent, Implementation, Multiplier, q_threshold};
 pub use export::POLICY_FORMAT;

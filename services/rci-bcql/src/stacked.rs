@@ -150,7 +150,7 @@ fn act(mm: Matmul, p: &[Tensor], obs: &Tensor, a: &Tensor, phi: f64, max_action:
 }
 
 /// Every critic net of every run on its run's input: `x [K, M, in] -> [K, E, M]`.
-fn critics(mm: Matmul, p: &[Tensor], x: &Tensor, k: i64, e: i64) -> Tensor {
+fn critics_of(mm: Matmul, p: &[Tensor], x: &Tensor, k: i64, e: i64) -> Tensor {
     let (m, inp) = (x.size()[1], x.size()[2]);
     let mut h = x
         .unsqueeze(1)
@@ -164,6 +164,153 @@ fn critics(mm: Matmul, p: &[Tensor], x: &Tensor, k: i64, e: i64) -> Tensor {
         }
     }
     h.view([k, e, m])
+}
+
+/// The nets the target pass reads: the decoder (VAE params 8..14), the target actor, the
+/// target critics.
+struct TargetNets<'a> {
+    decoder: &'a [Tensor],
+    actor: &'a [Tensor],
+    critics: &'a [Tensor],
+}
+
+/// What follows a layer of the no-grad target pass, in place.
+#[derive(Debug, Clone, Copy)]
+enum Then {
+    Nothing,
+    Relu,
+    Tanh,
+}
+
+/// `y += b`, then `then`, in place: with a ReLU one pass over `y` (`_add_relu_`, which has
+/// no gradient: the target pass only), where `baddbmm` would copy the bias into the output
+/// before the product and a ReLU would pass over it again.
+fn add_then(y: &mut Tensor, b: &Tensor, then: Then) {
+    match then {
+        Then::Relu => {
+            let _ = y.internal_add_relu_(b);
+        }
+        Then::Tanh => {
+            // tanh(x) = 2 sigmoid(2x) - 1: ATen's vectorised sigmoid and three cheap passes
+            // take 2.4 ms where MKL's tanh takes 6 on a [16, 2560, 64] block (2 cores), and
+            // differ from it by at most 2e-7 (tanh's own error is 3e-8)
+            *y += b;
+            *y *= 2.0;
+            let _ = y.sigmoid_();
+            *y *= 2.0;
+            *y -= 1.0;
+        }
+        Then::Nothing => *y += b,
+    }
+}
+
+/// A stacked f32 layer of the target pass: `then(x @ w + b)`.
+fn layer(x: &Tensor, w: &Tensor, b: &Tensor, then: Then) -> Tensor {
+    let mut y = x.bmm(w);
+    add_then(&mut y, b, then);
+    y
+}
+
+/// A first layer on `[state, x]` for `n` x's per state, the state's part of the product once
+/// per state instead of n times: `state [G, B, s]`, `x [G, B*n, dx]` (row `i*n + j` is
+/// state i's j-th), `w [G, s+dx, out]`, `b [G, 1, out]` -> `then([G, B*n, out])`. Exact up
+/// to float rounding; it saves 9/10 of the target pass's thin first-layer GEMMs and the
+/// `[state, x]` copies they read.
+fn layer_per_state(
+    state: &Tensor,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    n: i64,
+    then: Then,
+) -> Tensor {
+    let (g, rows, s) = (state.size()[0], state.size()[1], state.size()[2]);
+    let dx = x.size()[2];
+    let from_state = b.baddbmm(state, &w.narrow(1, 0, s), 1.0, 1.0);
+    let from_x = x.bmm(&w.narrow(1, s, dx));
+    add_then(
+        &mut from_x.view([g, rows, n, -1]),
+        &from_state.unsqueeze(2),
+        then,
+    );
+    from_x
+}
+
+/// The target pass of the Fused update: every target critic of every run on the target
+/// actor's perturbation of `n` decoded candidates per next state. `next_obs [K, B, s]`,
+/// `z [K, B*n, latent]`, `(e, n)`: critic nets per run and candidates per state ->
+/// `[K, e, B*n]`. Runs under `no_grad` (activations in place).
+///
+/// In f32 the first layers are factored ([`layer_per_state`]). With bf16 operands they are
+/// not: a bf16 product rounds its output, so two partial products round twice where the
+/// lone run's one product rounds once, and a stacked run would drift from the same run alone
+/// (2e-2 of a figure after 200 updates on an AVX512-BF16 CPU, against 1e-6 unfactored).
+fn target_q(
+    mm: Matmul,
+    nets: &TargetNets,
+    next_obs: &Tensor,
+    z: &Tensor,
+    (e, n): (i64, i64),
+    (phi, max_action): (f64, f64),
+) -> Tensor {
+    if mm == Matmul::Bf16 {
+        return target_q_plain(mm, nets, next_obs, z, (e, n), (phi, max_action));
+    }
+    let d = nets.decoder;
+    let h = layer_per_state(next_obs, z, &d[0], &d[1], n, Then::Relu);
+    let h = layer(&h, &d[2], &d[3], Then::Relu);
+    let mut cand = layer(&h, &d[4], &d[5], Then::Tanh);
+    cand *= max_action;
+
+    let p = nets.actor;
+    let mut h = layer_per_state(next_obs, &cand, &p[0], &p[1], n, Then::Tanh);
+    for l in p[2..].chunks(2) {
+        h = layer(&h, &l[0], &l[1], Then::Tanh);
+    }
+    h *= phi * max_action;
+    h += &cand;
+    let an = h.clamp_(-max_action, max_action);
+
+    // Each run's inputs once per critic net of the run: [K, M, d] -> [K*e, M, d].
+    let per_net = |t: &Tensor| {
+        let (k, m, d) = (t.size()[0], t.size()[1], t.size()[2]);
+        t.unsqueeze(1)
+            .expand([k, e, m, d], false)
+            .reshape([k * e, m, d])
+    };
+    let c = nets.critics;
+    let last = c.len() / 2 - 1;
+    let relu_unless_last = |l: usize| if l == last { Then::Nothing } else { Then::Relu };
+    let mut h = layer_per_state(
+        &per_net(next_obs),
+        &per_net(&an),
+        &c[0],
+        &c[1],
+        n,
+        relu_unless_last(0),
+    );
+    for (l, wb) in c.chunks(2).enumerate().skip(1) {
+        h = layer(&h, &wb[0], &wb[1], relu_unless_last(l));
+    }
+    let k = next_obs.size()[0];
+    h.view([k, e, -1])
+}
+
+/// [`target_q`] unfactored: the candidates decoded on the repeated next states, perturbed,
+/// and every critic on `[state, action]`, as [`Bcql::update`] computes them.
+fn target_q_plain(
+    mm: Matmul,
+    nets: &TargetNets,
+    next_obs: &Tensor,
+    z: &Tensor,
+    (e, n): (i64, i64),
+    (phi, max_action): (f64, f64),
+) -> Tensor {
+    let rep = next_obs.repeat_interleave_self_int(n, 1, None);
+    let cand = decode(mm, nets.decoder, &rep, z, max_action);
+    let an = act(mm, nets.actor, &rep, &cand, phi, max_action);
+    let k = next_obs.size()[0];
+    critics_of(mm, nets.critics, &Tensor::cat(&[&rep, &an], 2), k, e)
 }
 
 /// Per-run `[K]` figures of one stacked update (0-dim reads would sync K times).
@@ -464,15 +611,17 @@ impl StackedBcql {
 
         // 2. Critics: one target pass for both (Fused), then the squared Bellman errors.
         let (backup_r, backup_c) = tch::no_grad(|| {
-            let next_rep = next_obs.repeat_interleave_self_int(nsa, 1, None);
-            let a_dec = decode(mm, &self.vae.params[8..14], &next_rep, &zt, max_a);
-            let an = act(mm, &self.actor_old, &next_rep, &a_dec, phi, max_a);
-            let qt = critics(
+            let qt = target_q(
                 mm,
-                &self.critics_old,
-                &Tensor::cat(&[&next_rep, &an], 2),
-                k,
-                e,
+                &TargetNets {
+                    decoder: &self.vae.params[8..14],
+                    actor: &self.actor_old,
+                    critics: &self.critics_old,
+                },
+                &next_obs,
+                &zt,
+                (e, nsa),
+                (phi, max_a),
             );
             let mix = |q: Tensor, nets: i64| {
                 let q1 = q.narrow(1, 0, nets).amin(1, false);
@@ -487,7 +636,7 @@ impl StackedBcql {
                 &cost + (&mask_c * tc) * gamma,
             )
         });
-        let q = critics(
+        let q = critics_of(
             mm,
             &self.critics.params,
             &Tensor::cat(&[&obs, &actions], 2),
@@ -520,7 +669,7 @@ impl StackedBcql {
         let a_dec = tch::no_grad(|| decode(mm, &self.vae.params[8..14], &obs, &za, max_a));
         let pi = act(mm, &self.actor.params, &obs, &a_dec, phi, max_a);
         let frozen: Vec<Tensor> = self.critics.params.iter().map(|t| t.detach()).collect();
-        let q = critics(mm, &frozen, &Tensor::cat(&[&obs, &pi], 2), k, e);
+        let q = critics_of(mm, &frozen, &Tensor::cat(&[&obs, &pi], 2), k, e);
         let q_pi = q.narrow(1, 0, er).amin(1, false);
         let qc_pi = q.narrow(1, er, ec).amin(1, false);
         let lambda = tch::no_grad(|| self.multiplier_step(&qc_pi.detach()));
@@ -635,5 +784,64 @@ impl StackedBcql {
     pub fn into_runs(mut self) -> Vec<Bcql> {
         self.sync();
         self.runs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The factored target pass equals the plain one: candidates decoded on the repeated next
+    /// states, perturbed, and every critic on `[state, action]`.
+    #[test]
+    fn the_factored_target_pass_equals_the_plain_one() {
+        tch::manual_seed(7);
+        let (k, e, b, n, s, a, lat, hv, h) =
+            (3i64, 4i64, 5i64, 10i64, 35i64, 2i64, 4i64, 16i64, 8i64);
+        let w = |g: i64, i: i64, o: i64| Tensor::randn([g, i, o], (Kind::Float, Device::Cpu)) * 0.3;
+        let decoder = [
+            w(k, s + lat, hv),
+            w(k, 1, hv),
+            w(k, hv, hv),
+            w(k, 1, hv),
+            w(k, hv, a),
+            w(k, 1, a),
+        ];
+        let actor = [
+            w(k, s + a, h),
+            w(k, 1, h),
+            w(k, h, h),
+            w(k, 1, h),
+            w(k, h, a),
+            w(k, 1, a),
+        ];
+        let critics = [
+            w(k * e, s + a, h),
+            w(k * e, 1, h),
+            w(k * e, h, h),
+            w(k * e, 1, h),
+            w(k * e, h, 1),
+            w(k * e, 1, 1),
+        ];
+        let next_obs = Tensor::randn([k, b, s], (Kind::Float, Device::Cpu));
+        let z = Tensor::randn([k, b * n, lat], (Kind::Float, Device::Cpu));
+        let (phi, max_a) = (0.05, 1.0);
+        let nets = TargetNets {
+            decoder: &decoder,
+            actor: &actor,
+            critics: &critics,
+        };
+        let (fast, plain) = tch::no_grad(|| {
+            (
+                target_q(Matmul::F32, &nets, &next_obs, &z, (e, n), (phi, max_a)),
+                target_q_plain(Matmul::F32, &nets, &next_obs, &z, (e, n), (phi, max_a)),
+            )
+        });
+        assert_eq!(fast.size(), [k, e, b * n]);
+        assert_eq!(plain.size(), [k, e, b * n]);
+        let err = (&fast - &plain).abs().max().double_value(&[]);
+        let scale = plain.abs().max().double_value(&[]);
+        assert!(err <= 1e-5 * scale, "{err} of {scale}");
+        assert!(scale > 0.1, "a test on near-zero values: {scale}");
     }
 }

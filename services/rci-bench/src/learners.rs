@@ -8,7 +8,7 @@ use std::process::Command;
 use comfy_table::Table;
 use rci_bcql::{
     BcqlConfig, Implementation, bench_side_by_side, bench_stacked, bench_stacks_side_by_side,
-    bench_updates,
+    bench_updates, stacked_flops_per_update,
 };
 use rci_decomp::{CellKind, bench_inference_cell};
 use rci_nn::MatmulPrecision;
@@ -33,7 +33,7 @@ pub(crate) fn python(script: &str, args: &[String]) -> anyhow::Result<String> {
 
 pub fn rows(t: &mut Table, quick: bool, ceiling_gflops: f64) {
     bcql_rows(t, quick, ceiling_gflops);
-    stacked_rows(t, quick);
+    stacked_rows(t, quick, ceiling_gflops, true);
     other_rows(t, quick, ceiling_gflops);
 }
 
@@ -248,19 +248,62 @@ pub fn learner_memory(n: usize) -> anyhow::Result<()> {
 
 /// Stacked runs at the default preset's sizes (the sweep's runs): K runs as one model against
 /// one run alone (what K runs one after another each reach), in the same process.
-pub fn stacked_rows(t: &mut Table, quick: bool) {
+pub fn stacked_rows(t: &mut Table, quick: bool, ceiling_gflops: f64, with_python: bool) {
     let default = rci_pipeline::PipelineConfig::for_preset(
         rci_pipeline::Preset::Default,
         rci_envs::EnvKind::Highway,
     )
     .bcql;
-    let alone = bench_updates(&default, 35, 2, if quick { 20 } else { 150 }).updates_per_s;
+    let single = bench_updates(&default, 35, 2, if quick { 20 } else { 150 });
+    let alone = single.updates_per_s;
     t.add_row(vec![
         "BCQ-L default preset, one run alone".into(),
         format!("{alone:.1}"),
         "updates/s".into(),
-        "K runs one after another: the same run·updates/s".into(),
+        format!(
+            "K runs one after another: the same run·updates/s; {:.0} GFLOP/s = {:.0}% of the \
+             f32 ceiling",
+            single.achieved_gflops,
+            100.0 * single.achieved_gflops / ceiling_gflops
+        ),
     ]);
+    // OSRL's update in PyTorch at the same sizes, in this run: what one run costs there.
+    let osrl = if with_python {
+        let args: Vec<String> = [
+            ("--vae-hidden", default.vae_hidden),
+            ("--hidden", default.critic_hidden[0]),
+            ("--batch", default.batch_size),
+            ("--samples", default.sample_action_num),
+            ("--num-q", default.num_q),
+            ("--updates", if quick { 5 } else { 60 }),
+            ("--threads", rci_nn::torch_info().threads as usize),
+        ]
+        .iter()
+        .flat_map(|(k, v)| [k.to_string(), v.to_string()])
+        .collect();
+        python("bcql_update.py", &args).and_then(|o| {
+            let v: serde_json::Value = serde_json::from_str(o.trim())?;
+            v["updates_per_s"]
+                .as_f64()
+                .ok_or_else(|| anyhow::anyhow!("no updates_per_s in {o}"))
+        })
+    } else {
+        Err(anyhow::anyhow!("--no-python"))
+    };
+    match &osrl {
+        Ok(py) => t.add_row(vec![
+            "  PyTorch (OSRL's update), default preset".into(),
+            format!("{py:.1}"),
+            "updates/s".into(),
+            format!("one run alone is {:.2}x", alone / py),
+        ]),
+        Err(e) => t.add_row(vec![
+            "  PyTorch (OSRL's update), default preset".into(),
+            "-".into(),
+            String::new(),
+            format!("not run: {e}"),
+        ]),
+    };
     // What the pipeline did before stacking: two runs side by side, one thread each.
     let pair = bench_side_by_side(&default, 35, 2, 2, if quick { 20 } else { 150 });
     t.add_row(vec![
@@ -276,14 +319,21 @@ pub fn stacked_rows(t: &mut Table, quick: bool) {
         if k == 16 {
             k16 = r;
         }
+        let gflops = r * stacked_flops_per_update(&default, 35, 2) / 1e9;
+        let vs_osrl = match &osrl {
+            Ok(py) => format!(", {:.2}x OSRL", r / py),
+            Err(_) => String::new(),
+        };
         t.add_row(vec![
             format!("  stacked, K = {k}"),
             format!("{r:.1}"),
             "run·updates/s".into(),
             format!(
-                "{:.2}x K runs alone, {:.2}x two side by side",
+                "{:.2}x K runs alone, {:.2}x two side by side{vs_osrl}; {gflops:.0} GFLOP/s = \
+                 {:.0}% of the f32 ceiling",
                 r / alone,
-                r / pair
+                r / pair,
+                100.0 * gflops / ceiling_gflops
             ),
         ]);
     }

@@ -51,11 +51,6 @@ pub fn run(a: &Options) -> anyhow::Result<()> {
     t.load_preset(UTF8_FULL_CONDENSED);
     t.set_header(vec!["what", "figure", "unit", "note"]);
 
-    if a.stacked_only {
-        crate::learners::stacked_rows(&mut t, a.quick);
-        println!("{t}");
-        return Ok(());
-    }
     if a.policy_only {
         policy::rows(&mut t, a.quick, !a.no_python);
         println!("{t}");
@@ -96,6 +91,11 @@ pub fn run(a: &Options) -> anyhow::Result<()> {
         ),
     ]);
 
+    if a.stacked_only {
+        crate::learners::stacked_rows(&mut t, a.quick, g, !a.no_python);
+        println!("{t}");
+        return Ok(());
+    }
     if a.bcql_only {
         crate::learners::bcql_rows(&mut t, a.quick, g);
         println!("{t}");
