@@ -798,31 +798,20 @@ mod tests {
         tch::manual_seed(7);
         let (k, e, b, n, s, a, lat, hv, h) =
             (3i64, 4i64, 5i64, 10i64, 35i64, 2i64, 4i64, 16i64, 8i64);
-        let w = |g: i64, i: i64, o: i64| Tensor::randn([g, i, o], (Kind::Float, Device::Cpu)) * 0.3;
-        let decoder = [
-            w(k, s + lat, hv),
-            w(k, 1, hv),
-            w(k, hv, hv),
-            w(k, 1, hv),
-            w(k, hv, a),
-            w(k, 1, a),
-        ];
-        let actor = [
-            w(k, s + a, h),
-            w(k, 1, h),
-            w(k, h, h),
-            w(k, 1, h),
-            w(k, h, a),
-            w(k, 1, a),
-        ];
-        let critics = [
-            w(k * e, s + a, h),
-            w(k * e, 1, h),
-            w(k * e, h, h),
-            w(k * e, 1, h),
-            w(k * e, h, 1),
-            w(k * e, 1, 1),
-        ];
+        // a stacked MLP's weights and biases, `g` nets of in -> hidden -> hidden -> out
+        let mlp = |g: i64, inp: i64, hid: i64, out: i64| -> Vec<Tensor> {
+            [(inp, hid), (hid, hid), (hid, out)]
+                .iter()
+                .flat_map(|&(i, o)| {
+                    let w =
+                        |rows: i64| Tensor::randn([g, rows, o], (Kind::Float, Device::Cpu)) * 0.3;
+                    [w(i), w(1)]
+                })
+                .collect()
+        };
+        let decoder = mlp(k, s + lat, hv, a);
+        let actor = mlp(k, s + a, h, a);
+        let critics = mlp(k * e, s + a, h, 1);
         let next_obs = Tensor::randn([k, b, s], (Kind::Float, Device::Cpu));
         let z = Tensor::randn([k, b * n, lat], (Kind::Float, Device::Cpu));
         let (phi, max_a) = (0.05, 1.0);

@@ -101,11 +101,6 @@ impl TorchWorkers {
         }
     }
 
-    /// How many jobs run at once.
-    pub fn threads(&self) -> usize {
-        self.inboxes.len()
-    }
-
     /// Run `f` on one of the threads, in the caller's tracing span, and wait for its answer
     /// without blocking the runtime. A job whose caller went away still runs to its end (a
     /// training keeps its result for the next identical request).
