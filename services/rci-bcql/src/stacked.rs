@@ -281,20 +281,38 @@ fn target_q(
     let c = nets.critics;
     let last = c.len() / 2 - 1;
     let relu_unless_last = |l: usize| if l == last { Then::Nothing } else { Then::Relu };
-    let mut h = layer_per_state(
-        &per_net(next_obs),
-        &per_net(&an),
-        &c[0],
-        &c[1],
-        n,
-        relu_unless_last(0),
-    );
-    for (l, wb) in c.chunks(2).enumerate().skip(1) {
-        h = layer(&h, &wb[0], &wb[1], relu_unless_last(l));
-    }
+    let (states, actions) = (per_net(next_obs), per_net(&an));
+    // The critics in chunks of next states whose hidden layer is about CRITIC_CHUNK_BYTES,
+    // so that a chunk's activations are still in cache when the next layer reads them.
+    let b = next_obs.size()[1];
+    let per_state = states.size()[0] * n * c[0].size()[2] * 4;
+    let chunk = (CRITIC_CHUNK_BYTES / per_state).clamp(1, b);
+    let chunks: Vec<Tensor> = (0..b)
+        .step_by(chunk as usize)
+        .map(|s0| {
+            let len = chunk.min(b - s0);
+            let mut h = layer_per_state(
+                &states.narrow(1, s0, len),
+                &actions.narrow(1, s0 * n, len * n),
+                &c[0],
+                &c[1],
+                n,
+                relu_unless_last(0),
+            );
+            for (l, wb) in c.chunks(2).enumerate().skip(1) {
+                h = layer(&h, &wb[0], &wb[1], relu_unless_last(l));
+            }
+            h
+        })
+        .collect();
     let k = next_obs.size()[0];
-    h.view([k, e, -1])
+    Tensor::cat(&chunks, 1).view([k, e, -1])
 }
+
+/// The target critics' working set per chunk: a few MiB, inside this CPU class's L3. A stack
+/// of 16 trained 6-9% faster in chunks of 16-64 states than in one pass (2 cores, 32 MiB
+/// L3); the size scales the chunk down for larger stacks.
+const CRITIC_CHUNK_BYTES: i64 = 4 << 20;
 
 /// [`target_q`] unfactored: the candidates decoded on the repeated next states, perturbed,
 /// and every critic on `[state, action]`, as [`Bcql::update`] computes them.
@@ -797,7 +815,7 @@ mod tests {
     fn the_factored_target_pass_equals_the_plain_one() {
         tch::manual_seed(7);
         let (k, e, b, n, s, a, lat, hv, h) =
-            (3i64, 4i64, 5i64, 10i64, 35i64, 2i64, 4i64, 16i64, 8i64);
+            (3i64, 4i64, 300i64, 10i64, 35i64, 2i64, 4i64, 16i64, 64i64);
         // a stacked MLP's weights and biases, `g` nets of in -> hidden -> hidden -> out
         let mlp = |g: i64, inp: i64, hid: i64, out: i64| -> Vec<Tensor> {
             [(inp, hid), (hid, hid), (hid, out)]
@@ -809,6 +827,8 @@ mod tests {
                 })
                 .collect()
         };
+        // enough states that the target critics run in several chunks, the last one short
+        assert!(CRITIC_CHUNK_BYTES / (k * e * n * h * 4) < b / 2);
         let decoder = mlp(k, s + lat, hv, a);
         let actor = mlp(k, s + a, h, a);
         let critics = mlp(k * e, s + a, h, 1);
