@@ -315,6 +315,14 @@ pub fn stacked_rows(t: &mut Table, quick: bool, ceiling_gflops: f64, with_python
     let mut k16 = 0.0;
     for k in [1usize, 3, 10, 15, 16, 20, 75] {
         let updates = if quick { 3 } else { (600 / k).clamp(8, 150) };
+        // The ceiling again just before the row, the higher of the two: on a shared machine
+        // a neighbour's load can sink one reading of it, and a low ceiling inflates the %.
+        let ceiling = ceiling_gflops.max(rci_nn::matmul_gflops(
+            2048,
+            if quick { 1 } else { 3 },
+            rci_nn::default_device(),
+            rci_nn::Matmul::F32,
+        ));
         let r = bench_stacked(&default, 35, 2, k, updates);
         if k == 16 {
             k16 = r;
@@ -330,10 +338,10 @@ pub fn stacked_rows(t: &mut Table, quick: bool, ceiling_gflops: f64, with_python
             "run·updates/s".into(),
             format!(
                 "{:.2}x K runs alone, {:.2}x two side by side{vs_osrl}; {gflops:.0} GFLOP/s = \
-                 {:.0}% of the f32 ceiling",
+                 {:.0}% of the f32 ceiling ({ceiling:.0})",
                 r / alone,
                 r / pair,
-                100.0 * gflops / ceiling_gflops
+                100.0 * gflops / ceiling
             ),
         ]);
     }
