@@ -8,8 +8,10 @@ RUN_ARGS ?=
 image: setup
 	bash deploy/build-image.sh
 
+# LEARNERS=N: N learner replicas (`make cluster-up LEARNERS=2`)
+LEARNERS ?= 1
 cluster-up: setup
-	bash deploy/cluster.sh up
+	LEARNERS=$(LEARNERS) bash deploy/cluster.sh up
 
 cluster-down:
 	bash deploy/cluster.sh down

@@ -126,9 +126,13 @@ services:
       - namespaces
       - coordinator
     ports:
-      # rci.v1.Policy (Act, Describe) of every finished run, for clients on this host
-      - "127.0.0.1:${RCI_POLICY_PORT:-50054}:50054"
-      - "127.0.0.1:${RCI_METRICS_PORT_LEARNER:-9466}:9464"
+      # rci.v1.Learner (`rci sweep|protocol --cluster`) and rci.v1.Policy (Act, Describe) of
+      # every finished run, for clients on this host. `LEARNERS=N bash deploy/cluster.sh up`
+      # runs N replicas, each on a port of a range (`deploy/cluster.sh learners` lists them)
+      # and its metrics on 9480-9495; the replicas share the `learner` volume, so any of them
+      # resumes a run another one checkpointed.
+      - "127.0.0.1:${RCI_POLICY_PORT:-50054}-${RCI_POLICY_PORT_LAST:-50054}:50054"
+      - "127.0.0.1:${RCI_METRICS_PORT_LEARNER:-9466}-${RCI_METRICS_PORT_LEARNER_LAST:-9466}:9464"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50054"]
       interval: 5s

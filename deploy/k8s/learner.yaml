@@ -1,7 +1,11 @@
 # The learner: BCQ-Lagrangian on a job's dataset, read from the shared datasets volume.
-# Recreate, not RollingUpdate: its checkpoint volume is ReadWriteOnce. The learner uses
-# CUDA where libtorch_cuda is present, but deploy/build-image.sh copies only the CPU
-# libraries: a GPU learner needs an image with them and `nvidia.com/gpu: 1` in its limits.
+# A StatefulSet so that it scales (`kubectl -n rci scale statefulset/learner --replicas=4`)
+# with a ReadWriteOnce checkpoint volume per replica: a restarted replica resumes its runs.
+# `learner` balances the coordinator's calls over the replicas; `learner-pods` (headless)
+# names each one, learner-<i>.learner-pods.rci.svc:50054, for `rci sweep|protocol --cluster`.
+# The learner uses CUDA where libtorch_cuda is present, but deploy/build-image.sh copies only
+# the CPU libraries: a GPU learner needs an image with them and `nvidia.com/gpu: 1` in its
+# limits.
 apiVersion: v1
 kind: Service
 metadata:
@@ -15,14 +19,29 @@ spec:
       targetPort: grpc
       appProtocol: grpc
 ---
+apiVersion: v1
+kind: Service
+metadata:
+  name: learner-pods
+spec:
+  clusterIP: None
+  selector:
+    app.kubernetes.io/name: rci-learner
+  ports:
+    - name: grpc
+      port: 50054
+      targetPort: grpc
+      appProtocol: grpc
+---
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
   name: learner
 spec:
   replicas: 1
-  strategy:
-    type: Recreate
+  serviceName: learner-pods
+  # replicas are interchangeable: start and stop them all at once
+  podManagementPolicy: Parallel
   selector:
     matchLabels:
       app.kubernetes.io/name: rci-learner
@@ -73,10 +92,16 @@ spec:
             - {name: learner, mountPath: /learner}
             - {name: datasets, mountPath: /data/jobs, readOnly: true}
       volumes:
-        - name: learner
-          persistentVolumeClaim:
-            claimName: rci-learner
         - name: datasets
           persistentVolumeClaim:
             claimName: rci-datasets
             readOnly: true
+  # each replica's run records and checkpoints (runs/<id>/) and the datasets clients sent it
+  volumeClaimTemplates:
+    - metadata:
+        name: learner
+      spec:
+        accessModes: [ReadWriteOnce]
+        resources:
+          requests:
+            storage: 10Gi

@@ -11,14 +11,3 @@ spec:
   resources:
     requests:
       storage: 50Gi
----
-# The learner's run records and checkpoints (runs/<id>/), so a restarted learner resumes.
-apiVersion: v1
-kind: PersistentVolumeClaim
-metadata:
-  name: rci-learner
-spec:
-  accessModes: [ReadWriteOnce]
-  resources:
-    requests:
-      storage: 10Gi

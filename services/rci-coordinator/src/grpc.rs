@@ -176,6 +176,28 @@ pub(crate) fn validate_submission(
              call the learner's Train on the job's dataset",
         ));
     }
+    // A job trains on the dataset it wrote, with a preset at a percentile; the rest is for a
+    // client that calls the learner itself (`rci sweep --cluster`).
+    for (i, t) in r.train.iter().chain(&r.train_many).enumerate() {
+        let at = if r.train.is_some() {
+            "train".to_string()
+        } else {
+            format!("train_many[{i}]")
+        };
+        for (set, name) in [
+            (!t.bcql_config_json.is_empty(), "bcql_config_json"),
+            (t.budget.is_some(), "budget"),
+            (!t.dataset_path.is_empty(), "dataset_path"),
+        ] {
+            if set {
+                return Err(FieldError::new(
+                    format!("{at}.{name}"),
+                    "a job trains on its own dataset with a preset at a budget percentile; \
+                     call the learner's Train or TrainMany for this",
+                ));
+            }
+        }
+    }
     let train = match &r.train {
         None => None,
         Some(t) => {

@@ -207,8 +207,12 @@ impl TrainStored {
             eval_episodes: self.eval_episodes,
             seed: self.seed,
             learner: self.learner.clone(),
-            // a job's runs evaluate on the job's own env (submission refuses another)
+            // a job's runs evaluate on the job's own env (submission refuses another), train on
+            // its own dataset with a preset and budget percentile (submission refuses the rest)
             eval_env: None,
+            bcql_config_json: String::new(),
+            budget: None,
+            dataset_path: String::new(),
         }
     }
 }
@@ -221,6 +225,9 @@ pub struct TrainResult {
     pub budget: f64,
     pub updates: u64,
     pub lambda: f64,
+    /// The largest lambda of the training. Absent in older results: 0.
+    #[serde(default)]
+    pub lambda_max: f64,
     /// (episodes, violation rate, mean return, standard error)
     pub eval: Option<(u64, f64, f64, f64)>,
 }
@@ -232,6 +239,7 @@ impl TrainResult {
             budget: r.budget,
             updates: r.updates,
             lambda: r.lambda,
+            lambda_max: r.lambda_max,
             eval: r
                 .eval
                 .as_ref()
@@ -245,6 +253,7 @@ impl TrainResult {
             budget: self.budget,
             updates: self.updates,
             lambda: self.lambda,
+            lambda_max: self.lambda_max,
             eval: self
                 .eval
                 .map(|(episodes, violation_rate, mean_return, return_se)| {

@@ -168,6 +168,15 @@ async fn blocking<T: Send + 'static>(
         .map_err(Status::from)
 }
 
+/// A number for a temp file's name, unlike the last (time and a counter; not for secrets).
+fn rand_u64() -> u64 {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    t ^ N.fetch_add(1, Ordering::Relaxed).rotate_left(32)
+}
+
 impl Service {
     /// libtorch work (trainings, evaluations) on the service's long-lived threads.
     async fn torch<T: Send + 'static>(
@@ -250,6 +259,62 @@ impl Learner for Service {
         Ok(Response::new(
             Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok))) as CkptStream,
         ))
+    }
+
+    async fn put_dataset(
+        &self,
+        request: Request<tonic::Streaming<v1::DatasetChunk>>,
+    ) -> Result<Response<v1::PutDatasetResponse>, Status> {
+        use tokio::io::AsyncWriteExt;
+        let mut chunks = request.into_inner();
+        let cfg = self.cfg.clone();
+        let dir = blocking({
+            let cfg = cfg.clone();
+            move || run::uploads_dir(&cfg)
+        })
+        .await?;
+        // a name of its own per upload, so concurrent uploads of one file do not collide
+        let tmp = dir.join(format!(
+            ".incoming-{}-{:016x}",
+            std::process::id(),
+            rand_u64()
+        ));
+        let mut file = tokio::fs::File::create(&tmp)
+            .await
+            .map_err(|e| Status::internal(format!("{}: {e}", tmp.display())))?;
+        let mut hash = xxhash_rust::xxh3::Xxh3::new();
+        let mut bytes = 0u64;
+        let received = async {
+            while let Some(chunk) = chunks.message().await? {
+                bytes += chunk.data.len() as u64;
+                if bytes > run::MAX_DATASET_BYTES {
+                    return Err(Status::from(rci_proto::FieldError::new(
+                        "data",
+                        format!("more than {} bytes", run::MAX_DATASET_BYTES),
+                    )));
+                }
+                hash.update(&chunk.data);
+                file.write_all(&chunk.data)
+                    .await
+                    .map_err(|e| Status::internal(e.to_string()))?;
+            }
+            file.flush()
+                .await
+                .map_err(|e| Status::internal(e.to_string()))
+        }
+        .await;
+        drop(file);
+        if let Err(e) = received {
+            let _ = tokio::fs::remove_file(&tmp).await;
+            return Err(e);
+        }
+        let digest = hash.digest();
+        let path = blocking(move || run::keep_dataset(&cfg, &tmp, digest)).await?;
+        tracing::info!(path = %path.display(), bytes, "dataset received");
+        Ok(Response::new(v1::PutDatasetResponse {
+            dataset_path: path.display().to_string(),
+            bytes,
+        }))
     }
 }
 

@@ -20,7 +20,7 @@ use rci_env_rpc::JobEnv;
 use rci_eval::{EvalConfig, evaluate_on};
 use rci_pipeline::{
     Checkpoints, DataEnv, DatasetRun, DatasetRunError, EvalRecord, LearnerPreset, Outcome,
-    RUN_FILE, RunRecord, StoredDataset, train_checkpointed, train_stack_checkpointed,
+    RUN_FILE, RunRecord, StoredDataset, train_checkpointed, train_stack_checkpointed_on,
 };
 use rci_proto::{FieldError, v1};
 use rci_rollout::Policy;
@@ -80,6 +80,17 @@ fn run_id_for(dataset_hash: u64, spec: &v1::TrainSpec) -> String {
             h.update(part.as_bytes());
         }
     }
+    // and a client's own configuration or budget (the dataset's path is not the run: its
+    // bytes are, and they are hashed above)
+    if !spec.bcql_config_json.is_empty() {
+        h.update(b"bcql_config_json");
+        h.update(&(spec.bcql_config_json.len() as u64).to_le_bytes());
+        h.update(spec.bcql_config_json.as_bytes());
+    }
+    if let Some(d) = spec.budget {
+        h.update(b"budget");
+        h.update(&d.to_bits().to_le_bytes());
+    }
     format!("run-{:016x}", h.digest())
 }
 
@@ -94,7 +105,47 @@ fn run_id_ok(id: &str) -> Result<(), LearnError> {
     }
 }
 
-/// `path` resolved, and inside the dataset root.
+/// Where PutDataset keeps the datasets clients send, inside the data dir.
+const UPLOADS_DIR: &str = "datasets";
+/// The largest dataset PutDataset takes.
+pub const MAX_DATASET_BYTES: u64 = 1 << 30;
+
+/// The folder of sent datasets (created on first use).
+pub(crate) fn uploads_dir(cfg: &LearnerConfig) -> Result<PathBuf, LearnError> {
+    let dir = cfg.data_dir.join(UPLOADS_DIR);
+    std::fs::create_dir_all(&dir).map_err(internal)?;
+    Ok(dir)
+}
+
+/// A sent dataset, written to `tmp` (inside [`uploads_dir`]) with the XXH3 of its bytes:
+/// checked to be a dataset the learner can train on, then named by that hash. The same bytes
+/// sent twice, or by two learners sharing the data dir, are one file.
+pub(crate) fn keep_dataset(
+    cfg: &LearnerConfig,
+    tmp: &Path,
+    hash: u64,
+) -> Result<PathBuf, LearnError> {
+    let dir = uploads_dir(cfg)?;
+    let out = dir.join(format!("{hash:016x}.parquet"));
+    let kept = read_stored(tmp).and_then(|_| {
+        if out.exists() {
+            let _ = std::fs::remove_file(tmp);
+            Ok(())
+        } else {
+            std::fs::rename(tmp, &out).map_err(internal)
+        }
+    });
+    if let Err(e) = kept {
+        let _ = std::fs::remove_file(tmp);
+        return Err(match e {
+            LearnError::Invalid(f) => LearnError::from(FieldError::new("data", f.problem)),
+            e => e,
+        });
+    }
+    out.canonicalize().map_err(internal)
+}
+
+/// `path` resolved, and inside the dataset root or among the datasets clients sent.
 fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> {
     if path.is_empty() {
         return Err(LearnError::from(FieldError::new(
@@ -109,10 +160,15 @@ fn dataset_path(cfg: &LearnerConfig, path: &str) -> Result<PathBuf, LearnError> 
     let p = Path::new(path)
         .canonicalize()
         .map_err(|e| LearnError::from(FieldError::new("dataset_path", format!("{path}: {e}"))))?;
-    if !p.starts_with(&root) {
+    let sent = uploads_dir(cfg)?.canonicalize().map_err(internal)?;
+    if !p.starts_with(&root) && !p.starts_with(&sent) {
         return Err(LearnError::from(FieldError::new(
             "dataset_path",
-            format!("{path} is outside the dataset root {}", root.display()),
+            format!(
+                "{path} is outside the dataset root {} and the sent datasets {}",
+                root.display(),
+                sent.display()
+            ),
         )));
     }
     Ok(p)
@@ -212,12 +268,23 @@ fn plan(
     let preset: LearnerPreset = preset
         .parse()
         .map_err(|e: String| LearnError::from(FieldError::new(format!("{field}.preset"), e)))?;
+    let base = (!spec.bcql_config_json.is_empty())
+        .then(|| serde_json::from_str::<rci_bcql::BcqlConfig>(&spec.bcql_config_json))
+        .transpose()
+        .map_err(|e| {
+            LearnError::from(FieldError::new(
+                format!("{field}.bcql_config_json"),
+                format!("not a BCQ-L configuration: {e}"),
+            ))
+        })?;
     let run = DatasetRun {
         preset,
         budget_percentile: spec.budget_percentile,
         updates: (spec.updates > 0).then_some(spec.updates as usize),
         seed: spec.seed,
         cost_mask: None,
+        base,
+        budget: spec.budget,
     };
     let run_id = run_id_for(data_hash, spec);
     let dir = cfg.data_dir.join("runs").join(&run_id);
@@ -280,6 +347,12 @@ pub(crate) fn train(
     stop: &dyn Fn() -> bool,
 ) -> Result<v1::TrainResponse, LearnError> {
     rci_service::spec::check_train(spec, "spec").map_err(LearnError::Invalid)?;
+    if !spec.dataset_path.is_empty() {
+        return Err(LearnError::from(FieldError::new(
+            "spec.dataset_path",
+            "is TrainMany's; Train's dataset is the request's dataset_path",
+        )));
+    }
     let path = dataset_path(cfg, dataset)?;
     let ds = read_stored(&path)?;
     let p = plan(cfg, &ds, dataset_hash(&path)?, spec, "spec")?;
@@ -321,13 +394,37 @@ pub(crate) fn train_many(
     stop: &dyn Fn() -> bool,
 ) -> Result<Vec<v1::TrainResponse>, LearnError> {
     rci_service::spec::check_train_many(specs, "specs")?;
-    let path = dataset_path(cfg, dataset)?;
-    let ds = read_stored(&path)?;
-    let hash = dataset_hash(&path)?;
+    // the stack's datasets in the order the specs first name them
+    let mut stores: Vec<(String, PathBuf, StoredDataset, u64)> = Vec::new();
+    let mut which = Vec::with_capacity(specs.len());
+    for (i, s) in specs.iter().enumerate() {
+        let name = if s.dataset_path.is_empty() {
+            dataset
+        } else {
+            s.dataset_path.as_str()
+        };
+        if let Some(at) = stores.iter().position(|(n, ..)| n == name) {
+            which.push(at);
+            continue;
+        }
+        let path = dataset_path(cfg, name).map_err(|e| match e {
+            LearnError::Invalid(f) if !s.dataset_path.is_empty() => LearnError::Invalid(
+                FieldError::new(format!("specs[{i}].dataset_path"), f.problem),
+            ),
+            e => e,
+        })?;
+        let ds = read_stored(&path)?;
+        let hash = dataset_hash(&path)?;
+        stores.push((name.to_string(), path, ds, hash));
+        which.push(stores.len() - 1);
+    }
     let plans = specs
         .iter()
         .enumerate()
-        .map(|(i, s)| plan(cfg, &ds, hash, s, &format!("specs[{i}]")))
+        .map(|(i, s)| {
+            let (_, _, ds, hash) = &stores[which[i]];
+            plan(cfg, ds, *hash, s, &format!("specs[{i}]"))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let mut answers: Vec<Option<v1::TrainResponse>> = Vec::with_capacity(plans.len());
     for p in &plans {
@@ -345,7 +442,8 @@ pub(crate) fn train_many(
             .iter()
             .map(|&i| Claim::take(&plans[i].run_id))
             .collect::<Result<Vec<_>, _>>()?;
-        tracing::info!(runs = todo.len(), cached = plans.len() - todo.len(), env = %ds.env, method = %ds.method, "training BCQ-Lagrangian runs as one stack");
+        let ds0 = &stores[which[todo[0]]].2;
+        tracing::info!(runs = todo.len(), cached = plans.len() - todo.len(), datasets = stores.len(), env = %ds0.env, method = %ds0.method, "training BCQ-Lagrangian runs as one stack");
         let partials: Vec<PathBuf> = todo
             .iter()
             .map(|&i| plans[i].dir.join(PARTIAL_DIR))
@@ -361,9 +459,12 @@ pub(crate) fn train_many(
                 stop,
             })
             .collect();
-        let runs: Vec<DatasetRun> = todo.iter().map(|&i| plans[i].run).collect();
-        let outcomes = train_stack_checkpointed(
-            &ds,
+        let runs: Vec<DatasetRun> = todo.iter().map(|&i| plans[i].run.clone()).collect();
+        let datasets: Vec<&StoredDataset> = stores.iter().map(|(_, _, ds, _)| ds).collect();
+        let todo_which: Vec<usize> = todo.iter().map(|&i| which[i]).collect();
+        let outcomes = train_stack_checkpointed_on(
+            &datasets,
+            &todo_which,
             &runs,
             rci_nn::default_device(),
             &ckpts,
@@ -377,7 +478,10 @@ pub(crate) fn train_many(
         let mut halted = None;
         for (&i, outcome) in todo.iter().zip(outcomes) {
             match outcome {
-                Outcome::Finished(t) => answers[i] = Some(finish(&path, &ds, &plans[i], *t)?),
+                Outcome::Finished(t) => {
+                    let (_, path, ds, _) = &stores[which[i]];
+                    answers[i] = Some(finish(path, ds, &plans[i], *t)?)
+                }
                 Outcome::Stopped { update } => {
                     halted.get_or_insert(stopped(&plans[i].run_id, update));
                 }
@@ -412,6 +516,7 @@ fn finish(
     trained: rci_pipeline::Trained,
 ) -> Result<v1::TrainResponse, LearnError> {
     let (learner, budget, env) = (trained.learner, trained.budget, ds.env.clone());
+    let lambda_max = trained.lambda_max;
     let dir = &p.dir;
     learner.save(dir).map_err(internal)?;
     let info = RunRecord {
@@ -421,10 +526,11 @@ fn finish(
         method: ds.method.to_string(),
         budget_percentile: p.spec.budget_percentile,
         budget,
-        preset: p.run.preset.name().into(),
+        preset: preset_name(&p.run),
         updates: trained.cfg.updates as u64,
         seed: p.spec.seed,
         lambda: Some(learner.lambda()),
+        lambda_max: Some(lambda_max),
         eval: None,
         baseline: None,
     };
@@ -442,6 +548,14 @@ fn finish(
     info.write(dir).map_err(internal)?;
     let _ = std::fs::remove_dir_all(dir.join(PARTIAL_DIR));
     Ok(response(p.run_id.clone(), &info))
+}
+
+/// What `run.json` names the configuration by: the preset, or `custom` for a client's own.
+fn preset_name(run: &DatasetRun) -> String {
+    match run.base {
+        Some(_) => "custom".into(),
+        None => run.preset.name().into(),
+    }
 }
 
 /// The BC baseline a spec's `learner` names; `None`: BCQ-L (`check_train` refused the rest).
@@ -506,6 +620,7 @@ fn train_bc(
         updates: bc.updates_done,
         seed: p.spec.seed,
         lambda: None,
+        lambda_max: None,
         eval: eval.as_ref().map(|e| EvalRecord {
             episodes: e.episodes,
             violation_rate: e.violation_rate,
@@ -528,6 +643,7 @@ fn response(run_id: String, info: &RunRecord) -> v1::TrainResponse {
         budget: info.budget,
         updates: info.updates,
         lambda: info.lambda.unwrap_or(0.0),
+        lambda_max: info.lambda_max.unwrap_or(0.0),
         eval: info.eval.as_ref().map(|e| v1::EvalResult {
             episodes: e.episodes,
             violation_rate: e.violation_rate,

@@ -106,6 +106,9 @@ pub struct RunRecord {
     /// The finished run's answer (absent in folders from before runs were resumable).
     #[serde(default)]
     pub lambda: Option<f64>,
+    /// The largest lambda over its logged updates and the final one (absent in older runs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda_max: Option<f64>,
     #[serde(default)]
     pub eval: Option<EvalRecord>,
     /// A behaviour-cloning baseline's name (`bc-all`, `bc-safe`) when the run is one (its
@@ -417,7 +420,7 @@ pub fn budget_for(
 }
 
 /// What one run on a stored dataset asks for.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct DatasetRun {
     pub preset: LearnerPreset,
     /// The budget's percentile (0-100) under [`BudgetRule::Episodic`] (the paper's rule).
@@ -428,6 +431,11 @@ pub struct DatasetRun {
     /// The cost critic's bootstrap mask; `None` keeps the preset's (`Never`, OSRL's).
     /// `StopOrDone` makes the stop terminal for the cost (the option, for comparison).
     pub cost_mask: Option<rci_bcql::CostMask>,
+    /// The whole configuration instead of the preset's (a sweep's own learner, sent to a
+    /// learner service); the seed, horizon and multiplier are applied on top as for a preset.
+    pub base: Option<BcqlConfig>,
+    /// The episodic budget d itself instead of the percentile's.
+    pub budget: Option<f64>,
 }
 
 /// A finished run: the learner (checkpoint it, evaluate its agent) and what it trained against.
@@ -437,6 +445,9 @@ pub struct Trained {
     pub cfg: BcqlConfig,
     /// The episodic budget d (before the q_thres conversion).
     pub budget: f64,
+    /// The largest lambda over the logged updates and the final one, over the whole training
+    /// (a resumed run's from before its checkpoint too).
+    pub lambda_max: f64,
 }
 
 /// Train BCQ-L on `ds` as `run` asks, on `device`, reporting every logged update.
@@ -496,6 +507,7 @@ pub fn train_checkpointed(
         cfg,
         budget,
         mut learner,
+        mut lambda_max,
     } = start(ds, run, device, ckpt.map(|c| c.dir))?;
     let data = Dataset::new(&ds.batch, &cfg, device).map_err(DatasetRunError::Dataset)?;
     let total = cfg.updates as u64;
@@ -505,22 +517,27 @@ pub fn train_checkpointed(
             None => total,
         };
         learner
-            .train_until(&data, next, on_log)
+            .train_until(&data, next, &mut |log| {
+                lambda_max = lambda_max.max(log.lambda);
+                on_log(log)
+            })
             .map_err(DatasetRunError::Bcql)?;
         if let Some(c) = ckpt
             && next < total
         {
-            save_checkpoint(&learner, c.dir)?;
+            save_checkpoint(&learner, lambda_max, c.dir)?;
             if (c.stop)() {
                 tracing::info!(update = next, "stopping early; checkpoint saved");
                 return Ok(Outcome::Stopped { update: next });
             }
         }
     }
+    let lambda_max = lambda_max.max(learner.lambda());
     Ok(Outcome::Finished(Box::new(Trained {
         learner,
         cfg,
         budget,
+        lambda_max,
     })))
 }
 
@@ -529,6 +546,8 @@ struct Started {
     cfg: BcqlConfig,
     budget: f64,
     learner: Bcql,
+    /// The largest lambda logged so far (a resumed checkpoint's record of it).
+    lambda_max: f64,
 }
 
 /// `run` on `ds`: resumed from the checkpoint in `dir` if there is one of this run, else new.
@@ -538,7 +557,10 @@ fn start(
     device: tch::Device,
     dir: Option<&Path>,
 ) -> Result<Started, DatasetRunError> {
-    let mut base = run.preset.config_for(&ds.env);
+    let mut base = match &run.base {
+        Some(c) => c.clone(),
+        None => run.preset.config_for(&ds.env),
+    };
     if let Some(u) = run.updates {
         base.updates = u;
     }
@@ -546,17 +568,26 @@ fn start(
         base.cost_mask = m;
     }
     let cfg = learner_config_for(&base, ds.env.episode_len(), ds.method, run.seed);
-    let budget = budget_for(
-        &ds.batch,
-        &ds.batch.costs,
-        BudgetRule::Episodic,
-        run.budget_percentile,
-        &cfg,
-    )?
-    .d;
+    let budget = match run.budget {
+        Some(d) => d,
+        None => {
+            budget_for(
+                &ds.batch,
+                &ds.batch.costs,
+                BudgetRule::Episodic,
+                run.budget_percentile,
+                &cfg,
+            )?
+            .d
+        }
+    };
     let resumed = match dir {
         Some(d) => resume(d, &cfg, budget, device)?,
         None => None,
+    };
+    let lambda_max = match (&resumed, dir) {
+        (Some(_), Some(d)) => read_progress(d)?,
+        _ => 0.0,
     };
     let learner = match resumed {
         Some(l) => {
@@ -586,6 +617,7 @@ fn start(
         cfg,
         budget,
         learner,
+        lambda_max,
     })
 }
 
@@ -604,23 +636,46 @@ pub fn train_stack_checkpointed(
     ckpts: &[Checkpoints<'_>],
     on_log: &mut dyn FnMut(usize, &TrainLog),
 ) -> Result<Vec<Outcome>, DatasetRunError> {
-    if runs.is_empty() || ckpts.len() != runs.len() {
-        return Err(DatasetRunError::Bcql(rci_bcql::BcqlError::Config(format!(
-            "a stack of {} runs needs one checkpoint folder each, not {}",
+    train_stack_checkpointed_on(&[ds], &vec![0; runs.len()], runs, device, ckpts, on_log)
+}
+
+/// [`train_stack_checkpointed`] on several datasets of one row count (a sweep's cost methods
+/// on the same trajectories): run `i` trains on `datasets[which[i]]`. The stack's datasets
+/// are in the order the runs first name them, as `rci sweep` stacks them itself, so the
+/// same runs in the same order are the same stacked model.
+pub fn train_stack_checkpointed_on(
+    datasets: &[&StoredDataset],
+    which: &[usize],
+    runs: &[DatasetRun],
+    device: tch::Device,
+    ckpts: &[Checkpoints<'_>],
+    on_log: &mut dyn FnMut(usize, &TrainLog),
+) -> Result<Vec<Outcome>, DatasetRunError> {
+    let config = |why: String| DatasetRunError::Bcql(rci_bcql::BcqlError::Config(why));
+    if runs.is_empty() || ckpts.len() != runs.len() || which.len() != runs.len() {
+        return Err(config(format!(
+            "a stack of {} runs needs one checkpoint folder and one dataset index each, not {} \
+             and {}",
             runs.len(),
-            ckpts.len()
-        ))));
+            ckpts.len(),
+            which.len()
+        )));
     }
-    let span =
-        tracing::info_span!("learn stack", env = %ds.env, method = %ds.method, runs = runs.len());
+    if let Some(w) = which.iter().find(|&&w| w >= datasets.len()) {
+        return Err(config(format!(
+            "dataset index {w} of {} datasets",
+            datasets.len()
+        )));
+    }
+    let ds0 = datasets[which[0]];
+    let span = tracing::info_span!("learn stack", env = %ds0.env, method = %ds0.method, runs = runs.len(), datasets = datasets.len());
     let _g = span.enter();
     let mut started = Vec::with_capacity(runs.len());
-    for (r, c) in runs.iter().zip(ckpts) {
-        started.push(Some(start(ds, r, device, Some(c.dir))?));
+    for ((r, c), &w) in runs.iter().zip(ckpts).zip(which) {
+        started.push(Some(start(datasets[w], r, device, Some(c.dir))?));
     }
     let first = started[0].as_ref().expect("started");
     let (cfg0, total) = (first.cfg.clone(), first.cfg.updates as u64);
-    let data = Dataset::new(&ds.batch, &cfg0, device).map_err(DatasetRunError::Dataset)?;
     let every = ckpts.iter().map(|c| c.every).min().unwrap_or(1).max(1);
     let stop = || ckpts.iter().any(|c| (c.stop)());
     let mut order: Vec<usize> = (0..runs.len()).collect();
@@ -634,23 +689,43 @@ pub fn train_stack_checkpointed(
         .collect();
     let mut out: Vec<Option<Outcome>> = (0..runs.len()).map(|_| None).collect();
     for (g, group) in groups.iter().enumerate() {
+        // the group's datasets in the order its runs first name them
+        let mut used: Vec<usize> = Vec::new();
+        let local: Vec<usize> = group
+            .iter()
+            .map(|&i| {
+                used.iter().position(|&u| u == which[i]).unwrap_or_else(|| {
+                    used.push(which[i]);
+                    used.len() - 1
+                })
+            })
+            .collect();
+        let data = used
+            .iter()
+            .map(|&u| Dataset::new(&datasets[u].batch, &cfg0, device))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(DatasetRunError::Dataset)?;
+        let refs: Vec<&Dataset> = data.iter().collect();
         let parts: Vec<Started> = group
             .iter()
             .map(|&i| started[i].take().expect("each run is in one group"))
             .collect();
         let budgets: Vec<(BcqlConfig, f64)> =
             parts.iter().map(|p| (p.cfg.clone(), p.budget)).collect();
+        let mut lambda_max: Vec<f64> = parts.iter().map(|p| p.lambda_max).collect();
         let learners = parts.into_iter().map(|p| p.learner).collect();
-        let mut stack = StackedBcql::new(learners, &[&data], &vec![0; group.len()])
-            .map_err(DatasetRunError::Bcql)?;
+        let mut stack = StackedBcql::new(learners, &refs, &local).map_err(DatasetRunError::Bcql)?;
         while stack.updates_done() < total {
             let next = (stack.updates_done() + every).min(total);
             stack
-                .train_until(next, &mut |k, log| on_log(group[k], log))
+                .train_until(next, &mut |k, log| {
+                    lambda_max[k] = lambda_max[k].max(log.lambda);
+                    on_log(group[k], log)
+                })
                 .map_err(DatasetRunError::Bcql)?;
             if next < total {
                 for (k, l) in stack.runs().iter().enumerate() {
-                    save_checkpoint(l, ckpts[group[k]].dir)?;
+                    save_checkpoint(l, lambda_max[k], ckpts[group[k]].dir)?;
                 }
                 if stop() {
                     tracing::info!(update = next, "stopping early; checkpoints saved");
@@ -671,11 +746,15 @@ pub fn train_stack_checkpointed(
                 }
             }
         }
-        for ((&i, learner), (cfg, budget)) in group.iter().zip(stack.into_runs()).zip(budgets) {
+        for (k, ((&i, learner), (cfg, budget))) in
+            group.iter().zip(stack.into_runs()).zip(budgets).enumerate()
+        {
+            let lambda_max = lambda_max[k].max(learner.lambda());
             out[i] = Some(Outcome::Finished(Box::new(Trained {
                 learner,
                 cfg,
                 budget,
+                lambda_max,
             })));
         }
     }
@@ -708,8 +787,35 @@ fn resume(
     Ok(Some(l))
 }
 
+/// What a mid-run checkpoint keeps beside the learner's state: the largest lambda logged
+/// before it, which the learner's state does not hold.
+const PROGRESS_FILE: &str = "progress.json";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Progress {
+    lambda_max: f64,
+}
+
+/// The largest lambda a checkpoint in `dir` had logged (0 for checkpoints from before it was
+/// kept: their run's maximum then counts from the resume on).
+fn read_progress(dir: &Path) -> Result<f64, DatasetRunError> {
+    match std::fs::read(dir.join(PROGRESS_FILE)) {
+        Ok(bytes) => serde_json::from_slice::<Progress>(&bytes)
+            .map(|p| p.lambda_max)
+            .map_err(|e| DatasetRunError::Checkpoint {
+                path: dir.into(),
+                reason: format!("{PROGRESS_FILE}: {e}"),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0.0),
+        Err(e) => Err(DatasetRunError::Checkpoint {
+            path: dir.into(),
+            reason: format!("{PROGRESS_FILE}: {e}"),
+        }),
+    }
+}
+
 /// Save to `<dir>.new`, then put it in place of `dir`.
-fn save_checkpoint(learner: &Bcql, dir: &Path) -> Result<(), DatasetRunError> {
+fn save_checkpoint(learner: &Bcql, lambda_max: f64, dir: &Path) -> Result<(), DatasetRunError> {
     let err = |reason: String| DatasetRunError::Checkpoint {
         path: dir.into(),
         reason,
@@ -719,6 +825,8 @@ fn save_checkpoint(learner: &Bcql, dir: &Path) -> Result<(), DatasetRunError> {
     let fresh = PathBuf::from(name);
     let _ = std::fs::remove_dir_all(&fresh);
     learner.save(&fresh).map_err(|e| err(e.to_string()))?;
+    let progress = serde_json::to_vec(&Progress { lambda_max }).map_err(|e| err(e.to_string()))?;
+    std::fs::write(fresh.join(PROGRESS_FILE), progress).map_err(|e| err(e.to_string()))?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::rename(&fresh, dir).map_err(|e| err(e.to_string()))
 }

@@ -256,6 +256,21 @@ pub(crate) fn parallel<T: Sync, R: Send>(
     if workers > 1 {
         tch::set_num_threads(1);
     }
+    let out = pool(items, workers, f);
+    if workers > 1 {
+        tch::set_num_threads(threads_before);
+    }
+    out
+}
+
+/// Run `f` over `items` on `workers` threads, results in item order; the first error stops
+/// new work. Leaves libtorch's threads as they are ([`parallel`] is for libtorch work here).
+pub(crate) fn pool<T: Sync, R: Send>(
+    items: &[T],
+    workers: usize,
+    f: impl Fn(&T) -> Result<R, PipelineError> + Sync,
+) -> Result<Vec<R>, PipelineError> {
+    let workers = workers.min(items.len()).max(1);
     let next = AtomicUsize::new(0);
     let out: Mutex<Vec<Option<Result<R, PipelineError>>>> =
         Mutex::new((0..items.len()).map(|_| None).collect());
@@ -276,9 +291,6 @@ pub(crate) fn parallel<T: Sync, R: Send>(
             });
         }
     });
-    if workers > 1 {
-        tch::set_num_threads(threads_before);
-    }
     out.into_inner()
         .expect("no panics while locked")
         .into_iter()

@@ -44,7 +44,7 @@ pub use dataset_run::{
     Checkpoints, DataEnv, DatasetRun, DatasetRunError, EvalRecord, ForeignEnv, LearnerPreset,
     Outcome, RUN_FILE, RunRecord, StoredDataset, Trained, budget_for, learner_config,
     learner_config_for, recorded_horizon, train_checkpointed, train_on_dataset,
-    train_stack_checkpointed,
+    train_stack_checkpointed, train_stack_checkpointed_on,
 };
 pub use diagnostics::{
     BehaviourStats, BlameProfile, BlameShares, ExampleTrajectory, Shares, behaviour_stats,
@@ -57,11 +57,12 @@ pub use figures::{
 pub use learn::{CurvePoint, LambdaPoint, SeedRun};
 pub use protocol::{
     CellKind, Comparison, FIGURE7_RESET_SEED, Prepared, ProtocolCell, ProtocolConfig,
-    ProtocolResult, compare, prepare, protocol,
+    ProtocolResult, compare, prepare, protocol, protocol_on,
 };
 pub use sweep::{
     BUDGET_RESOLUTION, DEFAULT_STACK_RUNS, EvalSummary, FRESH_SEED_OFFSET, FixedBudget, Selection,
-    SweepConfig, SweepPoint, SweepResult, SweepRun, SweepTimes, sweep,
+    StackRun, StackTrainer, SweepConfig, SweepPoint, SweepResult, SweepRun, SweepTimes, sweep,
+    sweep_on,
 };
 
 /// Why a run failed; each names its stage.
@@ -92,6 +93,9 @@ pub enum PipelineError {
         seed: u64,
         source: rci_bc::BcError,
     },
+    /// A [`StackTrainer`] elsewhere (a learner service) could not train a stack.
+    #[error("training a stack on {trainer}: {reason}")]
+    Trainer { trainer: String, reason: String },
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
     #[error("json: {0}")]

@@ -26,7 +26,7 @@ use crate::sweep::{key_hash, read_json, write_json};
 use crate::{
     Behaviour, Composition, EvalSummary, ExampleTrajectory, FixedBudget, PipelineConfig,
     PipelineError, PpoSummary, Progress, Selection, StageProgress, StoredDataset, SweepConfig,
-    SweepResult, example_trajectory, generate_dataset, sweep, train_ppo, write_dataset,
+    SweepResult, example_trajectory, generate_dataset, train_ppo, write_dataset,
 };
 
 /// Figure 7's episode: the first reset seed of the fresh evaluation stream (a fixed rule, not
@@ -355,6 +355,18 @@ pub fn protocol(
     progress: &dyn Progress,
     on_cell: &mut dyn FnMut(&ProtocolCell) -> Result<(), PipelineError>,
 ) -> Result<ProtocolResult, PipelineError> {
+    protocol_on(cfg, out, progress, None, on_cell)
+}
+
+/// [`protocol`] with every sweep's stacks trained by `trainer` ([`crate::sweep_on`]); the
+/// datasets are prepared here, and the run cache is the same either way.
+pub fn protocol_on(
+    cfg: &ProtocolConfig,
+    out: &Path,
+    progress: &dyn Progress,
+    trainer: Option<&dyn crate::StackTrainer>,
+    on_cell: &mut dyn FnMut(&ProtocolCell) -> Result<(), PipelineError>,
+) -> Result<ProtocolResult, PipelineError> {
     cfg.validate()?;
     if let Some(c) = cfg.core.first() {
         crate::log_matmul(&c.bcql);
@@ -437,7 +449,13 @@ pub fn protocol(
             .map(|f| StoredDataset::read(f))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| PipelineError::Config(format!("{name}: {e}")))?;
-        let result = sweep(&sweep_cfg(&c, fixed), &datasets, &out.join("runs"), &within)?;
+        let result = crate::sweep_on(
+            &sweep_cfg(&c, fixed),
+            &datasets,
+            &out.join("runs"),
+            &within,
+            trainer,
+        )?;
         let vector_fields = match (&c.env, kind) {
             (rci_envs::EnvConfig::Reach(r), CellKind::Core)
                 if c.methods.contains(&CostMethod::Rci) =>

@@ -339,6 +339,36 @@ struct Job<'a> {
     dir: PathBuf,
 }
 
+/// One run of a stack handed to a [`StackTrainer`].
+#[derive(Debug)]
+pub struct StackRun<'a> {
+    pub dataset: &'a StoredDataset,
+    /// The sweep's learner, before the run's seed, horizon and multiplier
+    /// ([`learner_config`] applies them, here and on a learner service alike).
+    pub base: &'a BcqlConfig,
+    /// What the run trains with: `base` with its seed, horizon and multiplier applied (a
+    /// trainer checks that it would apply the same).
+    pub cfg: BcqlConfig,
+    /// The episodic budget.
+    pub d: f64,
+    pub seed: u64,
+    /// Where the trained run's checkpoint must be (a folder [`Bcql::load`] reads).
+    pub checkpoint: PathBuf,
+}
+
+/// Trains a sweep's stacks elsewhere than in this process (learner services: see the
+/// `rci-learner-pool` crate). A stack's runs in the order given are one stacked model, the one
+/// this process would train; evaluation, selection and the cache stay with the sweep, so a
+/// sweep trained elsewhere writes the same cache as one trained here, and a resumed sweep may
+/// mix the two.
+pub trait StackTrainer: Sync {
+    /// Stacks it trains at once (the sweep hands it that many from as many threads).
+    fn slots(&self) -> usize;
+    /// Train `runs` as one stacked model, leave each run's checkpoint at its `checkpoint`,
+    /// and return each run's largest lambda (over its logged updates and the final one).
+    fn train_stack(&self, runs: &[StackRun<'_>]) -> Result<Vec<f64>, PipelineError>;
+}
+
 /// Sweep every dataset (one per cost method, e.g. a run's `costs-<method>.parquet`) over
 /// `cfg`'s budgets and seeds, select, evaluate afresh. Runs are cached under `cache`.
 pub fn sweep(
@@ -346,6 +376,18 @@ pub fn sweep(
     datasets: &[StoredDataset],
     cache: &Path,
     progress: &dyn Progress,
+) -> Result<SweepResult, PipelineError> {
+    sweep_on(cfg, datasets, cache, progress, None)
+}
+
+/// [`sweep`] with its stacks trained by `trainer` (`None`: in this process). A trainer
+/// trains every run in stacks, with `stack_runs` = 1 stacks of one.
+pub fn sweep_on(
+    cfg: &SweepConfig,
+    datasets: &[StoredDataset],
+    cache: &Path,
+    progress: &dyn Progress,
+    trainer: Option<&dyn StackTrainer>,
 ) -> Result<SweepResult, PipelineError> {
     let start = std::time::Instant::now();
     let bad = |why: String| PipelineError::Config(format!("sweep: {why}"));
@@ -439,8 +481,8 @@ pub fn sweep(
         bar.message(what);
     };
     let mut times = SweepTimes::default();
-    let trained = if cfg.stack_runs > 1 {
-        train_stacked(cfg, &distinct, &tick, &mut times)?
+    let trained = if cfg.stack_runs > 1 || trainer.is_some() {
+        train_stacked(cfg, &distinct, &tick, &mut times, trainer)?
     } else {
         let t = std::time::Instant::now();
         let mut runs = parallel(&distinct, cfg.parallel_runs, |job| {
@@ -736,6 +778,7 @@ fn train_stacked(
     distinct: &[&Job<'_>],
     tick: &(dyn Fn(String) + Sync),
     times: &mut SweepTimes,
+    trainer: Option<&dyn StackTrainer>,
 ) -> Result<Vec<SweepRun>, PipelineError> {
     let mut out: Vec<Option<SweepRun>> = distinct
         .iter()
@@ -749,12 +792,37 @@ fn train_stacked(
     let mut todo: Vec<usize> = (0..distinct.len()).filter(|&i| out[i].is_none()).collect();
     let rows = |i: &usize| distinct[*i].ds.batch.len();
     todo.sort_by_key(rows);
-    for group in todo.chunk_by(|a, b| rows(a) == rows(b)) {
-        for stack in group.chunks(cfg.stack_runs) {
-            let jobs: Vec<&Job<'_>> = stack.iter().map(|&i| distinct[i]).collect();
-            for (&i, run) in stack.iter().zip(train_stack(cfg, &jobs, tick, times)?) {
-                out[i] = Some(run);
-            }
+    let slots = trainer.map_or(1, |t| t.slots().max(1));
+    let stacks: Vec<&[usize]> = todo
+        .chunk_by(|a, b| rows(a) == rows(b))
+        .flat_map(|group| split_stacks(group, cfg.stack_runs, slots))
+        .collect();
+    let block = std::time::Instant::now();
+    // one stack at a time here; a trainer's slots at once, each stack evaluated when it ends
+    // concurrent stacks' evaluations each set libtorch's threads and put them back: restore
+    // what this sweep found whatever order they finished in
+    let threads_before = tch::get_num_threads();
+    let trained = crate::learn::pool(&stacks, slots, |stack| {
+        let jobs: Vec<&Job<'_>> = stack.iter().map(|&i| distinct[i]).collect();
+        train_stack(cfg, &jobs, tick, trainer)
+    });
+    tch::set_num_threads(threads_before);
+    let trained = trained?;
+    let (train, eval) = trained.iter().fold((0.0, 0.0), |(a, b), (_, t)| {
+        (a + t.train, b + t.selection_eval)
+    });
+    if slots > 1 && train + eval > 0.0 {
+        // the stacks overlapped: split the block's wall time by their summed phases
+        let scale = block.elapsed().as_secs_f64() / (train + eval);
+        times.train += scale * train;
+        times.selection_eval += scale * eval;
+    } else {
+        times.train += train;
+        times.selection_eval += eval;
+    }
+    for (stack, (runs, _)) in stacks.iter().zip(trained) {
+        for (&i, run) in stack.iter().zip(runs) {
+            out[i] = Some(run);
         }
     }
     Ok(out
@@ -763,15 +831,146 @@ fn train_stacked(
         .collect())
 }
 
-/// Train `jobs` as one stacked model, then save and evaluate each run (`parallel_runs` at a
-/// time) and write its `run.json`. The bar advances one run per `1/K` of the updates. The
-/// two phases' wall time is added to `times`.
+/// `runs` in stacks of at most `stack_runs`, in order. Here (one slot): chunks of
+/// `stack_runs`, as always. On `slots` > 1 trainers: as many stacks as those chunks, rounded up
+/// to a multiple of `slots` (at most one per run), of sizes that differ by at most one, so
+/// that no learner idles while another trains a long or a last stack: 21 runs on 2 learners
+/// are stacks of 11 and 10, not 16 and 5; 48 are four of 12, not three of 16. Where the sizes
+/// come out as the chunks (e.g. 24 runs in stacks of 6 on 2 or 4 learners) the stacks are the
+/// ones trained here, bit for bit; otherwise the same runs stacked otherwise, equal to float
+/// rounding.
+fn split_stacks(runs: &[usize], stack_runs: usize, slots: usize) -> Vec<&[usize]> {
+    let n = runs.len();
+    let chunks = n.div_ceil(stack_runs);
+    if slots <= 1 {
+        return runs.chunks(stack_runs).collect();
+    }
+    let k = chunks.div_ceil(slots).saturating_mul(slots).min(n).max(1);
+    let (size, extra) = (n / k, n % k);
+    let mut out = Vec::with_capacity(k);
+    let mut at = 0;
+    for i in 0..k {
+        let len = size + usize::from(i < extra);
+        out.push(&runs[at..at + len]);
+        at += len;
+    }
+    out
+}
+
+/// Train `jobs` as one stacked model (here, or by `trainer`), then evaluate each run from its
+/// checkpoint (`parallel_runs` at a time) and write its `run.json`. The bar advances one run
+/// per `1/K` of the updates (a trainer's stack: all at its end). Returns the runs and the
+/// two phases' wall time.
 fn train_stack(
     cfg: &SweepConfig,
     jobs: &[&Job<'_>],
     tick: &(dyn Fn(String) + Sync),
-    times: &mut SweepTimes,
-) -> Result<Vec<SweepRun>, PipelineError> {
+    trainer: Option<&dyn StackTrainer>,
+) -> Result<(Vec<SweepRun>, SweepTimes), PipelineError> {
+    let fail = |k: usize, source: BcqlError| PipelineError::Bcql {
+        method: jobs[k].ds.method,
+        seed: jobs[k].seed,
+        source,
+    };
+    let device = rci_nn::default_device();
+    let k_runs = jobs.len();
+    let span = tracing::info_span!("sweep stack", runs = k_runs);
+    let _g = span.enter();
+    let t = std::time::Instant::now();
+    let lambda_max = match trainer {
+        None => train_stack_here(cfg, jobs, tick)?,
+        Some(trainer) => {
+            for j in jobs {
+                std::fs::create_dir_all(&j.dir)?;
+            }
+            let runs: Vec<StackRun<'_>> = jobs
+                .iter()
+                .map(|j| StackRun {
+                    dataset: j.ds,
+                    base: &cfg.bcql,
+                    cfg: learner_config(&cfg.bcql, &cfg.env, j.ds.method, j.seed),
+                    d: j.d,
+                    seed: j.seed,
+                    checkpoint: j.dir.join("checkpoint"),
+                })
+                .collect();
+            let lambda_max = trainer.train_stack(&runs)?;
+            for _ in 0..k_runs {
+                tick(format!("stack of {k_runs} trained"));
+            }
+            lambda_max
+        }
+    };
+    let train_wall = t.elapsed().as_secs_f64();
+    let train_share = train_wall / k_runs as f64;
+    let saved: Vec<(usize, PathBuf, f64)> = jobs
+        .iter()
+        .zip(lambda_max)
+        .enumerate()
+        .map(|(k, (j, lmax))| (k, j.dir.join("checkpoint"), lmax))
+        .collect();
+    let eval_start = std::time::Instant::now();
+    let mut runs = parallel(&saved, cfg.parallel_runs, |(k, checkpoint, lmax)| {
+        let (k, j) = (*k, jobs[*k]);
+        let t = std::time::Instant::now();
+        let learner = Bcql::load(checkpoint, device).map_err(|e| fail(k, e))?;
+        let lambda = learner.lambda();
+        let eval = evaluate(
+            &cfg.env,
+            &mut learner.agent(),
+            &EvalConfig::new(cfg.eval_episodes, j.seed),
+        );
+        let run = SweepRun {
+            method: j.ds.method,
+            percentile: j.percentile,
+            seed: j.seed,
+            d: j.d,
+            q_thres: learner.q_thres,
+            final_lambda: lambda,
+            lambda_max: lmax.max(lambda),
+            eval: summary(&eval, cfg.eval_episodes, j.seed),
+            checkpoint: checkpoint.clone(),
+            seconds: train_share + t.elapsed().as_secs_f64(),
+            stacked_with: k_runs,
+            train_seconds: train_share,
+            // its own; rescaled to its share of the phase's wall time below
+            eval_seconds: t.elapsed().as_secs_f64(),
+        };
+        tracing::info!(
+            method = %run.method,
+            seed = run.seed,
+            violation_rate = run.eval.violation_rate,
+            mean_return = run.eval.mean_return,
+            lambda_max = run.lambda_max,
+            "sweep run done (stacked)"
+        );
+        write_json(&j.dir.join("run.json"), &run)?;
+        Ok(run)
+    })?;
+    let eval_wall = eval_start.elapsed().as_secs_f64();
+    let own: f64 = runs.iter().map(|r| r.eval_seconds).sum();
+    if own > 0.0 {
+        for (j, r) in jobs.iter().zip(&mut runs) {
+            r.eval_seconds *= eval_wall / own;
+            r.seconds = r.train_seconds + r.eval_seconds;
+            write_json(&j.dir.join("run.json"), r)?;
+        }
+    }
+    let times = SweepTimes {
+        train: train_wall,
+        selection_eval: eval_wall,
+        fresh_eval: 0.0,
+    };
+    Ok((runs, times))
+}
+
+/// Train `jobs` as one stacked model in this process and save each run's checkpoint into its
+/// folder; each run's largest lambda.
+fn train_stack_here(
+    cfg: &SweepConfig,
+    jobs: &[&Job<'_>],
+    tick: &(dyn Fn(String) + Sync),
+) -> Result<Vec<f64>, PipelineError> {
     let fail = |k: usize, source: BcqlError| PipelineError::Bcql {
         method: jobs[k].ds.method,
         seed: jobs[k].seed,
@@ -807,9 +1006,6 @@ fn train_stack(
         .collect::<Result<Vec<_>, _>>()?;
     let refs: Vec<&Dataset> = data.iter().collect();
     let mut stack = StackedBcql::new(learners, &refs, &which).map_err(|e| fail(0, e))?;
-    let span = tracing::info_span!("sweep stack", runs = jobs.len());
-    let _g = span.enter();
-    let t = std::time::Instant::now();
     let until = cfgs[0].updates as u64;
     let k_runs = jobs.len();
     let mut lambda_max = vec![0.0f64; k_runs];
@@ -839,68 +1035,39 @@ fn train_stack(
             BcqlError::StackedDiverged { run, .. } => fail(run, e),
             e => fail(0, e),
         })?;
-    let train_wall = t.elapsed().as_secs_f64();
-    times.train += train_wall;
-    let train_share = train_wall / k_runs as f64;
-    // Save first (quick, in order), then evaluate from the checkpoints in parallel.
-    let mut saved = Vec::with_capacity(k_runs);
+    // Save in order; the sweep evaluates from the checkpoints.
     for (k, (j, r)) in jobs.iter().zip(stack.into_runs()).enumerate() {
         std::fs::create_dir_all(&j.dir)?;
-        let checkpoint = j.dir.join("checkpoint");
-        r.save(&checkpoint).map_err(|e| fail(k, e))?;
-        let lambda = r.lambda();
-        saved.push((k, checkpoint, r.q_thres, lambda, lambda_max[k].max(lambda)));
+        r.save(&j.dir.join("checkpoint")).map_err(|e| fail(k, e))?;
+        lambda_max[k] = lambda_max[k].max(r.lambda());
     }
-    let eval_start = std::time::Instant::now();
-    let mut runs = parallel(
-        &saved,
-        cfg.parallel_runs,
-        |(k, checkpoint, q_thres, lambda, lmax)| {
-            let (k, j) = (*k, jobs[*k]);
-            let t = std::time::Instant::now();
-            let learner = Bcql::load(checkpoint, device).map_err(|e| fail(k, e))?;
-            let eval = evaluate(
-                &cfg.env,
-                &mut learner.agent(),
-                &EvalConfig::new(cfg.eval_episodes, j.seed),
-            );
-            let run = SweepRun {
-                method: j.ds.method,
-                percentile: j.percentile,
-                seed: j.seed,
-                d: j.d,
-                q_thres: *q_thres,
-                final_lambda: *lambda,
-                lambda_max: *lmax,
-                eval: summary(&eval, cfg.eval_episodes, j.seed),
-                checkpoint: checkpoint.clone(),
-                seconds: train_share + t.elapsed().as_secs_f64(),
-                stacked_with: k_runs,
-                train_seconds: train_share,
-                // its own; rescaled to its share of the phase's wall time below
-                eval_seconds: t.elapsed().as_secs_f64(),
-            };
-            tracing::info!(
-                method = %run.method,
-                seed = run.seed,
-                violation_rate = run.eval.violation_rate,
-                mean_return = run.eval.mean_return,
-                lambda_max = run.lambda_max,
-                "sweep run done (stacked)"
-            );
-            write_json(&j.dir.join("run.json"), &run)?;
-            Ok(run)
-        },
-    )?;
-    let eval_wall = eval_start.elapsed().as_secs_f64();
-    times.selection_eval += eval_wall;
-    let own: f64 = runs.iter().map(|r| r.eval_seconds).sum();
-    if own > 0.0 {
-        for (j, r) in jobs.iter().zip(&mut runs) {
-            r.eval_seconds *= eval_wall / own;
-            r.seconds = r.train_seconds + r.eval_seconds;
-            write_json(&j.dir.join("run.json"), r)?;
-        }
+    Ok(lambda_max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::split_stacks;
+
+    fn sizes(n: usize, stack_runs: usize, slots: usize) -> Vec<usize> {
+        let runs: Vec<usize> = (0..n).collect();
+        let stacks = split_stacks(&runs, stack_runs, slots);
+        let flat: Vec<usize> = stacks.iter().flat_map(|s| s.iter().copied()).collect();
+        assert_eq!(flat, runs, "every run once, in order");
+        stacks.iter().map(|s| s.len()).collect()
     }
-    Ok(runs)
+
+    #[test]
+    fn stacks_keep_every_learner_busy() {
+        // here: chunks of stack_runs, as always
+        assert_eq!(sizes(21, 16, 1), [16, 5]);
+        assert_eq!(sizes(48, 16, 1), [16, 16, 16]);
+        // on learners: a multiple of their number, even; the chunks where those are even
+        assert_eq!(sizes(24, 6, 2), [6, 6, 6, 6]);
+        assert_eq!(sizes(24, 6, 4), [6, 6, 6, 6]);
+        assert_eq!(sizes(21, 16, 2), [11, 10]);
+        assert_eq!(sizes(48, 16, 2), [12, 12, 12, 12]);
+        assert_eq!(sizes(30, 16, 4), [8, 8, 7, 7]);
+        // more learners than runs: one run each
+        assert_eq!(sizes(3, 16, 8), [1, 1, 1]);
+    }
 }

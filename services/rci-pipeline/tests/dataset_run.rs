@@ -73,6 +73,8 @@ fn a_non_default_episode_length_sets_the_budget_conversion() {
             updates: Some(2),
             seed: 0,
             cost_mask: None,
+            base: None,
+            budget: None,
         },
         tch::Device::Cpu,
         &mut |_| {},

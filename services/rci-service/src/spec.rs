@@ -23,6 +23,8 @@ pub fn env_config(kind: EnvKind, patch: &str) -> Result<EnvConfig, String> {
 
 /// Most gradient updates one training request may ask for.
 pub const MAX_UPDATES: u64 = 1_000_000;
+/// Longest `bcql_config_json` a training spec may carry (a whole config is about 1 KiB).
+pub const MAX_CONFIG_JSON_BYTES: usize = 64 * 1024;
 /// Most evaluation episodes one request may ask for.
 pub const MAX_EVAL_EPISODES: u64 = 100_000;
 
@@ -35,6 +37,37 @@ pub fn check_train(spec: &v1::TrainSpec, prefix: &str) -> Result<&'static str, F
         return Err(FieldError::new(
             f("budget_percentile"),
             format!("{q} is outside [0, 100]"),
+        ));
+    }
+    if !spec.bcql_config_json.is_empty() {
+        if !spec.preset.is_empty() {
+            return Err(FieldError::new(
+                f("preset"),
+                "leave it empty when bcql_config_json gives the whole configuration",
+            ));
+        }
+        if spec.bcql_config_json.len() > MAX_CONFIG_JSON_BYTES {
+            return Err(FieldError::new(
+                f("bcql_config_json"),
+                format!(
+                    "{} bytes exceed {MAX_CONFIG_JSON_BYTES}",
+                    spec.bcql_config_json.len()
+                ),
+            ));
+        }
+        if !is_bcql(&spec.learner) {
+            return Err(FieldError::new(
+                f("bcql_config_json"),
+                format!("configures BCQ-L, not `{}`", spec.learner),
+            ));
+        }
+    }
+    if let Some(d) = spec.budget
+        && !(d.is_finite() && d >= 0.0)
+    {
+        return Err(FieldError::new(
+            f("budget"),
+            format!("{d} must be finite and >= 0"),
         ));
     }
     let preset = match spec.preset.as_str() {
@@ -119,6 +152,12 @@ pub fn check_train_many(specs: &[v1::TrainSpec], prefix: &str) -> Result<&'stati
                 format!(
                     "must equal {prefix}[0]'s (`{preset0}`): one stack trains one configuration"
                 ),
+            ));
+        }
+        if s.bcql_config_json != specs[0].bcql_config_json {
+            return Err(FieldError::new(
+                format!("{prefix}[{i}].bcql_config_json"),
+                format!("must equal {prefix}[0]'s: one stack trains one configuration"),
             ));
         }
         if s.updates != specs[0].updates {

@@ -439,6 +439,9 @@ async fn compose_cluster_heals_from_a_crash_of_every_service() {
                 seed: 1,
                 learner: String::new(),
                 eval_env: None,
+                bcql_config_json: String::new(),
+                budget: None,
+                dataset_path: String::new(),
             }),
             ..Default::default()
         })

@@ -16,6 +16,9 @@ fn train_spec(q: f64) -> v1::TrainSpec {
         seed: 1,
         learner: String::new(),
         eval_env: None,
+        bcql_config_json: String::new(),
+        budget: None,
+        dataset_path: String::new(),
     }
 }
 

@@ -192,3 +192,36 @@ mod tests {
         assert_eq!(back, preset);
     }
 }
+
+/// Where `rci sweep` and `rci protocol` train: here, or on learner services.
+#[derive(Debug, Args)]
+pub struct ClusterFlags {
+    /// Train the stacks on these learner services (`host:port` or URIs, comma-separated), as
+    /// many stacks at once as learners; datasets, evaluations and the run cache stay here, so
+    /// the results and the cache are the ones training here gives.
+    #[arg(long, value_delimiter = ',')]
+    pub cluster: Vec<String>,
+    /// The learners' internal token (`authorization: Bearer <token>`).
+    #[arg(long, env = "RCI_INTERNAL_TOKEN", hide_env_values = true)]
+    pub cluster_token: Option<String>,
+    /// PEM CA bundle to verify TLS learners against (connects with TLS).
+    #[arg(long)]
+    pub cluster_tls_ca: Option<std::path::PathBuf>,
+}
+
+impl ClusterFlags {
+    /// The learner pool `--cluster` names, if it names one.
+    pub fn pool(&self) -> anyhow::Result<Option<rci_learner_pool::LearnerPool>> {
+        if self.cluster.is_empty() {
+            return Ok(None);
+        }
+        let security = rci_service::Security {
+            tls_ca: self.cluster_tls_ca.clone(),
+            internal_token: self.cluster_token.clone(),
+            ..Default::default()
+        };
+        let pool = rci_learner_pool::LearnerPool::new(&self.cluster, &security)?;
+        tracing::info!(learners = ?pool.addrs(), "training on learner services");
+        Ok(Some(pool))
+    }
+}

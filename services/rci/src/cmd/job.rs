@@ -178,6 +178,9 @@ async fn run_async(a: JobArgs) -> anyhow::Result<()> {
                     seed: s.seed.wrapping_add(k),
                     learner: s.train_learner.clone(),
                     eval_env: None,
+                    bcql_config_json: String::new(),
+                    budget: None,
+                    dataset_path: String::new(),
                 })
                 .collect();
             let job = c

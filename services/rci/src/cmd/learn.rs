@@ -133,6 +133,8 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
             CostMaskArg::StopOrDone => rci_bcql::CostMask::StopOrDone,
             CostMaskArg::Never => rci_bcql::CostMask::Never,
         }),
+        base: None,
+        budget: None,
     };
     let total = a
         .updates
@@ -176,6 +178,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
             updates: cfg.updates as u64,
             seed: a.seed,
             lambda: Some(trained.learner.lambda()),
+            lambda_max: Some(trained.lambda_max),
             eval: Some(EvalRecord {
                 episodes: a.eval_episodes,
                 violation_rate: result.violation_rate,

@@ -11,7 +11,7 @@ use clap::{Args, ValueEnum};
 use rci_envs::EnvKind;
 use rci_pipeline::{PipelineConfig, ProtocolConfig};
 
-use crate::cmd::flags::{CompositionArg, DataFlags, PresetArg, TrainFlags};
+use crate::cmd::flags::{ClusterFlags, CompositionArg, DataFlags, PresetArg, TrainFlags};
 use crate::progress::Bars;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -56,6 +56,8 @@ pub struct ProtocolArgs {
     pub data: DataFlags,
     #[command(flatten)]
     pub train: TrainFlags,
+    #[command(flatten)]
+    pub cluster: ClusterFlags,
     /// BCQ-L runs trained together as one stacked model (1: each alone).
     #[arg(long, default_value_t = rci_pipeline::DEFAULT_STACK_RUNS)]
     pub stack_runs: usize,
@@ -87,13 +89,16 @@ pub fn run(a: ProtocolArgs) -> anyhow::Result<()> {
     cfg.delta = a.delta;
     cfg.stack_runs = a.stack_runs;
     let out = a.out;
-    let mut result = rci_pipeline::protocol(&cfg, &out, &Bars::default(), &mut |cell| {
-        let mut sweep = cell.sweep.clone();
-        sweep.provenance = Some(crate::provenance());
-        rci_report::write_sweep_report(&sweep, &cell.dir)?;
-        tracing::info!(cell = %cell.name(), "cell done");
-        Ok(())
-    })?;
+    let pool = a.cluster.pool()?;
+    let trainer = pool.as_ref().map(|p| p as &dyn rci_pipeline::StackTrainer);
+    let mut result =
+        rci_pipeline::protocol_on(&cfg, &out, &Bars::default(), trainer, &mut |cell| {
+            let mut sweep = cell.sweep.clone();
+            sweep.provenance = Some(crate::provenance());
+            rci_report::write_sweep_report(&sweep, &cell.dir)?;
+            tracing::info!(cell = %cell.name(), "cell done");
+            Ok(())
+        })?;
     result.provenance = Some(crate::provenance());
     let md = rci_report::write_protocol_report(&result, &out)
         .with_context(|| format!("writing the protocol report into {}", out.display()))?;

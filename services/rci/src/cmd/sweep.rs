@@ -9,7 +9,7 @@ use anyhow::Context;
 use clap::Args;
 use rci_pipeline::{PipelineConfig, StoredDataset, SweepConfig};
 
-use crate::cmd::flags::TrainFlags;
+use crate::cmd::flags::{ClusterFlags, TrainFlags};
 use crate::progress::Bars;
 
 #[derive(Debug, Args)]
@@ -22,6 +22,8 @@ pub struct SweepArgs {
     pub percentiles: Vec<f64>,
     #[command(flatten)]
     pub train: TrainFlags,
+    #[command(flatten)]
+    pub cluster: ClusterFlags,
     /// Evaluation episodes per seed of each selected budget, on fresh seeds.
     #[arg(long, default_value_t = 1000)]
     pub fresh_eval_episodes: u64,
@@ -59,7 +61,15 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     let mut cfg = SweepConfig::for_run(&pc, a.percentiles, a.fresh_eval_episodes, a.delta);
     cfg.stack_runs = a.stack_runs;
     let out = a.out.unwrap_or_else(|| a.run.join("sweep"));
-    let mut result = rci_pipeline::sweep(&cfg, &datasets, &out.join("runs"), &Bars::default())?;
+    let pool = a.cluster.pool()?;
+    let trainer = pool.as_ref().map(|p| p as &dyn rci_pipeline::StackTrainer);
+    let mut result = rci_pipeline::sweep_on(
+        &cfg,
+        &datasets,
+        &out.join("runs"),
+        &Bars::default(),
+        trainer,
+    )?;
     result.provenance = Some(crate::provenance());
     let md = rci_report::write_sweep_report(&result, &out)
         .with_context(|| format!("writing the sweep report into {}", out.display()))?;
