@@ -1,6 +1,8 @@
 //! The one way to train on a dataset follows the dataset's own horizon: data simulated with a
 //! non-default episode length gets its own q_thres conversion, in the pipeline and from a file.
 
+use std::path::Path;
+
 use rci_bcql::q_threshold;
 use rci_costs::CostMethod;
 use rci_envs::{EnvConfig, EnvKind};
@@ -308,4 +310,87 @@ fn methods_with_the_same_costs_share_their_runs_and_others_do_not() {
     let fresh = |m: CostMethod| &all.selected.iter().find(|x| x.method == m).unwrap().fresh;
     assert_eq!(fresh(CostMethod::Sparse), fresh(CostMethod::Uniform));
     assert_eq!(fresh(CostMethod::Sparse), &alone.selected[0].fresh);
+}
+
+#[test]
+fn a_stack_on_two_datasets_stopped_and_resumed_is_the_stack_trained_through() {
+    use rci_pipeline::{Checkpoints, DatasetRun, Outcome, train_stack_checkpointed_on};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = short_reach();
+    run(&cfg, dir.path(), &Quiet).unwrap();
+    let vanilla = StoredDataset::read(&dir.path().join("costs-vanilla.parquet")).unwrap();
+    let sparse = StoredDataset::read(&dir.path().join("costs-sparse.parquet")).unwrap();
+    let datasets = [&vanilla, &sparse];
+    // a client's own configuration and budget, as `rci sweep --cluster` sends them
+    let run_of = |seed: u64, d: f64| DatasetRun {
+        preset: LearnerPreset::Quick,
+        budget_percentile: 0.0,
+        updates: None,
+        seed,
+        cost_mask: None,
+        base: Some(cfg.bcql.clone()),
+        budget: Some(d),
+    };
+    let runs = [run_of(0, 0.0), run_of(1, 0.5), run_of(2, 0.0)];
+    let which = [0, 1, 1];
+    let train = |root: &Path, stop_after: Option<usize>| {
+        let dirs: Vec<_> = (0..runs.len())
+            .map(|i| root.join(format!("r{i}")))
+            .collect();
+        let asked = std::cell::Cell::new(0usize);
+        let stop = || {
+            asked.set(asked.get() + 1);
+            stop_after.is_some_and(|n| asked.get() > n)
+        };
+        let ckpts: Vec<Checkpoints<'_>> = dirs
+            .iter()
+            .map(|d| Checkpoints {
+                dir: d,
+                every: 5,
+                stop: &stop,
+            })
+            .collect();
+        train_stack_checkpointed_on(
+            &datasets,
+            &which,
+            &runs,
+            tch::Device::Cpu,
+            &ckpts,
+            &mut |_, _| {},
+        )
+        .unwrap()
+    };
+    let through = train(&dir.path().join("through"), None);
+    let resumed = dir.path().join("resumed");
+    let first = train(&resumed, Some(0));
+    assert!(
+        first
+            .iter()
+            .all(|o| matches!(o, Outcome::Stopped { update: 5 })),
+        "{first:?}"
+    );
+    let second = train(&resumed, None);
+    for (a, b) in through.iter().zip(&second) {
+        let (Outcome::Finished(a), Outcome::Finished(b)) = (a, b) else {
+            panic!("both finish")
+        };
+        assert_eq!(a.budget, b.budget);
+        assert_eq!(a.cfg, b.cfg);
+        assert_eq!(a.learner.lambda().to_bits(), b.learner.lambda().to_bits());
+        assert_eq!(
+            a.lambda_max.to_bits(),
+            b.lambda_max.to_bits(),
+            "lambda_max kept over the resume"
+        );
+        assert_eq!(a.learner.updates_done, b.learner.updates_done);
+    }
+    // Vanilla has no multiplier; the run on Sparse at d = 0.5 trains against it
+    let Outcome::Finished(v) = &through[0] else {
+        unreachable!()
+    };
+    assert_eq!(v.cfg.multiplier, rci_bcql::Multiplier::Off);
+    let Outcome::Finished(s) = &through[1] else {
+        unreachable!()
+    };
+    assert_eq!(s.budget, 0.5);
 }

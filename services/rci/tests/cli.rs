@@ -696,3 +696,118 @@ fn learn_evaluates_imported_data_on_a_named_env_server() {
     );
     rt.block_on(envs.stop());
 }
+
+/// `sweep.json` less wall times and the cache's folder.
+fn sweep_json(dir: &Path) -> serde_json::Value {
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                for k in [
+                    "seconds",
+                    "train_seconds",
+                    "eval_seconds",
+                    "times",
+                    "work",
+                    "provenance",
+                ] {
+                    m.remove(k);
+                }
+                if let Some(serde_json::Value::String(p)) = m.get_mut("checkpoint") {
+                    // <cache>/<key>/checkpoint: the key is what must agree
+                    let key = Path::new(p.as_str()).parent().unwrap().file_name().unwrap();
+                    *p = key.to_string_lossy().to_string();
+                }
+                m.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("sweep.json")).unwrap()).unwrap();
+    strip(&mut v);
+    v
+}
+
+#[test]
+fn a_sweep_trains_on_a_learner_with_cluster() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let o = rci(&[
+        "run",
+        "--env",
+        "reach",
+        "--episodes",
+        "60",
+        "--ppo-steps",
+        "2048",
+        "--updates",
+        "5",
+        "--seeds",
+        "1",
+        "--eval-episodes",
+        "2",
+        "--methods",
+        "vanilla,sparse",
+        "--out",
+        &p("run"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let run_dir = p("run");
+    let sweep = |out: &str, extra: &[&str]| {
+        let mut args = vec![
+            "sweep",
+            "--run",
+            run_dir.as_str(),
+            "--updates",
+            "10",
+            "--seeds",
+            "2",
+            "--percentiles",
+            "50,90",
+            "--eval-episodes",
+            "2",
+            "--fresh-eval-episodes",
+            "2",
+            "--stack-runs",
+            "2",
+        ];
+        let out = p(out);
+        args.extend(["--out", out.as_str()]);
+        args.extend(extra);
+        rci(&args)
+    };
+    // A malformed address is refused before anything trains, naming it.
+    let o = sweep("bad", &["--cluster", "http://[::1"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("http://[::1"),
+        "{}",
+        stderr(&o)
+    );
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let learner = rt
+        .block_on(rci_cluster::learner(rci_cluster::LearnerConfig {
+            data_dir: dir.path().join("learner"),
+            dataset_root: dir.path().join("learner"),
+            grace_s: 2.0,
+            ..Default::default()
+        }))
+        .unwrap();
+    let o = sweep("there", &["--cluster", &learner.uri()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        std::fs::read_dir(dir.path().join("learner").join("runs"))
+            .unwrap()
+            .count()
+            > 0,
+        "the learner trained nothing"
+    );
+    let o = sweep("here", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        sweep_json(&dir.path().join("there")),
+        sweep_json(&dir.path().join("here"))
+    );
+    rt.block_on(learner.stop());
+}
