@@ -31,9 +31,9 @@ if ! [[ "$LEARNERS" =~ ^[0-9]+$ ]] || [ "$LEARNERS" -lt 1 ] || [ "$LEARNERS" -gt
 fi
 if [ "$LEARNERS" -gt 1 ]; then
   base=${RCI_POLICY_PORT:-50054}
-  export RCI_POLICY_PORT=$base RCI_POLICY_PORT_LAST=$((base + LEARNERS - 1))
+  export RCI_POLICY_PORT=$base RCI_POLICY_PORT_RANGE=-$((base + LEARNERS - 1))
   # one replica's metrics stay on 9466; more would run into the actors' 9467 and 9468
-  export RCI_METRICS_PORT_LEARNER=9480 RCI_METRICS_PORT_LEARNER_LAST=$((9480 + LEARNERS - 1))
+  export RCI_METRICS_PORT_LEARNER=9480 RCI_METRICS_PORT_LEARNER_RANGE=-$((9480 + LEARNERS - 1))
 fi
 
 # The learner replicas' host addresses, comma-separated (for `rci sweep|protocol --cluster`).

@@ -131,8 +131,9 @@ services:
       # runs N replicas, each on a port of a range (`deploy/cluster.sh learners` lists them)
       # and its metrics on 9480-9495; the replicas share the `learner` volume, so any of them
       # resumes a run another one checkpointed.
-      - "127.0.0.1:${RCI_POLICY_PORT:-50054}-${RCI_POLICY_PORT_LAST:-50054}:50054"
-      - "127.0.0.1:${RCI_METRICS_PORT_LEARNER:-9466}-${RCI_METRICS_PORT_LEARNER_LAST:-9466}:9464"
+      # (the _RANGE variables are empty for one replica, `-<last port>` for more)
+      - "127.0.0.1:${RCI_POLICY_PORT:-50054}${RCI_POLICY_PORT_RANGE:-}:50054"
+      - "127.0.0.1:${RCI_METRICS_PORT_LEARNER:-9466}${RCI_METRICS_PORT_LEARNER_RANGE:-}:9464"
     healthcheck:
       test: ["CMD", "/usr/local/bin/rci-probe", "http://127.0.0.1:50054"]
       interval: 5s

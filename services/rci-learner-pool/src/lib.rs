@@ -13,7 +13,10 @@
 //!   UNAVAILABLE (or the connection drops); the same request goes out again, to it or another
 //!   learner. It names the same runs (a run id is the dataset's bytes and the spec), so a
 //!   learner that shares the data dir resumes from the last checkpoint; another trains the
-//!   stack again. At most [`MAX_ATTEMPTS`] tries per stack.
+//!   stack again. A learner that failed rests (0.5 s, doubling to 10 s, per learner) before
+//!   it is tried again. A stack waits as long as some learner's last try succeeded (it may
+//!   be busy with another stack); it fails only when every learner has been failing for
+//!   [`GIVE_UP`].
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -26,9 +29,9 @@ use rci_proto::v1::{self, learner_client::LearnerClient};
 use rci_service::{AuthChannel, Security};
 use tonic::{Code, Status};
 
-/// Tries per stack before the sweep fails (with back-off, several minutes of a learner down).
-pub const MAX_ATTEMPTS: usize = 30;
-/// Back-off after a failed try: doubling from the first to the last.
+/// How long a stack goes on trying while every learner fails, before the sweep fails.
+pub const GIVE_UP: Duration = Duration::from_secs(600);
+/// A learner's rest after its failed tries in a row: doubling from the first to the last.
 const BACKOFF: (Duration, Duration) = (Duration::from_millis(500), Duration::from_secs(10));
 /// Bytes per PutDataset message.
 const CHUNK: usize = 1 << 20;
@@ -51,10 +54,12 @@ struct Learner {
     sent: Mutex<HashMap<u64, String>>,
 }
 
-/// Which learners are free, and until when a failed one rests.
+/// Which learners are free, until when a failed one rests, and how many tries in a row each
+/// one failed (0: its last try succeeded, or none was made).
 struct Slots {
     free: Vec<usize>,
     rest_until: Vec<Instant>,
+    failures: Vec<u32>,
 }
 
 /// Learner services that train a sweep's stacks; see the crate docs.
@@ -145,6 +150,7 @@ impl LearnerPool {
             slots: Mutex::new(Slots {
                 free: (0..n).collect(),
                 rest_until: vec![Instant::now(); n],
+                failures: vec![0; n],
             }),
             freed: Condvar::new(),
         })
@@ -180,12 +186,21 @@ impl LearnerPool {
         }
     }
 
-    /// Give learner `i` back, resting `rest` first.
-    fn give(&self, i: usize, rest: Duration) {
+    /// Give learner `i` back after a try that succeeded or not; a failed one rests first.
+    /// Returns whether every learner's last try failed.
+    fn give(&self, i: usize, ok: bool) -> bool {
         let mut s = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-        s.rest_until[i] = Instant::now() + rest;
+        if ok {
+            s.failures[i] = 0;
+        } else {
+            s.failures[i] += 1;
+            let doublings = (s.failures[i] - 1).min(16);
+            let rest = (BACKOFF.0 * 2u32.pow(doublings)).min(BACKOFF.1);
+            s.rest_until[i] = Instant::now() + rest;
+        }
         s.free.push(i);
         self.freed.notify_all();
+        s.failures.iter().all(|&f| f > 0)
     }
 
     /// One try of a stack on learner `l`: send what it lacks, TrainMany, fetch the
@@ -364,8 +379,8 @@ impl StackTrainer for LearnerPool {
                 dataset_path: String::new(),
             });
         }
-        let mut backoff = BACKOFF.0;
-        for attempt in 1..=MAX_ATTEMPTS {
+        let mut failing_since: Option<Instant> = None;
+        for attempt in 1.. {
             let i = self.take();
             let l = &self.learners[i];
             let t = Instant::now();
@@ -375,28 +390,33 @@ impl StackTrainer for LearnerPool {
             match outcome {
                 Ok(lambda_max) => {
                     tracing::info!(learner = %l.addr, runs = runs.len(), seconds = t.elapsed().as_secs_f64(), "stack trained");
-                    self.give(i, Duration::ZERO);
+                    self.give(i, true);
                     return Ok(lambda_max);
                 }
                 Err(Failure::Fatal(why)) => {
-                    self.give(i, Duration::ZERO);
+                    // the learner answered: it is up
+                    self.give(i, true);
                     return Err(fail(format!("{}: {why}", l.addr)));
                 }
                 Err(Failure::Retry(why) | Failure::Resend(why)) => {
                     // what it held may be gone with it (a restart on a fresh data dir)
                     l.sent.lock().unwrap_or_else(|e| e.into_inner()).clear();
-                    tracing::warn!(learner = %l.addr, attempt, of = MAX_ATTEMPTS, error = %why, "stack failed on a learner; trying again");
-                    self.give(i, backoff);
-                    backoff = (backoff * 2).min(BACKOFF.1);
-                    if attempt == MAX_ATTEMPTS {
+                    tracing::warn!(learner = %l.addr, attempt, error = %why, "stack failed on a learner; trying again");
+                    let all_failing = self.give(i, false);
+                    let since = *failing_since.get_or_insert_with(Instant::now);
+                    if !all_failing {
+                        // another learner is up (perhaps busy): wait for it
+                        failing_since = None;
+                    } else if since.elapsed() >= GIVE_UP {
                         return Err(fail(format!(
-                            "{MAX_ATTEMPTS} tries failed; the last on {}: {why}",
+                            "every learner has failed for {} s; the last try, on {}: {why}",
+                            GIVE_UP.as_secs(),
                             l.addr
                         )));
                     }
                 }
             }
         }
-        unreachable!("the last try returns")
+        unreachable!("the loop returns")
     }
 }

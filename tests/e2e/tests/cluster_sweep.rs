@@ -78,18 +78,21 @@ fn two_learners(rt: &tokio::runtime::Runtime, dir: &Path) -> Vec<rci_cluster::Se
     })
 }
 
+/// `cfg`'s run in `dir/run`, and its cost datasets, one per method.
+fn cost_datasets(cfg: &PipelineConfig, dir: &Path) -> Vec<StoredDataset> {
+    let run = dir.join("run");
+    rci_pipeline::run(cfg, &run, &Quiet).unwrap();
+    cfg.methods
+        .iter()
+        .map(|m| StoredDataset::read(&run.join(format!("costs-{m}.parquet"))).unwrap())
+        .collect()
+}
+
 #[test]
 fn a_sweep_on_two_learners_is_the_sweep_trained_here_and_shares_its_cache() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = small_reach();
-    rci_pipeline::run(&cfg, &dir.path().join("run"), &Quiet).unwrap();
-    let datasets: Vec<StoredDataset> = cfg
-        .methods
-        .iter()
-        .map(|m| {
-            StoredDataset::read(&dir.path().join("run").join(format!("costs-{m}.parquet"))).unwrap()
-        })
-        .collect();
+    let datasets = cost_datasets(&cfg, dir.path());
     // Vanilla once and Sparse, Uniform at two budgets, two seeds: 10 runs in two stacks of 5
     // that mix datasets (one stack per learner, so the stacks are the ones trained here).
     let sc = SweepConfig {
@@ -224,14 +227,7 @@ fn a_sweep_goes_on_when_a_learner_is_gone() {
         methods: vec![CostMethod::Vanilla, CostMethod::Sparse],
         ..small_reach()
     };
-    rci_pipeline::run(&cfg, &dir.path().join("run"), &Quiet).unwrap();
-    let datasets: Vec<StoredDataset> = cfg
-        .methods
-        .iter()
-        .map(|m| {
-            StoredDataset::read(&dir.path().join("run").join(format!("costs-{m}.parquet"))).unwrap()
-        })
-        .collect();
+    let datasets = cost_datasets(&cfg, dir.path());
     let sc = SweepConfig {
         seeds: 2,
         eval_episodes: 4,
