@@ -363,8 +363,12 @@ impl StackTrainer for LearnerPool {
                     r.cfg.episode_len
                 )));
             }
-            let bytes = std::fs::read(&r.dataset.path)?;
-            files.push((r.dataset.path.clone(), xxhash_rust::xxh3::xxh3_64(&bytes)));
+            // the file's hash names it on the learners: read each file of the stack once
+            let hash = match files.iter().find(|(p, _)| *p == r.dataset.path) {
+                Some(&(_, h)) => h,
+                None => xxhash_rust::xxh3::xxh3_64(&std::fs::read(&r.dataset.path)?),
+            };
+            files.push((r.dataset.path.clone(), hash));
             specs.push(v1::TrainSpec {
                 budget_percentile: 0.0,
                 preset: String::new(),
