@@ -288,3 +288,80 @@ fn a_sweep_goes_on_when_a_learner_is_gone() {
         }
     });
 }
+
+#[test]
+fn a_learner_keeps_only_datasets_it_can_train_on() {
+    use rci_proto::v1::{self, learner_client::LearnerClient};
+    let dir = tempfile::tempdir().unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let learners = two_learners(&rt, dir.path());
+    let datasets = cost_datasets(
+        &PipelineConfig {
+            methods: vec![CostMethod::Sparse],
+            ..small_reach()
+        },
+        dir.path(),
+    );
+    let good = std::fs::read(&datasets[0].path).unwrap();
+    rt.block_on(async {
+        let mut c = LearnerClient::new(rci_e2e::channel(&learners[0]).await);
+        let put = |bytes: Vec<u8>| {
+            let chunks: Vec<v1::DatasetChunk> = bytes
+                .chunks(1 << 20)
+                .map(|b| v1::DatasetChunk { data: b.to_vec() })
+                .collect();
+            tokio_stream::iter(chunks)
+        };
+        // bytes that are no dataset: refused, naming the field, and nothing kept
+        let e = c
+            .put_dataset(put(b"not a parquet file".to_vec()))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+        assert!(e.message().starts_with("data"), "{}", e.message());
+        let kept = dir.path().join("learner-1").join("datasets");
+        assert_eq!(std::fs::read_dir(&kept).unwrap().count(), 0);
+        // a dataset: kept under the hash of its bytes, once however often it is sent
+        let a = c.put_dataset(put(good.clone())).await.unwrap().into_inner();
+        let b = c.put_dataset(put(good.clone())).await.unwrap().into_inner();
+        assert_eq!(a.dataset_path, b.dataset_path);
+        assert_eq!(a.bytes, good.len() as u64);
+        assert_eq!(std::fs::read(&a.dataset_path).unwrap(), good);
+        assert_eq!(std::fs::read_dir(&kept).unwrap().count(), 1);
+        // and a path outside the dataset root and the sent datasets is still refused
+        let e = c
+            .train(v1::TrainRequest {
+                dataset_path: datasets[0].path.display().to_string(),
+                spec: Some(v1::TrainSpec {
+                    updates: 2,
+                    ..Default::default()
+                }),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+        assert!(
+            e.message().contains("outside the dataset root"),
+            "{}",
+            e.message()
+        );
+        // the sent one trains
+        let r = c
+            .train(v1::TrainRequest {
+                dataset_path: a.dataset_path.clone(),
+                spec: Some(v1::TrainSpec {
+                    updates: 2,
+                    ..Default::default()
+                }),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.updates, 2);
+    });
+    rt.block_on(async {
+        for l in learners {
+            l.stop().await;
+        }
+    });
+}
