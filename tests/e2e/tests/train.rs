@@ -57,6 +57,29 @@ async fn a_job_trains_and_evaluates_on_the_learner() {
             },
             "train.updates",
         ),
+        // what only a client calling the learner itself may set
+        (
+            v1::TrainSpec {
+                budget: Some(0.5),
+                ..train_spec(30.0)
+            },
+            "train.budget",
+        ),
+        (
+            v1::TrainSpec {
+                preset: String::new(),
+                bcql_config_json: "{}".into(),
+                ..train_spec(30.0)
+            },
+            "train.bcql_config_json",
+        ),
+        (
+            v1::TrainSpec {
+                dataset_path: "/elsewhere.parquet".into(),
+                ..train_spec(30.0)
+            },
+            "train.dataset_path",
+        ),
     ] {
         let e = c
             .submit_job(v1::SubmitJobRequest {
