@@ -88,6 +88,14 @@ fn cost_datasets(cfg: &PipelineConfig, dir: &Path) -> Vec<StoredDataset> {
         .collect()
 }
 
+fn stop(rt: &tokio::runtime::Runtime, learners: Vec<rci_cluster::Server>) {
+    rt.block_on(async {
+        for l in learners {
+            l.stop().await;
+        }
+    });
+}
+
 #[test]
 fn a_sweep_on_two_learners_is_the_sweep_trained_here_and_shares_its_cache() {
     let dir = tempfile::tempdir().unwrap();
@@ -134,11 +142,7 @@ fn a_sweep_on_two_learners_is_the_sweep_trained_here_and_shares_its_cache() {
     // same cache trains only the other half, as the same two steps here do. (Fresh learners:
     // a learner answers a run it trained before from its own record, and that run was
     // stacked with other runs, so it would equal this one only to float rounding.)
-    rt.block_on(async {
-        for l in learners {
-            l.stop().await;
-        }
-    });
+    stop(&rt, learners);
     let learners = two_learners(&rt, &dir.path().join("fresh"));
     let addrs: Vec<String> = learners.iter().map(|s| s.uri()).collect();
     let pool = LearnerPool::new(&addrs, &rci_service::Security::default()).unwrap();
@@ -204,20 +208,12 @@ fn a_sweep_on_two_learners_is_the_sweep_trained_here_and_shares_its_cache() {
             );
         }
     }
-    rt.block_on(async {
-        for l in split_learners {
-            l.stop().await;
-        }
-    });
+    stop(&rt, split_learners);
 
     // And a rerun anywhere trains nothing.
     let again = rci_pipeline::sweep(&sc, &datasets, &there_cache, &Quiet).unwrap();
     assert_eq!(again.cached_runs, again.distinct_runs);
-    rt.block_on(async {
-        for l in learners {
-            l.stop().await;
-        }
-    });
+    stop(&rt, learners);
 }
 
 #[test]
@@ -282,11 +278,7 @@ fn a_sweep_goes_on_when_a_learner_is_gone() {
     );
     assert!(!e.contains("tries failed"), "{e}");
     assert!(t.elapsed().as_secs_f64() < 60.0, "it retried: {e}");
-    rt.block_on(async {
-        for l in learners {
-            l.stop().await;
-        }
-    });
+    stop(&rt, learners);
 }
 
 #[test]
@@ -359,9 +351,5 @@ fn a_learner_keeps_only_datasets_it_can_train_on() {
             .into_inner();
         assert_eq!(r.updates, 2);
     });
-    rt.block_on(async {
-        for l in learners {
-            l.stop().await;
-        }
-    });
+    stop(&rt, learners);
 }
